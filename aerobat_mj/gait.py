@@ -1,0 +1,283 @@
+"""Joint trajectories θ_c(t) of the paper: flapping gait, perching offset, roll target.
+
+Pure numpy, no MuJoCo.  Angles in rad, time in s, rates in rad/s and rad/s².
+Joint vectors are in the paper's order [θp, θm, θe, θf] (plunge,
+mediolateral, elbow, feathering), left wing then right wing: shape (8,).
+
+Sign convention: the model mirrors the right wing through the body's x–z plane,
+so the *same* angle on both sides gives a mirror-symmetric pose.  The paper's
+symmetric gait (eq. ``desired_trajectory``) is therefore the same θ on both
+sides.  The paper's perching offset is "equal on both wings" in the paper's own,
+un-mirrored right-wing coordinates, which in the mirrored convention means
+opposite offsets: ``PerchingOffset(symmetry="paper")`` applies +d to the left
+and −d to the right (see docs/REPRODUCTION.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .params import PAPER, PAPER_K1_DEG, PAPER_K2
+
+__all__ = [
+    "Gait",
+    "FlappingGait",
+    "PerchingOffset",
+    "PerchingGait",
+    "RollTarget",
+    "JOINT_ORDER",
+]
+
+JOINT_ORDER = (
+    "plunge_left",
+    "mediolateral_left",
+    "elbow_left",
+    "feathering_left",
+    "plunge_right",
+    "mediolateral_right",
+    "elbow_right",
+    "feathering_right",
+)
+"""Joint names in the paper's order: the order of every (8,) joint vector."""
+
+
+class Gait(Protocol):
+    """Anything that maps time (s) to joint targets (θ, θ̇, θ̈) in paper order."""
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def _finite_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+def _time(t) -> np.ndarray:
+    tt = np.asarray(t, dtype=float)
+    if not np.all(np.isfinite(tt)):
+        raise ValueError(f"time must be finite, got {t!r}")
+    return tt
+
+
+@dataclass(frozen=True)
+class FlappingGait:
+    """The open-loop gait of eq. ``desired_trajectory`` (left wing; right mirrors it).
+
+    θ_j(t) = A_j·cos(2π·f·t + φ_j) + θ̄_j for j ∈ (p, m, e, f), with φ_p = 0.
+
+    Attributes:
+        mean: θ̄ = [θ̄p, θ̄m, θ̄e, θ̄f], rad.
+        amplitude: A = [Ap, Am, Ae, Af], rad.
+        phase: [φm, φe, φf], rad, relative to the plunge.
+        frequency_hz: flapping frequency f (Table I's Ω = 10 Hz), Hz.
+    """
+
+    mean: np.ndarray
+    amplitude: np.ndarray
+    phase: np.ndarray
+    frequency_hz: float = PAPER.flap_frequency_hz
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mean", _finite_array("mean", self.mean, (4,)))
+        object.__setattr__(self, "amplitude", _finite_array("amplitude", self.amplitude, (4,)))
+        object.__setattr__(self, "phase", _finite_array("phase", self.phase, (3,)))
+        f = float(self.frequency_hz)
+        if not np.isfinite(f) or f <= 0:
+            raise ValueError(f"frequency_hz must be a positive number of Hz, got {self.frequency_hz!r}")
+        object.__setattr__(self, "frequency_hz", f)
+
+    # -- construction -----------------------------------------------------
+    @classmethod
+    def from_k1(cls, k1_degrees, frequency_hz: float = PAPER.flap_frequency_hz) -> FlappingGait:
+        """Gait from the 11-vector k1 of eq. ``optimizer_parameters``, in **degrees**:
+        [θ̄p, θ̄m, θ̄e, θ̄f, Ap, Am, Ae, Af, φm, φe, φf]."""
+        k = _finite_array("k1_degrees", k1_degrees, (11,))
+        return cls.from_k1_radians(np.deg2rad(k), frequency_hz)
+
+    @classmethod
+    def from_k1_radians(cls, k1, frequency_hz: float = PAPER.flap_frequency_hz) -> FlappingGait:
+        """Gait from k1 in radians (same order as :meth:`from_k1`)."""
+        k = _finite_array("k1", k1, (11,))
+        return cls(mean=k[0:4], amplitude=k[4:8], phase=k[8:11], frequency_hz=frequency_hz)
+
+    @classmethod
+    def paper(cls) -> FlappingGait:
+        """The optimised gait of eq. ``optimized_parameters``."""
+        return cls.from_k1(PAPER_K1_DEG)
+
+    @property
+    def k1(self) -> np.ndarray:
+        """k1 in radians, shape (11,)."""
+        return np.concatenate([self.mean, self.amplitude, self.phase])
+
+    @property
+    def k1_degrees(self) -> np.ndarray:
+        """k1 in degrees, shape (11,)."""
+        return np.rad2deg(self.k1)
+
+    @property
+    def omega(self) -> float:
+        """Angular flapping frequency 2π·f, rad/s."""
+        return 2.0 * np.pi * self.frequency_hz
+
+    @property
+    def period(self) -> float:
+        """One wingbeat, s."""
+        return 1.0 / self.frequency_hz
+
+    # -- evaluation -------------------------------------------------------
+    def left(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Left-wing (θ, θ̇, θ̈), each of shape t.shape + (4,), rad, rad/s, rad/s²."""
+        tt = _time(t)[..., None]
+        w = self.omega
+        ph = np.concatenate([[0.0], self.phase])
+        arg = w * tt + ph
+        c, s = np.cos(arg), np.sin(arg)
+        return (self.amplitude * c + self.mean, -self.amplitude * w * s, -self.amplitude * w * w * c)
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(θ, θ̇, θ̈) of all eight joints in paper order, each t.shape + (8,)."""
+        th, thd, thdd = self.left(t)
+        return tuple(np.concatenate([x, x], axis=-1) for x in (th, thd, thdd))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class PerchingOffset:
+    """The triangular offset of eq. ``offset_trajectory`` superimposed on θ̄.
+
+    dθ̄/dt = d/T on [t0, t0+T), −d/T on [t0+T, t0+2T), 0 elsewhere, so θ̄ rises
+    from 0 to d and returns to 0.  Its acceleration is zero almost everywhere
+    (the kinks are smoothed by the closed-loop constraint of
+    eq. ``optimization_2_constraints``).
+
+    Attributes:
+        d: amplitude [dp, dm, de, df], rad.
+        t0: start of the manoeuvre, s.
+        T: ramp time, s (paper: 0.2 s, two wingbeats).
+        symmetry: "paper" (default) applies +d to the left wing and −d to the
+            right, the paper's "equal" offsets in its un-mirrored right-wing
+            coordinates, which breaks the symmetry and rolls the robot;
+            "mirror" applies +d to both in the mirrored convention (a
+            symmetric pose change: no roll moment).
+    """
+
+    d: np.ndarray
+    t0: float = PAPER_K2[0]
+    T: float = 0.2
+    symmetry: str = "paper"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "d", _finite_array("d", self.d, (4,)))
+        if not np.isfinite(self.t0):
+            raise ValueError(f"t0 must be finite seconds, got {self.t0!r}")
+        if not (np.isfinite(self.T) and self.T > 0):
+            raise ValueError(f"T must be a positive number of seconds, got {self.T!r}")
+        if self.symmetry not in ("paper", "mirror"):
+            raise ValueError(f"symmetry must be 'paper' or 'mirror', got {self.symmetry!r}")
+
+    @classmethod
+    def from_k2(cls, k2, *, degrees: bool = True, T: float = 0.2, symmetry: str = "paper") -> PerchingOffset:
+        """From k2 = [t0 (s), dp, dm, de, df] (angles in degrees unless ``degrees=False``)."""
+        k = _finite_array("k2", k2, (5,))
+        d = np.deg2rad(k[1:]) if degrees else k[1:]
+        return cls(d=d, t0=float(k[0]), T=T, symmetry=symmetry)
+
+    @classmethod
+    def paper(cls) -> PerchingOffset:
+        """The optimum of eq. ``optimized_parameters_2``."""
+        t0, d = PAPER_K2
+        return cls(d=np.deg2rad(d), t0=t0)
+
+    @property
+    def sides(self) -> np.ndarray:
+        """(8,) signs: +1 on the left joints, ±1 on the right per ``symmetry``."""
+        right = -1.0 if self.symmetry == "paper" else 1.0
+        return np.array([1.0] * 4 + [right] * 4)
+
+    def shape(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit triangle s(t) ∈ [0, 1] and its rate ṡ (1/s), shape t.shape."""
+        tt = _time(t)
+        u = (tt - self.t0) / self.T
+        s = np.clip(np.where(u < 1.0, u, 2.0 - u), 0.0, 1.0)
+        sd = np.where((u >= 0) & (u < 1), 1.0, np.where((u >= 1) & (u < 2), -1.0, 0.0)) / self.T
+        return s, sd
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Offset (θ, θ̇, θ̈) in paper order, each t.shape + (8,)."""
+        s, sd = self.shape(t)
+        dd = np.concatenate([self.d, self.d]) * self.sides
+        th = s[..., None] * dd
+        thd = sd[..., None] * dd
+        return th, thd, np.zeros_like(th)
+
+
+@dataclass(frozen=True)
+class PerchingGait:
+    """θ_r(t): a flapping gait with a perching offset superimposed (paper Section IV-C)."""
+
+    base: FlappingGait
+    offset: PerchingOffset
+
+    def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = self.base(t)
+        b = self.offset(t)
+        return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+
+    @classmethod
+    def paper(cls) -> PerchingGait:
+        """The paper's gait k1 with its perching offset k2."""
+        return cls(FlappingGait.paper(), PerchingOffset.paper())
+
+
+@dataclass(frozen=True)
+class RollTarget:
+    """The roll target of eq. ``target_angular_velocity``.
+
+    φ_r(t) = (π/2)·tanh(η), η = (6/(2T))·(t − t0) − 3: a smooth 180° roll over
+    [t0, t0 + 2T].  Its true derivative is φ̇_r = (π/2)·(3/T)·(1 − tanh²η).  The
+    paper prints (π/2)·(3/(2T))·(1 − tanh²η), half of that; ``literal=True``
+    selects the printed form.
+
+    Attributes:
+        t0: start, s.  T: ramp time, s.  literal: use the paper's printed φ̇_r.
+        sign: +1 rolls towards +φ (right wing down), −1 the other way.
+    """
+
+    t0: float = PAPER_K2[0]
+    T: float = 0.2
+    literal: bool = False
+    sign: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.T) and self.T > 0):
+            raise ValueError(f"T must be a positive number of seconds, got {self.T!r}")
+        if not np.isfinite(self.t0):
+            raise ValueError(f"t0 must be finite seconds, got {self.t0!r}")
+        if self.sign not in (1.0, -1.0, 1, -1):
+            raise ValueError(f"sign must be +1 or -1, got {self.sign!r}")
+
+    def eta(self, t: float | np.ndarray) -> np.ndarray:
+        return (6.0 / (2.0 * self.T)) * (_time(t) - self.t0) - 3.0
+
+    def angle(self, t: float | np.ndarray) -> np.ndarray:
+        """φ_r(t), rad."""
+        return self.sign * (np.pi / 2.0) * np.tanh(self.eta(t))
+
+    def rate(self, t: float | np.ndarray) -> np.ndarray:
+        """φ̇_r(t), rad/s (the consistent derivative unless ``literal``)."""
+        k = 3.0 / (2.0 * self.T) if self.literal else 3.0 / self.T
+        return self.sign * (np.pi / 2.0) * k * (1.0 - np.tanh(self.eta(t)) ** 2)
+
+    def window(self, t: np.ndarray) -> np.ndarray:
+        """Mask of the samples inside [t0, t0 + 2T] (the cost window of eq. ``optimizer_2``)."""
+        tt = _time(t)
+        return (tt >= self.t0) & (tt <= self.t0 + 2.0 * self.T)
+
+
