@@ -253,6 +253,121 @@ def wing_wrench(rotation, origin, velocity, angular_velocity, side, *, wind=PAPE
 # MuJoCo glue: wing wrenches from MjData fields, written into xfrc_applied.
 # ----------------------------------------------------------------------------
 
+def _make_fast_kernel():
+    """Compile the scalar-loop form of :func:`_wrench_kernel` for one MjData (numba).
+
+    Same mathematics as the numpy kernel, one strip at a time, writing the two
+    wings' xfrc rows in place: a Python callback per RK4 stage can then afford
+    the aerodynamics.  Returns None when numba is unavailable.
+    """
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a declared dependency
+        return None
+
+    @numba.njit(cache=True, fastmath=False)
+    def kernel(xmat, xpos, xipos, cvel, subtree_com, ids, root, wind, r, c, q, paper,
+               xfrc, force_out, torque_out):
+        for k in range(2):
+            bid = ids[k]
+            s = 1.0 if k == 0 else -1.0
+            # columns of R (xmat is row-major 3x3)
+            ec0, ec1, ec2 = xmat[bid, 0], xmat[bid, 3], xmat[bid, 6]
+            ey0, ey1, ey2 = xmat[bid, 1], xmat[bid, 4], xmat[bid, 7]
+            er0, er1, er2 = xmat[bid, 2], xmat[bid, 5], xmat[bid, 8]
+            en0, en1, en2 = -s * ey0, -s * ey1, -s * ey2
+            w0, w1, w2 = cvel[bid, 0], cvel[bid, 1], cvel[bid, 2]
+            d0 = xpos[bid, 0] - subtree_com[root, 0]
+            d1 = xpos[bid, 1] - subtree_com[root, 1]
+            d2 = xpos[bid, 2] - subtree_com[root, 2]
+            v0 = cvel[bid, 3] + w1 * d2 - w2 * d1
+            v1 = cvel[bid, 4] + w2 * d0 - w0 * d2
+            v2 = cvel[bid, 5] + w0 * d1 - w1 * d0
+            A0 = v0 + c * (w1 * ec2 - w2 * ec1) - wind[0]
+            A1 = v1 + c * (w2 * ec0 - w0 * ec2) - wind[1]
+            A2 = v2 + c * (w0 * ec1 - w1 * ec0) - wind[2]
+            B0 = w1 * er2 - w2 * er1
+            B1 = w2 * er0 - w0 * er2
+            B2 = w0 * er1 - w1 * er0
+            Aa = A0 * ec0 + A1 * ec1 + A2 * ec2
+            Ab = A0 * en0 + A1 * en1 + A2 * en2
+            Ba = B0 * ec0 + B1 * ec1 + B2 * ec2
+            Bb = B0 * en0 + B1 * en1 + B2 * en2
+            AA = A0 * A0 + A1 * A1 + A2 * A2
+            AB = A0 * B0 + A1 * B1 + A2 * B2
+            BB = B0 * B0 + B1 * B1 + B2 * B2
+            Fa = 0.0
+            Fb = 0.0
+            Ma = 0.0
+            Mb = 0.0
+            for j in range(r.shape[0]):
+                rj = r[j]
+                a = Aa + rj * Ba
+                b = Ab + rj * Bb
+                if paper:
+                    vv = AA + 2.0 * rj * AB + rj * rj * BB
+                    al = np.arctan2(b, a) * _DEG
+                    cl = 0.225 + 1.58 * np.sin(np.deg2rad(2.13 * al - 7.2))
+                    cd = 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * al - 9.82))
+                    fa = -q * vv * cd * np.sign(a)
+                    fb = q * vv * cl
+                else:
+                    vv = a * a + b * b
+                    if vv <= 0.0:
+                        continue
+                    al = np.arctan2(abs(b), abs(a)) * _DEG
+                    cl = 0.225 + 1.58 * np.sin(np.deg2rad(2.13 * al - 7.2))
+                    cd = 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * al - 9.82))
+                    L = q * vv * cl
+                    D = q * vv * cd
+                    sp = np.sqrt(vv)
+                    ua = a / sp
+                    ub = b / sp
+                    sab = np.sign(b) * (1.0 if ua >= 0.0 else -1.0)
+                    fa = L * sab * ub - D * ua
+                    fb = -L * sab * ua - D * ub
+                Fa += fa
+                Fb += fb
+                Ma += fa * rj
+                Mb += fb * rj
+            f0 = Fa * ec0 + Fb * en0
+            f1 = Fa * ec1 + Fb * en1
+            f2 = Fa * ec2 + Fb * en2
+            t0 = -s * c * Fb * er0 + Ma * ey0 + s * Mb * ec0
+            t1 = -s * c * Fb * er1 + Ma * ey1 + s * Mb * ec1
+            t2 = -s * c * Fb * er2 + Ma * ey2 + s * Mb * ec2
+            force_out[k, 0] = f0
+            force_out[k, 1] = f1
+            force_out[k, 2] = f2
+            torque_out[k, 0] = t0
+            torque_out[k, 1] = t1
+            torque_out[k, 2] = t2
+            # refer the torque to the wing's CoM: τ_com = τ_o + (o − c)×F
+            g0 = xpos[bid, 0] - xipos[bid, 0]
+            g1 = xpos[bid, 1] - xipos[bid, 1]
+            g2 = xpos[bid, 2] - xipos[bid, 2]
+            xfrc[bid, 0] = f0
+            xfrc[bid, 1] = f1
+            xfrc[bid, 2] = f2
+            xfrc[bid, 3] = t0 + g1 * f2 - g2 * f1
+            xfrc[bid, 4] = t1 + g2 * f0 - g0 * f2
+            xfrc[bid, 5] = t2 + g0 * f1 - g1 * f0
+
+    return kernel
+
+
+_FAST_KERNEL = None
+_FAST_TRIED = False
+
+
+def _fast_kernel():
+    global _FAST_KERNEL, _FAST_TRIED
+    if not _FAST_TRIED:
+        _FAST_TRIED = True
+        _FAST_KERNEL = _make_fast_kernel()
+    return _FAST_KERNEL
+
+
 class AeroForce:
     """The aerodynamic load of both wings, as a MuJoCo control-stage hook.
 
@@ -269,10 +384,12 @@ class AeroForce:
         aero_model: 'quasi-steady' or 'paper'.
         n_strips: spanwise strips per wing.
         params: the plate geometry and air density.
+        fast: use the compiled (numba) kernel in the callback; ``False`` uses the
+            numpy kernel (the two agree to round-off; see tests/test_aero.py).
     """
 
     def __init__(self, model: mujoco.MjModel, *, wind=PAPER.wind, aero_model: str = "quasi-steady",
-                 n_strips: int | None = None, params: AerobatParams = PAPER) -> None:
+                 n_strips: int | None = None, params: AerobatParams = PAPER, fast: bool = True) -> None:
         _check_model(aero_model)
         self.n_strips = _check_strips(n_strips)
         self.aero_model = aero_model
@@ -289,6 +406,9 @@ class AeroForce:
         self.q = 0.5 * params.air_density * params.wing_area / self.n_strips
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
+        self._kernel = _fast_kernel() if fast else None
+        self._paper = aero_model == "paper"
+        self._ids32 = self.body_ids.astype(np.int64)
 
     def wrench_from_fields(self, xmat, xpos, xipos, cvel, subtree_com, wind=None):
         """Wing wrenches from MjData-shaped fields with any leading batch shape.
@@ -313,10 +433,19 @@ class AeroForce:
         t_com = t + _cross(o - xipos[..., ids, :], f)
         return f, t, np.concatenate([f, t_com], axis=-1)
 
+    def wrench_once(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Evaluate and write the wrench now (for a force held over a step)."""
+        self(model, data)
+
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        if self._kernel is not None:
+            self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
+                         self.root, self.wind, self.r, self.c, self.q, self._paper,
+                         data.xfrc_applied, self.force, self.torque)
+            return
         f, t, xfrc = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
         data.xfrc_applied[self.body_ids] = xfrc
-        self.force, self.torque = f, t
+        self.force[:], self.torque[:] = f, t
 
 
 class CallbackBusyError(RuntimeError):
@@ -335,13 +464,15 @@ def control_callback(*hooks) -> Iterator[None]:
     second installation while one is active raises :class:`CallbackBusyError`
     instead of silently replacing it.
     """
-    if not _CALLBACK_LOCK.acquire(blocking=False) or mujoco.get_mjcb_control() is not None:
-        if _CALLBACK_LOCK.locked() and mujoco.get_mjcb_control() is None:
-            pass
-        raise CallbackBusyError(
-            "a MuJoCo control callback is already installed; MuJoCo callbacks are process-global, "
-            "so run one simulate() at a time per process (use simulate_batch for many)"
-        )
+    busy = CallbackBusyError(
+        "a MuJoCo control callback is already installed; MuJoCo callbacks are process-global, "
+        "so run one simulate() at a time per process (use simulate_batch for many)"
+    )
+    if not _CALLBACK_LOCK.acquire(blocking=False):
+        raise busy
+    if mujoco.get_mjcb_control() is not None:
+        _CALLBACK_LOCK.release()
+        raise busy
     try:
         if len(hooks) == 1:
             mujoco.set_mjcb_control(hooks[0])

@@ -17,7 +17,7 @@ exact
 
 pd
     The model's own position actuators, with gains from each joint's effective
-    inertia of the floating system, I_j = 1/(M⁻¹)_jj, and a bandwidth:
+    inertia I_j = Λ_jj, Λ = (J_c M⁻¹ J_cᵀ)⁻¹, and a bandwidth:
     kp = I·ω², kv = 2ζ·I·ω.  Feed-forward enters through the command,
     ctrl = θ_r + (kv/kp)·θ̇_r + (I/kp)·θ̈_r, which makes the servo torque
     kp·(θ_r − θ) + kv·(θ̇_r − θ̇) + I·θ̈_r.
@@ -26,6 +26,9 @@ Units: rad, rad/s, rad/s², N·m; gains in N·m/rad and N·m·s/rad.
 """
 
 from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -42,24 +45,29 @@ __all__ = [
     "ExactConstraint",
     "ClosedLoopTarget",
     "lagrange_multiplier",
+    "inert_actuators",
 ]
 
-DEFAULT_BANDWIDTH_HZ = 50.0
+DEFAULT_BANDWIDTH_HZ = 320.0
 """PD servo bandwidth f (ω = 2π·f), Hz."""
 DEFAULT_DAMPING_RATIO = 1.0
 """PD servo damping ratio ζ."""
 
 
 def effective_inertia(model: mujoco.MjModel, data: mujoco.MjData, index: AerobatIndex | None = None) -> np.ndarray:
-    """Each hinge's effective inertia in the floating system, 1/(M⁻¹)_jj, (8,) kg·m², paper order.
+    """Each hinge's effective inertia with the torso floating and the other hinges servo-held, (8,) kg·m².
 
-    ``data`` must hold a forwarded position (``mj_fwdPosition`` or ``mj_forward``).
+    This is the diagonal of the joint-space inertia Λ = (J_c M⁻¹ J_cᵀ)⁻¹ of
+    eq. ``lagrangian_multiplier``, paper order.  (The inertia with the other
+    hinges limp, 1/(M⁻¹)_jj, is up to 100× smaller and leaves the coupled
+    slow modes of a stiff servo set almost unservoed.)  ``data`` must hold a
+    forwarded position (``mj_fwdPosition`` or ``mj_forward``).
     """
     ix = index or AerobatIndex(model)
     M = np.zeros((model.nv, model.nv))
     mujoco.mj_fullM(model, data, M)
-    Minv = np.linalg.inv(M)
-    return 1.0 / np.diag(Minv)[ix.dof_adr]
+    A = np.linalg.inv(M)[np.ix_(ix.dof_adr, ix.dof_adr)]
+    return np.diag(np.linalg.inv(A)).copy()
 
 
 def pd_gains(model: mujoco.MjModel, theta: np.ndarray | None = None, *,
@@ -126,3 +134,187 @@ def lagrange_multiplier(M: np.ndarray, f: np.ndarray, theta_ddot_c: np.ndarray, 
     Minv = np.linalg.inv(M)
     A = Minv[np.ix_(dof, dof)]
     return np.linalg.solve(A, theta_ddot_c - (Minv @ f)[dof])
+
+
+@dataclass(frozen=True)
+class ClosedLoopTarget:
+    """The closed-loop constraint of eq. ``optimization_2_constraints``.
+
+    θ̈_c = θ̈_ff − kp·(θ − θ_r) − kd·(θ̇ − θ̇_r), paper gains kp = kd = 120.
+
+    Attributes:
+        reference: a gait giving θ_r, θ̇_r, θ̈_r (paper order, rad).
+        kp: 1/s².  kd: 1/s.
+        feedforward: add θ̈_r (default).  The paper's equation has none; without
+            it the 10 Hz flapping is tracked at ≈ 0.89 of its amplitude with a
+            phase lag, which detunes the momentum-stable gait it is meant to
+            superimpose on.  θ̈_r of the triangular offset is zero almost
+            everywhere, so the offset's kinks are still smoothed either way.
+    """
+
+    reference: object
+    kp: float = 120.0
+    kd: float = 120.0
+    feedforward: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a non-negative gain, got {v!r}")
+
+    def acceleration(self, t: float, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """θ̈_c (8,), rad/s², at time t (s) for the current joint state."""
+        th_r, thd_r, thdd_r = self.reference(t)
+        out = -self.kp * (theta - th_r) - self.kd * (theta_dot - thd_r)
+        return out + thdd_r if self.feedforward else out
+
+    def __call__(self, t):
+        """The reference itself, so a ClosedLoopTarget can stand where a gait is expected."""
+        return self.reference(t)
+
+
+def _make_lambda_kernel():
+    import numba
+
+    @numba.njit(cache=True)
+    def kernel(M, f, thdd, bdof, jdof, lam):  # pragma: no cover - compiled
+        """λ = S·θ̈_c − f_j + M_jb·M_bb⁻¹·f_b (the Schur form of eq. lagrangian_multiplier)."""
+        nb = bdof.shape[0]
+        nj = jdof.shape[0]
+        # rhs_b = f_b − M_bj θ̈_c
+        L = np.empty((nb, nb))
+        y = np.empty(nb)
+        for i in range(nb):
+            acc = f[bdof[i]]
+            for k in range(nj):
+                acc -= M[bdof[i], jdof[k]] * thdd[k]
+            y[i] = acc
+            for j in range(nb):
+                L[i, j] = M[bdof[i], bdof[j]]
+        # Cholesky of M_bb, in place (lower)
+        for j in range(nb):
+            s = L[j, j]
+            for k in range(j):
+                s -= L[j, k] * L[j, k]
+            L[j, j] = np.sqrt(s)
+            for i in range(j + 1, nb):
+                s = L[i, j]
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                L[i, j] = s / L[j, j]
+        for i in range(nb):  # forward
+            s = y[i]
+            for k in range(i):
+                s -= L[i, k] * y[k]
+            y[i] = s / L[i, i]
+        for i in range(nb - 1, -1, -1):  # backward: y ← q̈_b
+            s = y[i]
+            for k in range(i + 1, nb):
+                s -= L[k, i] * y[k]
+            y[i] = s / L[i, i]
+        for r in range(nj):
+            acc = -f[jdof[r]]
+            for k in range(nb):
+                acc += M[jdof[r], bdof[k]] * y[k]
+            for k in range(nj):
+                acc += M[jdof[r], jdof[k]] * thdd[k]
+            lam[r] = acc
+
+    return kernel
+
+
+_LAMBDA_KERNEL = None
+
+
+def _lambda_kernel():
+    global _LAMBDA_KERNEL
+    if _LAMBDA_KERNEL is None:
+        _LAMBDA_KERNEL = _make_lambda_kernel()
+    return _LAMBDA_KERNEL
+
+
+class ExactConstraint:
+    """MuJoCo control-stage hook that enforces J_c·q̈ = θ̈_c exactly.
+
+    At every call (every RK4 stage) it forms u − h from MuJoCo's passive,
+    bias and external (``xfrc_applied``, so aero hooks must run first) forces,
+    solves eq. ``lagrangian_multiplier`` for λ, and writes λ into
+    ``qfrc_applied`` at the hinge dofs.  It evaluates λ in the equivalent
+    Schur-complement form λ = S·θ̈_c − f_j + M_jb·M_bb⁻¹·f_b
+    (S = M_jj − M_jb·M_bb⁻¹·M_bj = (J_c M⁻¹ J_cᵀ)⁻¹), with a compiled 6×6
+    Cholesky solve; :func:`lagrange_multiplier` is the paper's form, and the
+    tests check that the two agree.  The model's
+    actuators must be inert (see :func:`inert_actuators`).
+
+    Args:
+        model: the Aerobat model.
+        target: a gait (θ̈_c = gait θ̈) or a :class:`ClosedLoopTarget`.
+    Attributes:
+        lam: the last λ (8,), N·m, paper order.
+        theta_ddot_c: the last θ̈_c (8,), rad/s².
+    """
+
+    def __init__(self, model: mujoco.MjModel, target) -> None:
+        self.index = AerobatIndex(model)
+        self.target = target
+        self.dof = self.index.dof_adr
+        self.qadr = self.index.qpos_adr
+        nv = model.nv
+        self._rhs = np.zeros((9, nv))
+        self._rhs[np.arange(8), self.dof] = 1.0
+        self._sol = np.zeros((9, nv))
+        self._ext = np.zeros(nv)
+        self._wings = [self.index.body["wing_left"], self.index.body["wing_right"],
+                       self.index.body["arm_left"], self.index.body["arm_right"], self.index.body["torso"]]
+        self.lam = np.zeros(8)
+        self.theta_ddot_c = np.zeros(8)
+        self._M = np.zeros((nv, nv))
+        self._bdof = np.array([i for i in range(nv) if i not in set(self.dof.tolist())], dtype=np.int64)
+        self._jdof = self.dof.astype(np.int64)
+        self._kernel = _lambda_kernel()
+
+    def external_force(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """Generalized force of ``xfrc_applied`` (Jᵀ·F summed over bodies), (nv,)."""
+        ext = self._ext
+        ext[:] = 0.0
+        xf = data.xfrc_applied
+        for b in self._wings:
+            row = xf[b]
+            if row.any():
+                mujoco.mj_applyFT(model, data, row[0:3], row[3:6], data.xipos[b], b, ext)
+        return ext
+
+    def generalized_force(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """u − h without λ: passive − bias + external, (nv,), N or N·m."""
+        return data.qfrc_passive - data.qfrc_bias + self.external_force(model, data)
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        t = data.time
+        if isinstance(self.target, ClosedLoopTarget):
+            th = data.qpos[self.qadr]
+            thd = data.qvel[self.dof]
+            thdd = self.target.acceleration(t, th, thd)
+        else:
+            thdd = self.target(t)[2]
+        f = self.generalized_force(model, data)
+        mujoco.mj_fullM(model, data, self._M)
+        lam = np.empty(8)
+        self._kernel(self._M, f, np.ascontiguousarray(thdd, dtype=float), self._bdof, self._jdof, lam)
+        qa = data.qfrc_applied
+        qa[:] = 0.0
+        qa[self.dof] = lam
+        self.lam = lam
+        self.theta_ddot_c = thdd
+
+
+def inert_actuators(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``model`` whose servos exert no force (for the exact constraint).
+
+    The control callback still runs (MuJoCo skips it when actuation is
+    disabled), but every actuator's gain and bias are zero.
+    """
+    m = copy.copy(model)
+    m.actuator_gainprm[:] = 0.0
+    m.actuator_biasprm[:] = 0.0
+    return m

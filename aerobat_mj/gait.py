@@ -15,6 +15,7 @@ and −d to the right (see docs/REPRODUCTION.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -92,6 +93,13 @@ class FlappingGait:
         if not np.isfinite(f) or f <= 0:
             raise ValueError(f"frequency_hz must be a positive number of Hz, got {self.frequency_hz!r}")
         object.__setattr__(self, "frequency_hz", f)
+        ph = np.concatenate([[0.0], self.phase])
+        w = 2.0 * np.pi * f
+        object.__setattr__(self, "_phase8", np.concatenate([ph, ph]))
+        object.__setattr__(self, "_amp8", np.concatenate([self.amplitude, self.amplitude]))
+        object.__setattr__(self, "_mean8", np.concatenate([self.mean, self.mean]))
+        object.__setattr__(self, "_amp8w", self._amp8 * w)
+        object.__setattr__(self, "_amp8ww", self._amp8 * w * w)
 
     # -- construction -----------------------------------------------------
     @classmethod
@@ -133,6 +141,14 @@ class FlappingGait:
         return 1.0 / self.frequency_hz
 
     # -- evaluation -------------------------------------------------------
+    def _scalar(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fast path for one float time (the simulators call this every stage)."""
+        w = self.omega
+        arg = w * t + self._phase8
+        c = np.cos(arg)
+        s = np.sin(arg)
+        return self._amp8 * c + self._mean8, -self._amp8w * s, -self._amp8ww * c
+
     def left(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Left-wing (θ, θ̇, θ̈), each of shape t.shape + (4,), rad, rad/s, rad/s²."""
         tt = _time(t)[..., None]
@@ -144,6 +160,8 @@ class FlappingGait:
 
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(θ, θ̇, θ̈) of all eight joints in paper order, each t.shape + (8,)."""
+        if isinstance(t, float) and math.isfinite(t):
+            return self._scalar(t)
         th, thd, thdd = self.left(t)
         return tuple(np.concatenate([x, x], axis=-1) for x in (th, thd, thdd))  # type: ignore[return-value]
 

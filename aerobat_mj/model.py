@@ -69,7 +69,11 @@ def load_model(path: str | Path | None = None, *, scene: bool = False) -> mujoco
     try:
         model = mujoco.MjModel.from_xml_path(str(p))
     except ValueError as err:  # MuJoCo raises ValueError with the parser's message
-        raise ValueError(f"could not compile MJCF {p}: {err}") from None
+        hint = ""
+        if mujoco.get_mjcb_control() is not None:
+            hint = (" (a MuJoCo control callback is installed: MuJoCo runs it while compiling, "
+                    "so load models before starting a simulation)")
+        raise ValueError(f"could not compile MJCF {p}: {err}{hint}") from None
     AerobatIndex(model)  # validates names
     return model
 

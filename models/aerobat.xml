@@ -26,7 +26,7 @@
   [plunge, mediolateral, elbow, feathering], left then right, so ctrl is in
   paper order (qpos is in tree order: mediolateral before plunge).  Their
   gains come from each joint's effective inertia at the paper gait's mean
-  pose and a 50 Hz, critically damped bandwidth (see aerobat_mj/constraint.py,
+  pose and a 320 Hz, critically damped bandwidth (see aerobat_mj/constraint.py,
   which regenerates them).  For velocity feed-forward, command
   ctrl = θ_ref + (kv/kp)·θ̇_ref.
 
@@ -52,28 +52,28 @@
       <!-- kp in N·m/rad, kv in N·m·s/rad -->
       <default class="plunge">
         <joint axis="1 0 0"/>
-        <position kp="0.010922" kv="6.9533e-05"/>
+        <position kp="115.92" kv="0.11531"/>
         <default class="plunge_mirror">
           <joint axis="-1 0 0"/>
         </default>
       </default>
       <default class="mediolateral">
         <joint axis="0 0 1"/>
-        <position kp="0.047545" kv="0.00030268"/>
+        <position kp="73.569" kv="0.073181"/>
         <default class="mediolateral_mirror">
           <joint axis="0 0 -1"/>
         </default>
       </default>
       <default class="elbow">
         <joint axis="1 0 0"/>
-        <position kp="0.032498" kv="0.00020689"/>
+        <position kp="118.24" kv="0.11761"/>
         <default class="elbow_mirror">
           <joint axis="-1 0 0"/>
         </default>
       </default>
       <default class="feathering">
         <joint axis="0 0 1"/>
-        <position kp="0.017432" kv="0.00011097"/>
+        <position kp="0.84757" kv="0.0008431"/>
         <default class="feathering_mirror">
           <joint axis="0 0 -1"/>
         </default>

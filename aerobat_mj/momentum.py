@@ -1,0 +1,87 @@
+"""Centre of mass and the angular momentum Π about it (paper eq. center_of_mass, angular_momentum).
+
+Units: m, m/s, kg·m²/s, world frame.  Two independent evaluations are
+provided: :func:`angular_momentum` sums the paper's per-body terms
+R_F·Î_F·ω_F^F + m_F·(p_F − p_CoM)×ṗ_F from MuJoCo's body poses and
+velocities, and :func:`subtree_angular_momentum` asks MuJoCo
+(``mj_subtreeVel``).  Tests check that they agree.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from .model import BODY_NAMES, AerobatIndex
+
+__all__ = [
+    "center_of_mass",
+    "body_velocities",
+    "angular_momentum",
+    "subtree_angular_momentum",
+    "momentum_matrices",
+]
+
+
+def _ids(model: mujoco.MjModel, index: AerobatIndex | None) -> np.ndarray:
+    ix = index or AerobatIndex(model)
+    return np.array([ix.body[n] for n in BODY_NAMES])
+
+
+def center_of_mass(model: mujoco.MjModel, data: mujoco.MjData, index: AerobatIndex | None = None) -> np.ndarray:
+    """p_CoM = Σ m_F p_F / Σ m_F over the five bodies, m (needs forwarded positions)."""
+    ids = _ids(model, index)
+    m = model.body_mass[ids]
+    return (m[:, None] * data.xipos[ids]).sum(0) / m.sum()
+
+
+def body_velocities(model: mujoco.MjModel, data: mujoco.MjData,
+                    index: AerobatIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame CoM velocities ṗ_F (5, 3) m/s and angular velocities ω_F (5, 3) rad/s.
+
+    Order: torso, arm_left, wing_left, arm_right, wing_right.  Needs
+    ``mj_fwdPosition`` and ``mj_fwdVelocity`` (``cvel``) to have run.
+    """
+    ids = _ids(model, index)
+    root = model.body_rootid[ids[0]]
+    w = data.cvel[ids, 0:3]
+    v = data.cvel[ids, 3:6] + np.cross(w, data.xipos[ids] - data.subtree_com[root])
+    return v, w
+
+
+def angular_momentum(model: mujoco.MjModel, data: mujoco.MjData, index: AerobatIndex | None = None) -> np.ndarray:
+    """Π about the system CoM, world frame, kg·m²/s, summed body by body (eq. angular_momentum).
+
+    Each body contributes R_F·Î_F·R_Fᵀ·ω_F + m_F·(p_F − p_CoM)×ṗ_F, with ω_F
+    its world-frame angular velocity (the paper writes the same term with
+    frame-relative rotations).
+    """
+    ids = _ids(model, index)
+    v, w = body_velocities(model, data, index)
+    com = center_of_mass(model, data, index)
+    m = model.body_mass[ids]
+    out = np.zeros(3)
+    for k, b in enumerate(ids):
+        R = data.ximat[b].reshape(3, 3)
+        out += R @ (model.body_inertia[b] * (R.T @ w[k]))
+        out += m[k] * np.cross(data.xipos[b] - com, v[k])
+    return out
+
+
+def subtree_angular_momentum(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """MuJoCo's angular momentum of the torso subtree about its CoM, world frame, kg·m²/s."""
+    mujoco.mj_subtreeVel(model, data)
+    return data.subtree_angmom[AerobatIndex(model).body["torso"]].copy()
+
+
+def momentum_matrices(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+    """(J_com (3, nv), A_Π (3, nv)): CoM velocity = J_com·qvel, Π = A_Π·qvel.
+
+    Needs forwarded positions.  Used to build momentum-consistent initial states.
+    """
+    torso = AerobatIndex(model).body["torso"]
+    jc = np.zeros((3, model.nv))
+    mujoco.mj_jacSubtreeCom(model, data, jc, torso)
+    am = np.zeros((3, model.nv))
+    mujoco.mj_angmomMat(model, data, am, torso)
+    return jc, am

@@ -1,0 +1,140 @@
+"""The record of one simulation: :class:`Trajectory`, saved as ``.npz``.
+
+All arrays share the leading time axis N.  Units: s, m, m/s, rad, rad/s,
+kg·m²/s, N, N·m.  Joint vectors are in the paper's order (``gait.JOINT_ORDER``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Trajectory", "euler_zyx", "quat_to_mat"]
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (…, 3, 3) from unit quaternions (…, 4) in MuJoCo's (w, x, y, z) order."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def euler_zyx(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (…, 3) in rad of R = Rz(yaw)·Ry(pitch)·Rx(roll) (for plots only)."""
+    R = np.asarray(R)
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+@dataclass
+class Trajectory:
+    """One simulated run, sampled at every step (plus t = 0).
+
+    Attributes:
+        time: (N,) s.
+        qpos: (N, 15) MuJoCo positions (free joint: m and quaternion w, x, y, z).
+        qvel: (N, 14) MuJoCo velocities (free joint: world m/s, body rad/s).
+        joints, joint_rates: (N, 8) hinge angles (rad) and rates (rad/s), paper order.
+        target: (N, 8) the constraint's θ_c (or servo reference), rad.
+        omega_body: (N, 3) ω_B^B, the torso's angular velocity in its own frame, rad/s.
+        euler: (N, 3) torso roll, pitch, yaw (ZYX), rad, for plots.
+        angular_momentum: (N, 3) Π about the system CoM, world frame, kg·m²/s (eq. angular_momentum).
+        com_pos, com_vel: (N, 3) system centre of mass, m and m/s, world frame.
+        torque: (N, 8) joint torques (λ in exact mode, servo torque in PD mode), N·m.
+        aero_force, aero_torque: (N, 2, 3) left/right wing wrench, world frame, N and
+            N·m about each elbow (zero without aero).
+        meta: settings of the run (JSON-serialisable).
+    """
+
+    time: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    joints: np.ndarray
+    joint_rates: np.ndarray
+    target: np.ndarray
+    omega_body: np.ndarray
+    euler: np.ndarray
+    angular_momentum: np.ndarray
+    com_pos: np.ndarray
+    com_vel: np.ndarray
+    torque: np.ndarray
+    aero_force: np.ndarray
+    aero_torque: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.time.shape[0])
+
+    @property
+    def body_pos(self) -> np.ndarray:
+        """(N, 3) torso CoM position p_B, m."""
+        return self.qpos[:, 0:3]
+
+    @property
+    def body_vel(self) -> np.ndarray:
+        """(N, 3) torso CoM velocity ṗ_B, world frame, m/s."""
+        return self.qvel[:, 0:3]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(N, 3, 3) torso rotation R_B."""
+        return quat_to_mat(self.qpos[:, 3:7])
+
+    def gait_cost(self, Q=(5.0, 5.0, 5.0, 1e-5)) -> float:
+        """Σ_i z_iᵀ·Q·z_i with z = [Π; ṗ_B,z] (eq. optimizer), over all samples after t = 0."""
+        q = np.asarray(Q, dtype=float)
+        z = np.concatenate([self.angular_momentum, self.body_vel[:, 2:3]], axis=1)[1:]
+        return float(np.sum(z * z * q))
+
+    def save(self, path: str | Path) -> Path:
+        """Write a compressed ``.npz`` atomically (temporary name, then rename)."""
+        p = Path(path)
+        if p.suffix != ".npz":
+            p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
+        if not p.parent.exists():
+            raise FileNotFoundError(f"output directory {p.parent} does not exist; create it first")
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_json_default)), **arrays)
+            os.replace(tmp, p)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return p
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        """Read a trajectory written by :meth:`save`."""
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"trajectory file not found: {p}")
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                kw = {f.name: z[f.name] for f in fields(cls) if f.name != "meta"}
+                meta = json.loads(str(z["meta"]))
+        except (KeyError, ValueError, OSError) as err:
+            raise ValueError(f"{p} is not an aerobat trajectory file: {err}") from None
+        return cls(meta=meta, **kw)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
