@@ -38,6 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_commands
 
     cli_commands.register(sub)
+    for name in ("cli_render", "cli_validate", "cli_optimize", "cli_control"):
+        try:
+            mod = __import__(f"{__package__}.{name}", fromlist=["register"])
+        except ModuleNotFoundError:
+            continue
+        mod.register(sub)
     return p
 
 
@@ -46,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError) as err:
+    except (CLIError, ValueError, FileNotFoundError, RuntimeError) as err:
         print(f"aerobat {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -7,12 +7,12 @@ kg·m²/s, N, N·m.  Joint vectors are in the paper's order (``gait.JOINT_ORDER`
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+
+from ._atomic import atomic_output
 
 __all__ = ["Trajectory", "euler_zyx", "quat_to_mat"]
 
@@ -106,15 +106,8 @@ class Trajectory:
         if not p.parent.exists():
             raise FileNotFoundError(f"output directory {p.parent} does not exist; create it first")
         arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
-        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_json_default)), **arrays)
-            os.replace(tmp, p)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_output(p) as tmp, open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_json_default)), **arrays)
         return p
 
     @classmethod

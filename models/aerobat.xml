@@ -107,7 +107,7 @@
       <geom name="shoulder_bar_visual" class="spar_visual" fromto="0 -0.025 0.025 0 0.025 0.025"/>
       <geom name="shoulder_post_visual" class="spar_visual" fromto="0 0 0 0 0 0.025"/>
       <site name="imu" pos="0 0 0" size="0.004"/>
-      <camera name="track" mode="track" pos="0 -0.9 0.25" xyaxes="1 0 0 0 0.27 0.96" fovy="45"/>
+      <camera name="track" mode="track" pos="0.610 0.352 0.257" xyaxes="-0.500 0.866 0 -0.296 -0.171 0.940" fovy="45"/>
 
       <body name="arm_left" pos="0 0.025 0.025">
         <!-- Table I: m_A = 0.35 g, I_A = [0.147, 0.147, 0.040] g·cm² -->
