@@ -36,7 +36,7 @@ from .gait import FlappingGait
 from .model import AerobatIndex, load_model
 from .momentum import momentum_matrices
 from .params import PAPER
-from .trajectory import Trajectory, euler_zyx, quat_to_mat
+from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
 
 __all__ = [
     "DEFAULT_TIMESTEP",
@@ -342,7 +342,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     return Trajectory(
         time=rec_time, qpos=rec_qpos, qvel=rec_qvel,
         joints=ix.joints(rec_qpos), joint_rates=ix.joint_rates(rec_qvel), target=rec_target,
-        omega_body=rec_qvel[:, ix.free_dof][:, 3:6].copy(), euler=euler_zyx(R),
+        omega_body=rec_qvel[:, ix.free_dof][:, 3:6].copy(), euler=euler_zyx_continuous(R),
         angular_momentum=rec_angmom, com_pos=rec_com, com_vel=rec_comv, torque=rec_torque,
         aero_force=rec_af, aero_torque=rec_at, meta=meta,
     )

@@ -14,7 +14,7 @@ import numpy as np
 
 from ._atomic import atomic_output
 
-__all__ = ["Trajectory", "euler_zyx", "quat_to_mat"]
+__all__ = ["Trajectory", "euler_zyx", "euler_zyx_continuous", "quat_to_mat"]
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -38,6 +38,32 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def euler_zyx_continuous(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (N, 3), rad, continuous along a sequence of rotations (N, 3, 3).
+
+    ZYX angles have two solutions, (φ, θ, ψ) and (φ + π, π − θ, ψ + π); the
+    principal one jumps by 180° in roll and yaw whenever the pitch passes ±90°.
+    This picks, sample by sample, the solution nearest the previous one and
+    unwraps, so a flip or a steep pitch plots as a continuous curve (pitch may
+    then leave [−90°, 90°]).
+    """
+    a = euler_zyx(R)
+    if a.ndim == 1 or len(a) == 0:
+        return a
+    b = np.stack([a[:, 0] + np.pi, np.pi - a[:, 1], a[:, 2] + np.pi], axis=1)
+    out = np.empty_like(a)
+    prev = a[0]
+    for i in range(len(a)):
+        best = None
+        for cand in (a[i], b[i]):
+            c = prev + (cand - prev + np.pi) % (2 * np.pi) - np.pi  # nearest 2π-equivalent
+            dist = np.abs(c - prev).sum()
+            if best is None or dist < best[0]:
+                best = (dist, c)
+        out[i] = prev = best[1]
+    return out
+
+
 @dataclass
 class Trajectory:
     """One simulated run, sampled at every step (plus t = 0).
@@ -49,7 +75,8 @@ class Trajectory:
         joints, joint_rates: (N, 8) hinge angles (rad) and rates (rad/s), paper order.
         target: (N, 8) the constraint's θ_c (or servo reference), rad.
         omega_body: (N, 3) ω_B^B, the torso's angular velocity in its own frame, rad/s.
-        euler: (N, 3) torso roll, pitch, yaw (ZYX), rad, for plots.
+        euler: (N, 3) torso roll, pitch, yaw (ZYX), rad, continuous in time
+            (:func:`euler_zyx_continuous`), for plots.
         angular_momentum: (N, 3) Π about the system CoM, world frame, kg·m²/s (eq. angular_momentum).
         com_pos, com_vel: (N, 3) system centre of mass, m and m/s, world frame.
         torque: (N, 8) joint torques (λ in exact mode, servo torque in PD mode), N·m.

@@ -81,14 +81,14 @@
       <default class="visual">
         <geom type="capsule" contype="0" conaffinity="0" group="2" density="0" mass="0"/>
         <default class="torso_visual">
-          <geom type="ellipsoid" size="0.045 0.016 0.016" rgba="0.22 0.2 0.2 1"/>
+          <geom type="ellipsoid" size="0.045 0.016 0.016" rgba="0.45 0.36 0.3 1"/>
         </default>
         <default class="arm_visual">
           <geom type="capsule" size="0.004" fromto="0 0 0 0 0 0.05" rgba="0.92 0.92 0.9 1"/>
         </default>
         <default class="wing_visual">
           <!-- the plate: chord ±75 mm along x, span 0..150 mm along z -->
-          <geom type="box" size="0.075 0.0008 0.075" pos="0 0 0.075" rgba="0.15 0.15 0.18 0.85"/>
+          <geom type="box" size="0.075 0.0008 0.075" pos="0 0 0.075" rgba="0.62 0.45 0.36 0.9"/>
         </default>
         <default class="spar_visual">
           <geom type="capsule" size="0.002" rgba="0.92 0.92 0.9 1"/>

@@ -140,3 +140,24 @@ def test_save_and_load_roundtrip(tmp_path, exact_short):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="not an aerobat trajectory"):
         Trajectory.load(tmp_path / "junk.npz")
+
+
+def test_continuous_euler_angles_through_a_flip():
+    """A steady roll about x through 360° and a pitch through ±90° plot as continuous curves."""
+    from aerobat_mj.trajectory import euler_zyx, euler_zyx_continuous
+
+    t = np.linspace(0, 2 * np.pi, 400)
+    Rx = np.array([[[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]] for a in t])
+    e = euler_zyx_continuous(Rx)
+    np.testing.assert_allclose(e[:, 0], t, atol=1e-9)
+    Ry = np.array([[[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]] for a in 0.5 * t])
+    e = euler_zyx_continuous(Ry)
+    assert np.abs(np.diff(e, axis=0)).max() < 0.05
+    np.testing.assert_allclose(e[:, 1], 0.5 * t, atol=1e-6)
+    # every sample is still a valid ZYX decomposition of its rotation
+    for (r, p, y), R in zip(e, Ry):
+        cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+        rebuilt = (np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+                   @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]]))
+        np.testing.assert_allclose(rebuilt, R, atol=1e-9)
+    assert np.abs(euler_zyx(Ry)[:, 1]).max() <= np.pi / 2 + 1e-12  # the principal solution cannot do this

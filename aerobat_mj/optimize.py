@@ -1,0 +1,547 @@
+"""The paper's two optimisations, as scripted, resumable runs (Sections IV-B and IV-C).
+
+Gait (eq. optimizer): minimise Σ_i z_iᵀ·Q·z_i, z = [Π; ṗ_B,z], Q = diag(5, 5, 5, 1e-5),
+over the 11 gait parameters k1 (degrees), in a 2-s open-loop simulation with
+v_air = [−2, 0, 0] m/s.
+
+Perching (eq. optimizer_2): minimise Σ_i (ω_B,x − φ̇_r)² over [t0, t0 + 2T] over
+k2 = [t0 (s), d_p, d_m, d_e, d_f (degrees)], with T = 0.2 s, the closed-loop
+constraint θ̈_c = −120(θ − θ_r) − 120(θ̇ − θ̇_r) (+ θ̈_r feed-forward by default)
+and θ_r = gait + triangular offset.
+
+Every evaluation is appended to a JSON-lines log (flushed and fsync'd) before
+the optimiser sees it, so a run killed at any point, even by SIGKILL, resumes
+with ``resume=True`` by replaying the deterministic optimiser against the log:
+no evaluation is repeated or lost, and the result equals an uninterrupted run.
+A checkpoint JSON (best so far) is written atomically every iteration, and the
+result JSON at the end.  Units: s, rad; parameters in degrees where the paper
+gives them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._atomic import atomic_output
+from .params import PAPER_K1_DEG
+
+__all__ = [
+    "GAIT_BOUNDS_DEG",
+    "PERCH_BOUNDS",
+    "GaitProblem",
+    "PerchProblem",
+    "EvaluationLog",
+    "SerialEvaluator",
+    "ProcessEvaluator",
+    "OptimizationResult",
+    "optimize",
+    "DIVERGED_COST",
+]
+
+GAIT_BOUNDS_DEG = np.array([
+    # θ̄p     θ̄m    θ̄e    θ̄f    Ap   Am   Ae   Af    φm     φe     φf
+    [-120.0, -45.0, -90.0, -45.0, 0.0, 0.0, 0.0, 0.0, -180.0, -180.0, -180.0],
+    [-30.0, 45.0, 0.0, 45.0, 60.0, 30.0, 45.0, 45.0, 180.0, 180.0, 180.0],
+])
+"""Bounds of k1, degrees (the paper gives none; docs/REPRODUCTION.md explains these)."""
+
+PERCH_BOUNDS = np.array([[1.0, -90.0, -45.0, -60.0, -60.0], [1.1, 90.0, 45.0, 60.0, 60.0]])
+"""Bounds of k2 = [t0 (s), dp, dm, de, df (deg)]; t0 ∈ [1.0, 1.1] s as in the paper."""
+
+DIVERGED_COST = 1e6
+"""Cost assigned to a parameter set whose simulation diverges."""
+
+Q_PAPER = (5.0, 5.0, 5.0, 1e-5)
+
+
+def _check_bounds(name: str, lower, upper, n: int) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    if lo.shape != (n,) or hi.shape != (n,):
+        raise ValueError(f"{name} bounds must be two vectors of {n} values, got {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"{name} bounds must be finite, got {lo.tolist()} / {hi.tolist()}")
+    bad = np.flatnonzero(lo >= hi)
+    if bad.size:
+        raise ValueError(f"{name} lower bounds must be below the upper bounds; entries {bad.tolist()} are not")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class GaitProblem:
+    """eq. optimizer: the zero-angular-momentum gait.
+
+    Attributes:
+        lower, upper: bounds of k1, degrees (default :data:`GAIT_BOUNDS_DEG`).
+        duration: simulated time per evaluation, s (paper: 2).
+        aero, wind, constraint, timestep, initial, n_strips: passed to
+            :func:`aerobat_mj.sim.simulate`.
+        Q: the weights of z = [Π; ṗ_B,z].
+    """
+
+    lower: tuple = tuple(GAIT_BOUNDS_DEG[0])
+    upper: tuple = tuple(GAIT_BOUNDS_DEG[1])
+    duration: float = 2.0
+    aero: str | None = "quasi-steady"
+    wind: tuple = (-2.0, 0.0, 0.0)
+    constraint: str = "exact"
+    timestep: float | None = None
+    initial: str = "momentum"
+    n_strips: int | None = None
+    Q: tuple = Q_PAPER
+    kind: str = "gait"
+
+    def __post_init__(self) -> None:
+        _check_bounds("gait (k1)", self.lower, self.upper, 11)
+        if not (self.duration > 0):
+            raise ValueError(f"duration must be positive seconds, got {self.duration!r}")
+
+    @property
+    def names(self) -> list[str]:
+        return ["mean_p", "mean_m", "mean_e", "mean_f", "amp_p", "amp_m", "amp_e", "amp_f",
+                "phase_m", "phase_e", "phase_f"]
+
+    @property
+    def x0(self) -> np.ndarray:
+        """The paper's k1 (clipped into the bounds), degrees."""
+        return np.clip(PAPER_K1_DEG, self.lower, self.upper)
+
+    def gait(self, k1_deg):
+        from .gait import FlappingGait
+
+        return FlappingGait.from_k1(k1_deg)
+
+    def cost(self, k1_deg) -> float:
+        """The gait cost of k1 (degrees); :data:`DIVERGED_COST` if the run diverges."""
+        from .sim import SimulationDiverged, simulate
+
+        try:
+            tr = simulate(self.gait(k1_deg), self.duration, constraint=self.constraint, aero=self.aero,
+                          wind=self.wind, timestep=self.timestep, initial=self.initial, n_strips=self.n_strips)
+        except SimulationDiverged:
+            return DIVERGED_COST
+        return tr.gait_cost(self.Q)
+
+    def to_result(self, x) -> dict:
+        x = np.asarray(x, float)
+        return {"k1_deg": x.tolist(), "k1_rad": np.deg2rad(x).tolist()}
+
+
+@dataclass(frozen=True)
+class PerchProblem:
+    """eq. optimizer_2: the upside-down perching offsets.
+
+    Attributes:
+        lower, upper: bounds of k2 = [t0 (s), dp, dm, de, df (deg)].
+        k1_deg: the underlying gait (default: the paper's).
+        T: ramp time, s.  kp, kd: closed-loop constraint gains.
+        feedforward: add θ̈_r to the closed-loop constraint (False = the paper's literal form).
+        literal_rate: use the paper's printed φ̇_r (half the derivative).
+        roll_sign: direction of the target roll; −1 (default) rolls towards
+            −180°, the direction the paper's own k2 rolls this model and the
+            paper's Fig. 7 reports.
+        symmetry: offset convention (see :class:`aerobat_mj.gait.PerchingOffset`).
+    """
+
+    lower: tuple = tuple(PERCH_BOUNDS[0])
+    upper: tuple = tuple(PERCH_BOUNDS[1])
+    k1_deg: tuple = tuple(PAPER_K1_DEG)
+    T: float = 0.2
+    kp: float = 120.0
+    kd: float = 120.0
+    feedforward: bool = True
+    literal_rate: bool = False
+    roll_sign: float = -1.0
+    symmetry: str = "paper"
+    aero: str | None = "quasi-steady"
+    wind: tuple = (-2.0, 0.0, 0.0)
+    timestep: float | None = None
+    initial: str = "momentum"
+    n_strips: int | None = None
+    kind: str = "perch"
+
+    def __post_init__(self) -> None:
+        lo, hi = _check_bounds("perching (k2)", self.lower, self.upper, 5)
+        if not (self.T > 0):
+            raise ValueError(f"T must be positive seconds, got {self.T!r}")
+        if lo[0] < 0:
+            raise ValueError(f"t0 bounds must be non-negative seconds, got {lo[0]}")
+
+    @property
+    def names(self) -> list[str]:
+        return ["t0", "d_p", "d_m", "d_e", "d_f"]
+
+    @property
+    def x0(self) -> np.ndarray:
+        """The paper's k2 (clipped into the bounds)."""
+        return np.clip([1.0724, -55.7, 0.0, 0.0, -16.6], self.lower, self.upper)
+
+    def roll_target(self, t0: float):
+        from .gait import RollTarget
+
+        return RollTarget(t0=float(t0), T=self.T, literal=self.literal_rate, sign=self.roll_sign)
+
+    def gait(self, k2):
+        from .constraint import ClosedLoopTarget
+        from .gait import FlappingGait, PerchingGait, PerchingOffset
+
+        k2 = np.asarray(k2, float)
+        off = PerchingOffset(d=np.deg2rad(k2[1:]), t0=float(k2[0]), T=self.T, symmetry=self.symmetry)
+        ref = PerchingGait(FlappingGait.from_k1(self.k1_deg), off)
+        return ClosedLoopTarget(ref, kp=self.kp, kd=self.kd, feedforward=self.feedforward)
+
+    def duration_for(self, k2) -> float:
+        return float(k2[0]) + 2.0 * self.T
+
+    def cost_of(self, traj, t0: float) -> float:
+        rt = self.roll_target(t0)
+        w = rt.window(traj.time)
+        return float(np.sum((traj.omega_body[w, 0] - rt.rate(traj.time[w])) ** 2))
+
+    def cost(self, k2) -> float:
+        """Σ (ω_B,x − φ̇_r)² over [t0, t0 + 2T]; :data:`DIVERGED_COST` if the run diverges."""
+        from .sim import SimulationDiverged, simulate
+
+        k2 = np.asarray(k2, float)
+        try:
+            tr = simulate(self.gait(k2), self.duration_for(k2), constraint="exact", aero=self.aero,
+                          wind=self.wind, timestep=self.timestep, initial=self.initial, n_strips=self.n_strips)
+        except SimulationDiverged:
+            return DIVERGED_COST
+        return self.cost_of(tr, k2[0])
+
+    def to_result(self, x) -> dict:
+        x = np.asarray(x, float)
+        return {"k2": {"t0": float(x[0]), "d_deg": x[1:].tolist(), "d_rad": np.deg2rad(x[1:]).tolist()}}
+
+
+# --------------------------------------------------------------------------
+# evaluation: serial, process pool; the batched evaluator lives in batch.py
+# --------------------------------------------------------------------------
+
+def _cost_worker(args):
+    problem, x = args
+    return problem.cost(x)
+
+
+class SerialEvaluator:
+    """Evaluate parameter sets one after another in this process."""
+
+    def __init__(self, problem) -> None:
+        self.problem = problem
+
+    def __call__(self, xs: Sequence[np.ndarray]) -> np.ndarray:
+        return np.array(list(self.imap(xs)))
+
+    def imap(self, xs: Sequence[np.ndarray]):
+        for x in xs:
+            yield self.problem.cost(x)
+
+    def close(self) -> None:
+        pass
+
+
+class ProcessEvaluator:
+    """Evaluate parameter sets on a pool of worker processes (each runs :func:`simulate`)."""
+
+    def __init__(self, problem, workers: int | None = None) -> None:
+        self.problem = problem
+        self.workers = workers or os.cpu_count() or 1
+        self._pool = ProcessPoolExecutor(max_workers=self.workers)
+
+    def __call__(self, xs: Sequence[np.ndarray]) -> np.ndarray:
+        return np.array(list(self.imap(xs)))
+
+    def imap(self, xs: Sequence[np.ndarray]):
+        """Costs in order, each yielded as soon as it (and those before it) are done."""
+        yield from self._pool.map(_cost_worker, [(self.problem, np.asarray(x)) for x in xs])
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+
+class EvaluationLog:
+    """Append-only JSON-lines record of every evaluation: the resume mechanism.
+
+    Line 1 is a header with the problem/optimiser fingerprint; each further
+    line is ``{"x": [...], "cost": c}`` with x as exact float64 hex strings.
+    A torn last line (a kill mid-write) is ignored.
+    """
+
+    def __init__(self, path: str | Path, fingerprint: dict, *, resume: bool) -> None:
+        self.path = Path(path)
+        self.cache: dict[str, float] = {}
+        fp = json.dumps(fingerprint, sort_keys=True, default=str)
+        self.fingerprint = hashlib.sha256(fp.encode()).hexdigest()[:16]
+        if self.path.exists():
+            if not resume:
+                raise FileExistsError(
+                    f"evaluation log {self.path} exists; pass resume=True (--resume) to continue that run, "
+                    f"or choose another output path")
+            self._load()
+        else:
+            if not self.path.parent.is_dir():
+                raise FileNotFoundError(f"output directory {self.path.parent} does not exist; create it first")
+            with open(self.path, "w") as fh:
+                fh.write(json.dumps({"fingerprint": self.fingerprint, "settings": json.loads(fp)}) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+        self._fh = open(self.path, "a")
+
+    def _load(self) -> None:
+        with open(self.path) as fh:
+            lines = fh.read().split("\n")
+        try:
+            head = json.loads(lines[0])
+        except (json.JSONDecodeError, IndexError):
+            raise ValueError(f"{self.path} is not an aerobat evaluation log") from None
+        if head.get("fingerprint") != self.fingerprint:
+            raise ValueError(
+                f"{self.path} was written by a run with different settings (fingerprint "
+                f"{head.get('fingerprint')} vs {self.fingerprint}); resume with the same problem and optimiser")
+        for ln in lines[1:]:
+            try:
+                rec = json.loads(ln)
+            except json.JSONDecodeError:
+                continue  # torn final line
+            self.cache[self._key(np.array([float.fromhex(h) for h in rec["x"]]))] = float(rec["cost"])
+
+    @staticmethod
+    def _key(x: np.ndarray) -> str:
+        return np.ascontiguousarray(x, dtype=np.float64).tobytes().hex()
+
+    def evaluate(self, xs: Sequence[np.ndarray], evaluator: Callable) -> tuple[np.ndarray, int]:
+        """Costs of ``xs``: cached ones from the log, the rest computed and logged.
+
+        Returns (costs, number newly computed).
+        """
+        xs = [np.asarray(x, dtype=np.float64) for x in xs]
+        costs = np.empty(len(xs))
+        todo = []
+        for i, x in enumerate(xs):
+            k = self._key(x)
+            if k in self.cache:
+                costs[i] = self.cache[k]
+            else:
+                todo.append(i)
+        if todo:
+            pts = [xs[i] for i in todo]
+            # evaluators with imap() yield results as they finish: each is logged at once,
+            # so an interruption loses nothing that was already computed
+            stream = evaluator.imap(pts) if hasattr(evaluator, "imap") else iter(np.asarray(evaluator(pts), float))
+            for i, c in zip(todo, stream, strict=False):
+                c = float(c) if math.isfinite(c) else DIVERGED_COST
+                costs[i] = c
+                self.cache[self._key(xs[i])] = c
+                self._fh.write(json.dumps({"x": [v.hex() for v in xs[i].tolist()], "cost": c}) + "\n")
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+        return costs, len(todo)
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+@dataclass
+class OptimizationResult:
+    """The outcome of :func:`optimize` (also written as JSON)."""
+
+    problem: str
+    method: str
+    x: list
+    cost: float
+    x0: list
+    cost0: float
+    n_evaluations: int
+    n_computed: int
+    n_iterations: int
+    wall_time_s: float
+    history: list = field(default_factory=list)
+    params: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+    versions: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _versions() -> dict:
+    import mujoco
+    import scipy
+
+    from . import __version__
+
+    return {"aerobat_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
+            "scipy": scipy.__version__}
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = False,
+             max_iter: int = 50, evaluator: Callable | None = None, workers: int | None = None,
+             x0=None, sigma0: float = 0.1, popsize: int | None = None, seed: int = 1,
+             fd_step: float = 1e-3, progress: bool = True, log: Callable[[str], None] | None = print
+             ) -> OptimizationResult:
+    """Run an optimisation and write ``out`` (result JSON) plus ``out``.evals.jsonl and .checkpoint.json.
+
+    Args:
+        problem: :class:`GaitProblem` or :class:`PerchProblem` (or any object with
+            ``lower``, ``upper``, ``cost(x)``, ``to_result(x)``, ``names``, ``kind``).
+        method: ``"cmaes"`` (derivative-free, the ``cma`` package) or
+            ``"trust-constr"`` (scipy's interior-point/trust-region method, as
+            the paper's interior-point; forward-difference gradients evaluated
+            as one batch).
+        out: result JSON path; its folder must exist.
+        resume: continue the run recorded in ``out``.evals.jsonl.
+        max_iter: optimiser iterations (CMA-ES generations / trust-constr iterations).
+        evaluator: maps a list of parameter vectors to costs (default: a process
+            pool over :meth:`problem.cost`, or ``aerobat_mj.batch`` when given).
+        x0: start (default: the paper's values clipped into the bounds).
+        sigma0: CMA-ES step size, as a fraction of each bound's width.
+        popsize: CMA-ES population (default: the library's 4 + 3 ln n).
+        seed: CMA-ES seed (runs are deterministic given it).
+        fd_step: finite-difference step, as a fraction of each bound's width.
+    """
+    if method not in ("cmaes", "trust-constr"):
+        raise ValueError(f"method must be 'cmaes' or 'trust-constr', got {method!r}")
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    lo, hi = np.asarray(problem.lower, float), np.asarray(problem.upper, float)
+    n = lo.size
+    start = np.asarray(problem.x0 if x0 is None else x0, float)
+    if start.shape != (n,) or not np.all(np.isfinite(start)):
+        raise ValueError(f"x0 must be {n} finite values, got {start.tolist()}")
+    outside = np.flatnonzero((start < lo) | (start > hi))
+    if outside.size:
+        raise ValueError(f"x0 entries {[problem.names[i] for i in outside]} lie outside the bounds")
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first")
+    settings = {"problem": _problem_settings(problem), "method": method, "max_iter": max_iter,
+                "x0": start.tolist(), "sigma0": sigma0, "popsize": popsize, "seed": seed, "fd_step": fd_step}
+    evlog = EvaluationLog(out.with_suffix(".evals.jsonl"), settings, resume=resume)
+    own = evaluator is None
+    ev = evaluator if evaluator is not None else ProcessEvaluator(problem, workers)
+    width = hi - lo
+    to_x = lambda u: lo + np.clip(u, 0.0, 1.0) * width  # noqa: E731
+    u0 = (start - lo) / width
+    counters = {"evals": 0, "computed": 0, "iter": 0}
+    history: list = []
+    best = {"x": start.copy(), "cost": math.inf}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"{problem.kind} {method}", unit="eval")
+    wall0 = time.perf_counter()
+
+    def evaluate(us) -> np.ndarray:
+        xs = [to_x(np.asarray(u, float)) for u in us]
+        c, k = evlog.evaluate(xs, ev)
+        counters["evals"] += len(xs)
+        counters["computed"] += k
+        for x, ci in zip(xs, c, strict=True):
+            if ci < best["cost"]:
+                best["x"], best["cost"] = x.copy(), float(ci)
+        if bar is not None:
+            bar.update(len(xs))
+            bar.set_postfix(best=f"{best['cost']:.4g}")
+        return c
+
+    def end_iteration() -> None:
+        counters["iter"] += 1
+        history.append({"iteration": counters["iter"], "best_cost": best["cost"], "n_evaluations": counters["evals"]})
+        _write_json(out.with_suffix(".checkpoint.json"), {
+            "iteration": counters["iter"], "best_cost": best["cost"], "best_x": best["x"].tolist(),
+            "n_evaluations": counters["evals"], "settings": settings})
+        if log is not None:
+            msg = (f"[{problem.kind} {method}] iter {counters['iter']:3d}  best {best['cost']:.6g}  "
+                   f"evals {counters['evals']} ({counters['computed']} computed)")
+            if log is print and bar is not None:
+                bar.write(msg)
+            else:
+                log(msg)
+
+    try:
+        cost0 = float(evaluate([u0])[0])
+        if method == "cmaes":
+            _run_cmaes(evaluate, end_iteration, u0, n, sigma0, popsize, seed, max_iter)
+        else:
+            _run_trust_constr(evaluate, end_iteration, u0, n, fd_step, max_iter)
+    finally:
+        if bar is not None:
+            bar.close()
+        evlog.close()
+        if own:
+            ev.close()
+    result = OptimizationResult(
+        problem=problem.kind, method=method, x=best["x"].tolist(), cost=best["cost"], x0=start.tolist(),
+        cost0=cost0, n_evaluations=counters["evals"], n_computed=counters["computed"],
+        n_iterations=counters["iter"], wall_time_s=time.perf_counter() - wall0, history=history,
+        params={**problem.to_result(best["x"]), "names": problem.names},
+        settings=settings, versions=_versions())
+    _write_json(out, result.to_json())
+    return result
+
+
+def _problem_settings(problem) -> dict:
+    try:
+        d = asdict(problem)
+    except TypeError:
+        d = {"repr": repr(problem)}
+    return d
+
+
+def _run_cmaes(evaluate, end_iteration, u0, n, sigma0, popsize, seed, max_iter) -> None:
+    import cma
+
+    opts = {"bounds": [0.0, 1.0], "seed": seed, "verbose": -9, "maxiter": max_iter}
+    if popsize:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(list(u0), sigma0, opts)
+    while not es.stop():
+        us = es.ask()
+        es.tell(us, evaluate(us).tolist())
+        end_iteration()
+
+
+def _run_trust_constr(evaluate, end_iteration, u0, n, fd_step, max_iter) -> None:
+    from scipy.optimize import BFGS, Bounds, minimize
+
+    cache: dict = {}
+
+    def fun_and_grad(u):
+        key = np.asarray(u, float).tobytes()
+        if key not in cache:
+            h = fd_step
+            # forward differences away from the upper bound, as one batch with the centre
+            steps = np.where(u + h <= 1.0, h, -h)
+            pts = [np.asarray(u, float)] + [np.asarray(u, float) + steps[i] * np.eye(n)[i] for i in range(n)]
+            c = evaluate(pts)
+            cache.clear()
+            cache[key] = (c[0], (c[1:] - c[0]) / steps)
+        return cache[key]
+
+    minimize(lambda u: fun_and_grad(u)[0], u0, jac=lambda u: fun_and_grad(u)[1], hess=BFGS(),
+             method="trust-constr", bounds=Bounds(np.zeros(n), np.ones(n)),
+             callback=lambda *a: end_iteration(), options={"maxiter": max_iter, "verbose": 0})

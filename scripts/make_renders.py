@@ -1,0 +1,71 @@
+"""Regenerate the committed videos and figures in renders/.
+
+    python scripts/make_renders.py [--only gait|perch|figures] [--k2 results/perch.json]
+
+Everything is simulated on defaults (exact constraint, quasi-steady aero,
+v_air = [−2, 0, 0] m/s) unless stated in the output's name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from aerobat_mj import plots, render
+from aerobat_mj.constraint import ClosedLoopTarget
+from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
+from aerobat_mj.sim import simulate
+
+OUT = Path(__file__).resolve().parent.parent / "renders"
+
+
+def perching_case(k2_path: str | None):
+    """(gait, roll target, label): the optimised k2 if given, else the paper's."""
+    if k2_path:
+        res = json.loads(Path(k2_path).read_text())
+        k2 = res["k2"]
+        feedforward = res.get("settings", {}).get("feedforward", True)
+        sign = res.get("settings", {}).get("roll_sign", -1.0)
+        label = "optimised"
+    else:
+        k2 = {"t0": 1.0724, "d_deg": [-55.7, 0.0, 0.0, -16.6]}
+        feedforward, sign, label = False, -1.0, "paper_k2"
+    off = PerchingOffset(d=np.deg2rad(k2["d_deg"]), t0=k2["t0"])
+    gait = ClosedLoopTarget(PerchingGait(FlappingGait.paper(), off), feedforward=feedforward)
+    return gait, RollTarget(t0=k2["t0"], sign=sign), label
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--only", choices=["gait", "perch", "figures"], default=None)
+    ap.add_argument("--k2", default=None, help="perching result JSON from `aerobat optimize perch`")
+    args = ap.parse_args()
+    OUT.mkdir(exist_ok=True)
+    if args.only in (None, "gait", "figures"):
+        tr = simulate(FlappingGait.paper(), 2.0)
+        if args.only in (None, "figures"):
+            plots.plot_gait(tr, OUT / "fig5_gait_paper.png")
+        if args.only in (None, "gait"):
+            short = simulate(FlappingGait.paper(), 0.4)
+            render.render_trajectory(short, OUT / "gait_paper.mp4", fps=30, speed=0.2, width=480, height=360)
+    if args.only in (None, "perch", "figures"):
+        gait, target, label = perching_case(args.k2)
+        tr = simulate(gait, 1.7)
+        tr.meta["roll_target"] = {"t0": target.t0, "T": target.T, "sign": target.sign}
+        if args.only in (None, "figures"):
+            plots.plot_perching(tr, OUT / f"fig6_perching_{label}.png", roll_target=target)
+        if args.only in (None, "perch"):
+            i0 = int(np.searchsorted(tr.time, target.t0 - 0.1))
+            clip = tr.time >= tr.time[i0]
+            frames = render.render_frames(tr.qpos[clip], times=tr.time[clip] - tr.time[i0], fps=30, speed=0.25,
+                                          width=480, height=360)
+            render.write_video(frames, OUT / f"perch_{label}.mp4", fps=30)
+            render.write_filmstrip(frames, OUT / f"perch_{label}_filmstrip.png", n=8)
+    print(f"renders in {OUT}")
+
+
+if __name__ == "__main__":
+    main()
