@@ -1,30 +1,45 @@
 """aerobat-mj: the Aerobat flapping bat robot in MuJoCo.
 
 Units are SI throughout (m, kg, s, rad, N); see :mod:`aerobat_mj.params`.
+The top-level names are imported lazily, so that ``import aerobat_mj.reference``
+(the MuJoCo-free reference model) does not load MuJoCo.
 """
 
 from __future__ import annotations
 
+import importlib
 from importlib.metadata import PackageNotFoundError, version
-
-from .gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
-from .model import AerobatIndex, load_model, model_path
-from .params import PAPER, AerobatParams
 
 try:
     __version__ = version("aerobat-mj")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
-__all__ = [
-    "__version__",
-    "PAPER",
-    "AerobatParams",
-    "AerobatIndex",
-    "load_model",
-    "model_path",
-    "FlappingGait",
-    "PerchingGait",
-    "PerchingOffset",
-    "RollTarget",
-]
+_EXPORTS = {
+    "PAPER": "params",
+    "AerobatParams": "params",
+    "AerobatIndex": "model",
+    "load_model": "model",
+    "model_path": "model",
+    "FlappingGait": "gait",
+    "PerchingGait": "gait",
+    "PerchingOffset": "gait",
+    "RollTarget": "gait",
+    "simulate": "sim",
+    "SimulationDiverged": "sim",
+    "Trajectory": "trajectory",
+    "simulate_batch": "batch",
+    "validate": "validate",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module 'aerobat_mj' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

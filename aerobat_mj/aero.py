@@ -37,6 +37,7 @@ from contextlib import contextmanager
 import mujoco
 import numpy as np
 
+from .coefficients import drag_coefficient, lift_coefficient
 from .params import PAPER, AerobatParams
 
 __all__ = [
@@ -58,16 +59,6 @@ DEFAULT_N_STRIPS = 16
 """Default strip count, from the convergence study in docs/REPRODUCTION.md."""
 
 _DEG = 180.0 / np.pi
-
-
-def lift_coefficient(alpha_deg):
-    """C_L(α) = 0.225 + 1.58·sin(2.13·α − 7.2°), α in degrees (eq. drag_lift_coefficients)."""
-    return 0.225 + 1.58 * np.sin(np.deg2rad(2.13 * np.asarray(alpha_deg, dtype=float) - 7.2))
-
-
-def drag_coefficient(alpha_deg):
-    """C_D(α) = 1.92 − 1.55·cos(2.04·α − 9.82°), α in degrees (eq. drag_lift_coefficients)."""
-    return 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * np.asarray(alpha_deg, dtype=float) - 9.82))
 
 
 def _check_model(model: str) -> None:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output
+from ._atomic import atomic_output, json_default
 from .params import PAPER_K1_DEG
 
 __all__ = [
@@ -386,15 +386,8 @@ def _versions() -> dict:
 
 def _write_json(path: Path, obj: dict) -> None:
     with atomic_output(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=1, default=_json_default) + "\n")
+        tmp.write_text(json.dumps(obj, indent=1, default=json_default) + "\n")
 
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return str(o)
 
 
 def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = False,

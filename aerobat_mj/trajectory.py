@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output
+from ._atomic import atomic_output, json_default
 
 __all__ = ["Trajectory", "euler_zyx", "euler_zyx_continuous", "quat_to_mat"]
 
@@ -134,7 +134,7 @@ class Trajectory:
             raise FileNotFoundError(f"output directory {p.parent} does not exist; create it first")
         arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
         with atomic_output(p) as tmp, open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_json_default)), **arrays)
+            np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=json_default)), **arrays)
         return p
 
     @classmethod
@@ -151,10 +151,3 @@ class Trajectory:
             raise ValueError(f"{p} is not an aerobat trajectory file: {err}") from None
         return cls(meta=meta, **kw)
 
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return str(o)

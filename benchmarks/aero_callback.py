@@ -17,9 +17,9 @@ import numpy as np
 
 from aerobat_mj import aero
 from aerobat_mj.constraint import inert_actuators
+from aerobat_mj.gait import FlappingGait
 from aerobat_mj.model import load_model
 from aerobat_mj.sim import initial_state
-from aerobat_mj.gait import FlappingGait
 
 
 def _time_steps(m, d, n, repeats):
