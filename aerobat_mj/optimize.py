@@ -280,8 +280,8 @@ class EvaluationLog:
     def __init__(self, path: str | Path, fingerprint: dict, *, resume: bool) -> None:
         self.path = Path(path)
         self.cache: dict[str, float] = {}
-        fp = json.dumps(fingerprint, sort_keys=True, default=str)
-        self.fingerprint = hashlib.sha256(fp.encode()).hexdigest()[:16]
+        self.settings = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
+        self.fingerprint = self._fingerprint(self.settings)
         if self.path.exists():
             if not resume:
                 raise FileExistsError(
@@ -292,10 +292,16 @@ class EvaluationLog:
             if not self.path.parent.is_dir():
                 raise FileNotFoundError(f"output directory {self.path.parent} does not exist; create it first")
             with open(self.path, "w") as fh:
-                fh.write(json.dumps({"fingerprint": self.fingerprint, "settings": json.loads(fp)}) + "\n")
+                fh.write(json.dumps({"fingerprint": self.fingerprint, "settings": self.settings}) + "\n")
                 fh.flush()
                 os.fsync(fh.fileno())
         self._fh = open(self.path, "a")
+
+    @staticmethod
+    def _fingerprint(settings: dict) -> str:
+        """Hash of the settings that shape the search path (the iteration limit does not)."""
+        core = {k: v for k, v in settings.items() if k != "max_iter"}
+        return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()[:16]
 
     def _load(self) -> None:
         with open(self.path) as fh:
@@ -304,10 +310,12 @@ class EvaluationLog:
             head = json.loads(lines[0])
         except (json.JSONDecodeError, IndexError):
             raise ValueError(f"{self.path} is not an aerobat evaluation log") from None
-        if head.get("fingerprint") != self.fingerprint:
+        theirs = self._fingerprint(head.get("settings", {})) if "settings" in head else head.get("fingerprint")
+        if theirs != self.fingerprint:
             raise ValueError(
                 f"{self.path} was written by a run with different settings (fingerprint "
-                f"{head.get('fingerprint')} vs {self.fingerprint}); resume with the same problem and optimiser")
+                f"{theirs} vs {self.fingerprint}); resume with the same problem and optimiser "
+                f"(only --max-iter may change)")
         for ln in lines[1:]:
             try:
                 rec = json.loads(ln)
@@ -405,7 +413,8 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
             the paper's interior-point; forward-difference gradients evaluated
             as one batch).
         out: result JSON path; its folder must exist.
-        resume: continue the run recorded in ``out``.evals.jsonl.
+        resume: continue the run recorded in ``out``.evals.jsonl (only ``max_iter``
+            may differ, to extend or cut short a run).
         max_iter: optimiser iterations (CMA-ES generations / trust-constr iterations).
         evaluator: maps a list of parameter vectors to costs (default: a process
             pool over :meth:`problem.cost`, or ``aerobat_mj.batch`` when given).

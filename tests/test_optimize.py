@@ -186,3 +186,14 @@ def test_resume_after_sigkill(tmp_path):
     res = json.loads(Path(out).read_text())
     assert res["x"] == full.x and res["cost"] == full.cost
     assert res["n_computed"] == full.n_computed - done
+
+
+def test_resume_can_extend_a_finished_run(tmp_path):
+    p = Bowl()
+    kw = dict(method="cmaes", evaluator=SerialEvaluator(p), progress=False, log=None, popsize=6)
+    long = optimize(p, out=tmp_path / "long.json", max_iter=8, **kw)
+    optimize(p, out=tmp_path / "ext.json", max_iter=4, **kw)
+    ext = optimize(p, out=tmp_path / "ext.json", max_iter=8, resume=True, **kw)
+    assert ext.x == long.x and ext.n_evaluations == long.n_evaluations
+    with pytest.raises(ValueError, match="different settings"):
+        optimize(p, out=tmp_path / "ext.json", max_iter=8, resume=True, seed=2, **kw)
