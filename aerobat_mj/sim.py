@@ -42,17 +42,22 @@ __all__ = [
     "DEFAULT_TIMESTEP",
     "DEFAULT_INTEGRATOR",
     "DEFAULT_PD_INTEGRATOR",
+    "DEFAULT_PD_TIMESTEP",
     "SimulationDiverged",
     "SimConfig",
     "simulate",
     "initial_state",
     "prepare_model",
+    "describe_gait",
 ]
 
 DEFAULT_TIMESTEP = 2e-4
 """Default step, s: RK4 at 0.2 ms is converged to ~1e-5 of the gait cost (docs/REPRODUCTION.md)."""
 DEFAULT_INTEGRATOR = "RK4"
 """Default integrator of the exact constraint."""
+DEFAULT_PD_TIMESTEP = 1e-4
+"""Default step of PD mode, s: implicitfast is first order, and 0.2 ms leaves the 2-s gait
+cost 15 % from its converged value (docs/BATCH.md)."""
 DEFAULT_PD_INTEGRATOR = "implicitfast"
 """Default integrator of PD mode: the servo damping must be implicit (RK4 is unstable with it)."""
 
@@ -99,7 +104,7 @@ class SimConfig:
         w = np.asarray(wind, dtype=float)
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise ValueError(f"wind must be 3 finite numbers (m/s, world frame), got {wind!r}")
-        ts = DEFAULT_TIMESTEP if timestep is None else timestep
+        ts = (DEFAULT_TIMESTEP if constraint == "exact" else DEFAULT_PD_TIMESTEP) if timestep is None else timestep
         if not (np.isfinite(ts) and 0 < ts <= 0.01):
             raise ValueError(f"timestep must be in (0, 0.01] s, got {timestep!r}")
         integ = (DEFAULT_INTEGRATOR if constraint == "exact" else DEFAULT_PD_INTEGRATOR) \
@@ -216,7 +221,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
             or ``"pd"`` (the model's position servos).
         aero: ``"quasi-steady"`` (default), ``"paper"`` or None (no air).
         wind: air velocity, world frame, m/s (paper: [−2, 0, 0]).
-        timestep: s (default :data:`DEFAULT_TIMESTEP`).
+        timestep: s (default :data:`DEFAULT_TIMESTEP` for exact, :data:`DEFAULT_PD_TIMESTEP` for pd).
         integrator: ``"RK4"`` (default for exact), ``"implicitfast"`` (default for
             pd), ``"euler"`` or ``"implicit"``.
         initial: ``"momentum"`` (default), ``"rest"``, or {"qpos", "qvel"}; see
@@ -324,7 +329,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     _check_finite(d, warn0)
     R = quat_to_mat(rec_qpos[:, 3:7])
     meta = {
-        "gait": _describe(gait),
+        "gait": describe_gait(gait),
         "duration": cfg.duration,
         "constraint": cfg.constraint,
         "aero": cfg.aero,
@@ -356,7 +361,8 @@ class _nullcontext:
         return False
 
 
-def _describe(gait) -> dict:
+def describe_gait(gait) -> dict:
+    """A JSON-serialisable description of a gait (for trajectory metadata)."""
     from .gait import PerchingGait
 
     if isinstance(gait, FlappingGait):
@@ -367,5 +373,5 @@ def _describe(gait) -> dict:
                 "d_deg": np.rad2deg(o.d).tolist(), "symmetry": o.symmetry}
     if isinstance(gait, ClosedLoopTarget):
         return {"type": "ClosedLoopTarget", "kp": gait.kp, "kd": gait.kd, "feedforward": gait.feedforward,
-                "reference": _describe(gait.reference)}
+                "reference": describe_gait(gait.reference)}
     return {"type": type(gait).__name__}

@@ -119,11 +119,20 @@ class Trajectory:
         """(N, 3, 3) torso rotation R_B."""
         return quat_to_mat(self.qpos[:, 3:7])
 
-    def gait_cost(self, Q=(5.0, 5.0, 5.0, 1e-5)) -> float:
-        """Σ_i z_iᵀ·Q·z_i with z = [Π; ṗ_B,z] (eq. optimizer), over all samples after t = 0."""
+    def gait_cost(self, Q=(5.0, 5.0, 5.0, 1e-5), reference_step: float | None = None) -> float:
+        """Σ_i z_iᵀ·Q·z_i with z = [Π; ṗ_B,z] (eq. optimizer), over all samples after t = 0.
+
+        The paper's cost is a sum over simulation steps, so its scale depends on
+        the step.  ``reference_step`` (s) rescales it by dt/reference_step, e.g.
+        2e-4 to compare a 0.1 ms PD run with a 0.2 ms exact run.
+        """
         q = np.asarray(Q, dtype=float)
         z = np.concatenate([self.angular_momentum, self.body_vel[:, 2:3]], axis=1)[1:]
-        return float(np.sum(z * z * q))
+        c = float(np.sum(z * z * q))
+        if reference_step is not None:
+            dt = float(self.meta.get("timestep") or np.median(np.diff(self.time)))
+            c *= dt / reference_step
+        return c
 
     def save(self, path: str | Path) -> Path:
         """Write a compressed ``.npz`` atomically (temporary name, then rename)."""

@@ -72,10 +72,11 @@ def test_com_free_fall_exact_with_joints_locked():
 def test_pd_tracks_paper_gait_and_cost(exact_short):
     pd = simulate(G, 0.3, constraint="pd")
     err = np.abs(pd.joints - pd.target).max(axis=0)
-    assert np.rad2deg(err[[0, 1, 2, 4, 5, 6]]).max() < 1.5  # plunge, mediolateral, elbow
-    assert np.rad2deg(err[[3, 7]]).max() < 8.0  # feathering: light joint, large aero torque
-    c_pd, c_ex = pd.gait_cost(), exact_short.gait_cost()
-    assert abs(c_pd / c_ex - 1) < 0.06
+    assert np.rad2deg(err[[0, 1, 2, 4, 5, 6]]).max() < 1.0  # plunge, mediolateral, elbow
+    assert np.rad2deg(err[[3, 7]]).max() < 4.0  # feathering: light joint, large aero torque
+    c_pd, c_ex = pd.gait_cost(reference_step=2e-4), exact_short.gait_cost(reference_step=2e-4)
+    assert pd.meta["timestep"] == 1e-4 and pd.meta["integrator"] == "implicitfast"
+    assert abs(c_pd / c_ex - 1) < 0.02
 
 
 def test_same_inputs_bit_identical():

@@ -1,0 +1,198 @@
+"""Cost of batched PD rollouts (simulate_batch) against a bare mujoco.batch step, in one run.
+
+    python benchmarks/batch.py --quick          # 2-3 minutes
+    python benchmarks/batch.py                  # longer runs, more repeats, nsim up to 512
+    python benchmarks/batch.py --optim          # also: a gait-optimisation proxy (500 × 2-s evaluations)
+
+Every number is measured in this run on this machine; timings are medians over
+repeats, interleaved so that a change in machine load affects all of them alike.
+
+* per-simulation-step cost: wall time of one step of one member.  "bare" is
+  ``Batch.step()`` (mj_step, no aero, no Python work between steps) of the same
+  prepared model; simulate_batch is timed over its stepping loop
+  (``BatchResult.wall_time_s``) in costs mode.  Target: ≤ 1.5× bare.
+* throughput: simulated seconds per wall second over all members, including
+  set-up, for 1, 16 and 128 members (and simulate() for comparison).
+* peak memory: tracemalloc peak of Python/numpy allocations, and the growth of
+  the process's peak RSS (MuJoCo's own buffers are not traced by tracemalloc).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import resource
+import statistics
+import time
+import tracemalloc
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from aerobat_mj.batch import simulate_batch
+from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
+from aerobat_mj.gait import FlappingGait
+from aerobat_mj.sim import SimConfig, initial_state, prepare_model, simulate
+
+G = FlappingGait.paper()
+
+
+def _bare(m, q0, v0, nsim: int, nsteps: int, nthread: int, persistent: bool, stage: int) -> float:
+    """Seconds per member-step of Batch.step() alone."""
+    b = mujoco.batch.Batch(m, nsim, nthread, persistent=persistent)
+    b.qpos[:] = q0
+    b.qvel[:] = v0
+    b.forward()
+    b.step(nstep=1, stage=stage)  # warm-up
+    t = time.perf_counter()
+    for _ in range(nsteps):
+        b.step(stage=stage)
+    return (time.perf_counter() - t) / (nsteps * nsim)
+
+
+def _batched(nsim: int, duration: float, nthread: int, kernel: str, returns: str = "costs"):
+    """(seconds per member-step of the stepping loop, total wall s of the call)."""
+    t = time.perf_counter()
+    r = simulate_batch([G] * nsim, duration, nthread=nthread, aero_kernel=kernel, returns=returns)
+    total = time.perf_counter() - t
+    return r.wall_time_s / (r.n_steps * nsim), total
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _memory_probe(nsim: int, duration: float, nthread: int, returns: str, kernel: str) -> None:
+    """Run in a fresh process: print the tracemalloc peak and the peak RSS, MB."""
+    import json
+
+    if nsim > 0:
+        simulate_batch([G], 0.002, aero_kernel=kernel)  # imports and compilation, before tracing
+    gc.collect()
+    rss0 = _rss_mb()
+    tracemalloc.start()
+    if nsim > 0:
+        simulate_batch([G] * nsim, duration, nthread=nthread, aero_kernel=kernel, returns=returns)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(json.dumps({"traced_mb": peak / 2**20, "rss0_mb": rss0, "rss_mb": _rss_mb()}))
+
+
+def _memory(nsim: int, duration: float, nthread: int, returns: str, kernel: str) -> dict:
+    """_memory_probe in a subprocess (the peak RSS of this process is a high-water mark of all runs)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, __file__, "--memory-probe", str(nsim), str(duration), str(nthread),
+                          returns, kernel], capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _optim_proxy(n_eval: int, pop: int, nthread: int, kernel: str, seed: int = 0) -> tuple[float, float]:
+    """Wall s of n_eval 2-s evaluations of perturbed paper gaits in batches of pop; and the best cost."""
+    rng = np.random.default_rng(seed)
+    k1 = G.k1_degrees
+    best = np.inf
+    t = time.perf_counter()
+    for start in range(0, n_eval, pop):
+        n = min(pop, n_eval - start)
+        gaits = [FlappingGait.from_k1(k1 * (1 + 0.02 * rng.standard_normal(11))) for _ in range(n)]
+        r = simulate_batch(gaits, 2.0, nthread=nthread, aero_kernel=kernel, returns="costs")
+        best = min(best, float(np.nanmin(r.costs)))
+    return time.perf_counter() - t, best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="short runs, 3 repeats (2-3 minutes)")
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--nthread", type=int, default=None, help="batch threads (default: CPUs)")
+    ap.add_argument("--optim", action="store_true", help="also time 500 2-s evaluations (minutes)")
+    ap.add_argument("--n-eval", type=int, default=500)
+    ap.add_argument("--pop", type=int, default=50)
+    ap.add_argument("--memory-probe", nargs=5, metavar=("NSIM", "DURATION", "NTHREAD", "RETURNS", "KERNEL"),
+                    help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_probe:
+        n, dur, nth, returns, kernel = args.memory_probe
+        _memory_probe(int(n), float(dur), int(nth), returns, kernel)
+        return
+    nthread = args.nthread if args.nthread is not None else (os.cpu_count() or 1)
+    repeats = args.repeats or (3 if args.quick else 5)
+    duration = 0.1 if args.quick else 0.4
+    sizes = (1, 16, 128) if args.quick else (1, 16, 128, 512)
+    cfg = SimConfig.make(duration, "pd", "quasi-steady", (-2.0, 0.0, 0.0), None, None, None, "step",
+                         DEFAULT_BANDWIDTH_HZ)
+    m, *_ = prepare_model(None, cfg)
+    q0, v0 = initial_state(m, G)
+    nsteps = int(round(duration / cfg.timestep))
+    print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} CPUs, nthread = {nthread}, "
+          f"{nsteps} steps of {cfg.timestep * 1e3:g} ms per run, {repeats} repeats (medians)")
+
+    simulate_batch([G], 0.002, aero_kernel="numba")  # compile the numba loop once, outside the timings
+    none, vel = int(mujoco.mjtStage.mjSTAGE_NONE), int(mujoco.mjtStage.mjSTAGE_VEL)
+    configs = {
+        "bare Batch.step": lambda n: _bare(m, q0, v0, n, nsteps, nthread, False, none),
+        "bare Batch.step(persistent, stage=VEL)": lambda n: _bare(m, q0, v0, n, nsteps, nthread, True, vel),
+        "simulate_batch numpy aero": lambda n: _batched(n, duration, nthread, "numpy")[0],
+        "simulate_batch numba aero": lambda n: _batched(n, duration, nthread, "numba")[0],
+    }
+    print("\nper-member-step cost, µs (ratio to bare Batch.step)")
+    print(f"{'':42s}" + "".join(f"{'nsim=' + str(n):>18s}" for n in sizes))
+    table = {}
+    for n in sizes:
+        samples = {k: [] for k in configs}
+        for _ in range(repeats):
+            for k, f in configs.items():
+                samples[k].append(f(n))
+        table[n] = {k: statistics.median(v) for k, v in samples.items()}
+    for k in configs:
+        cells = []
+        for n in sizes:
+            us, ratio = table[n][k] * 1e6, table[n][k] / table[n]["bare Batch.step"]
+            cells.append(f"{us:8.2f} ({ratio:4.2f}×)")
+        print(f"{k:42s}" + "".join(f"{c:>18s}" for c in cells))
+
+    print("\nthroughput, simulated s per wall s (all members, set-up included; costs mode)")
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        simulate(G, duration, constraint="pd", aero_update="step")
+        walls.append(time.perf_counter() - t)
+    single = duration / statistics.median(walls)
+    print(f"  simulate(constraint='pd', aero_update='step'), one run: {single:8.2f}")
+    for n in (1, 16, 128):
+        for kernel in ("numpy", "numba"):
+            walls = [_batched(n, duration, nthread, kernel)[1] for _ in range(repeats)]
+            thr = n * duration / statistics.median(walls)
+            print(f"  simulate_batch nsim={n:<4d} {kernel:5s} aero: {thr:8.2f}  ({thr / single:5.1f}× simulate)")
+    walls = [_batched(16, duration, nthread, "numpy", "trajectories")[1] for _ in range(repeats)]
+    print(f"  simulate_batch nsim=16   numpy aero, returns='trajectories': {16 * duration / statistics.median(walls):8.2f}")
+
+    mem_dur = 0.5 if args.quick else 2.0
+    print(f"\npeak memory of one {mem_dur:g}-s call, each in a fresh process (tracemalloc peak of Python/numpy;"
+          " peak RSS growth over the imported, compiled process)")
+    cases = ((128, "costs"), (16, "trajectories")) if args.quick else \
+        ((128, "costs"), (16, "trajectories"), (128, "trajectories"))
+    for n, returns in cases:
+        r = _memory(n, mem_dur, nthread, returns, "numba")
+        print(f"  nsim={n:<4d} returns={returns!r:15s}: {r['traced_mb']:8.1f} MB traced, "
+              f"peak RSS {r['rss_mb']:7.1f} MB (+{r['rss_mb'] - r['rss0_mb']:7.1f} MB)")
+
+    if args.optim:
+        print(f"\ngait-optimisation proxy: {args.n_eval} evaluations of 2 s, batches of {args.pop}")
+        t = time.perf_counter()
+        simulate(G, 0.2, constraint="pd", aero_update="step")
+        serial = (time.perf_counter() - t) * 10 * args.n_eval
+        for kernel in ("numpy", "numba"):
+            wall, best = _optim_proxy(args.n_eval, args.pop, nthread, kernel)
+            print(f"  simulate_batch ({kernel} aero): {wall:7.1f} s  ({args.n_eval / wall:5.2f} evaluations/s,"
+                  f" best cost {best:.4f}); serial simulate() estimate {serial:7.1f} s "
+                  f"({serial / wall:4.1f}×)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,309 @@
+"""simulate_batch(): equality with simulate(constraint="pd", aero_update="step"), failures, costs, inputs."""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import pytest
+
+from aerobat_mj.batch import BatchDiverged, BatchResult, GaitStack, roll_rate_cost, simulate_batch
+from aerobat_mj.constraint import ClosedLoopTarget
+from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
+from aerobat_mj.model import load_model
+from aerobat_mj.sim import SimulationDiverged, simulate
+
+G = FlappingGait.paper()
+G2 = FlappingGait(G.mean * 0.8, G.amplitude * 0.9, G.phase + 0.1, 11.0)
+PERCH = PerchingGait(G, PerchingOffset(d=np.deg2rad([5.0, -3.0, 4.0, 2.0]), t0=0.04, T=0.05))
+DUR = 0.2
+FIELDS = ("time", "qpos", "qvel", "joints", "target", "torque", "aero_force", "aero_torque",
+          "angular_momentum", "com_pos", "com_vel", "omega_body")
+
+
+class _ScalarOnly:
+    """A user gait that only takes float times (forces the non-vectorised path)."""
+
+    def __call__(self, t):
+        assert isinstance(t, float)
+        return G(t)
+
+
+def _single(gait, duration=DUR, **kw):
+    return simulate(gait, duration, constraint="pd", aero_update="step", **kw)
+
+
+@pytest.fixture(scope="module")
+def singles():
+    return {"paper": _single(G), "g2": _single(G2, wind=(-1.0, 0.5, 0.2)), "perch": _single(PERCH)}
+
+
+@pytest.fixture(scope="module")
+def mixed_batch():
+    gaits = [G, G2, PERCH, G]
+    wind = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
+    return {k: simulate_batch(gaits, DUR, wind=wind, aero_kernel=k) for k in ("numpy", "numba")}
+
+
+def test_identical_members_equal_each_other_and_single(singles):
+    res = simulate_batch([G] * 4, DUR)
+    ref = singles["paper"]
+    assert isinstance(res, BatchResult) and len(res) == 4 and not res.failed
+    for tr in res:
+        assert np.array_equal(tr.qpos, res[0].qpos) and np.array_equal(tr.qvel, res[0].qvel)
+        assert tr.qpos.shape == ref.qpos.shape
+        np.testing.assert_allclose(tr.qpos, ref.qpos, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(tr.qvel, ref.qvel, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+def test_batch_equals_single_pd_step_mode(singles, mixed_batch, kernel):
+    res = mixed_batch[kernel]
+    for k, name in enumerate(["paper", "g2", "perch", "paper"]):
+        ref, tr = singles[name], res[k]
+        for f in ("qpos", "qvel"):
+            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=0, atol=1e-9, err_msg=f)
+        for f in ("torque", "aero_force", "com_vel"):
+            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=1e-9, atol=1e-12, err_msg=f)
+        np.testing.assert_allclose(tr.angular_momentum, ref.angular_momentum, rtol=0, atol=1e-15)
+        assert np.array_equal(tr.time, ref.time) and np.array_equal(tr.target, ref.target)
+        assert tr.gait_cost() == pytest.approx(ref.gait_cost(), rel=1e-10)
+        if kernel == "numba":  # the single path's compiled kernel: bit-identical
+            for f in ("qpos", "qvel", "torque", "aero_force", "aero_torque", "com_pos", "joints"):
+                assert np.array_equal(getattr(tr, f), getattr(ref, f)), f
+
+
+def test_other_gait_kinds_and_per_member_models():
+    heavy = load_model()
+    heavy.body_mass[heavy.body("wing_left").id] *= 1.1
+    base = load_model()
+    closed = ClosedLoopTarget(G)
+    gaits = [closed, _ScalarOnly(), G]
+    res = simulate_batch(gaits, 0.05, models=[base, base, heavy], aero_kernel="numba")
+    assert np.array_equal(res[0].qpos, res[1].qpos)  # a ClosedLoopTarget commands its reference in PD mode
+    ref = _single(G, 0.05, model=heavy)
+    assert np.array_equal(res[2].qpos, ref.qpos) and np.array_equal(res[2].qvel, ref.qvel)
+    assert res[2].meta["pd"]["kp"] == ref.meta["pd"]["kp"] != res[0].meta["pd"]["kp"]
+    assert not np.array_equal(res[2].qpos, res[0].qpos)
+
+
+@pytest.mark.parametrize("kw", [{"aero": None}, {"aero": "paper"}, {"integrator": "implicit"},
+                                {"timestep": 5e-4, "n_strips": 4, "bandwidth_hz": 200.0}])
+def test_options_match_single(kw):
+    ref = _single(G, 0.04, **kw)
+    calls = []
+    res = simulate_batch([G], 0.04, aero_kernel="numba", progress=calls.append, **kw)
+    assert np.array_equal(res[0].qpos, ref.qpos) and np.array_equal(res[0].qvel, ref.qvel)
+    assert len(calls) == res.n_steps == len(ref) - 1 and calls[-1] == pytest.approx(0.04)
+    if kw.get("aero", "x") is None:
+        assert not res[0].aero_force.any()
+
+
+def test_gait_stack_bit_identical_to_each_gait():
+    gaits = [G, G2, PERCH, ClosedLoopTarget(PERCH), PerchingGait.paper()]
+    stack = GaitStack(gaits)
+    assert stack.vectorised and not GaitStack([G, _ScalarOnly()]).vectorised
+    for t in (0.0, 0.0301, 0.05, 0.0625, 0.09, 0.14, 0.2501, 1.7):
+        th, thd, thdd = stack(np.full(len(gaits), t))
+        for k, g in enumerate(gaits):
+            a = g(float(t))
+            assert np.array_equal(th[k], a[0]) and np.array_equal(thd[k], a[1]) and np.array_equal(thdd[k], a[2])
+
+
+def test_diverging_member_reported_others_kept(singles, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the blow-up's warnings to ./MUJOCO_LOG.TXT
+    huge = FlappingGait(G.mean, G.amplitude * 200.0, G.phase)
+    with pytest.raises(SimulationDiverged) as single_err:
+        _single(huge, 0.05)
+    res = simulate_batch([G, huge, G], DUR, wind=[(-2, 0, 0), (-2, 0, 0), (-2, 0, 0)], aero_kernel="numba")
+    assert list(res.failed) == [1]
+    assert res.failed[1] == pytest.approx(single_err.value.time, abs=1e-12)
+    assert 0 < res.failed[1] < DUR and "NaN" in res.messages[1]
+    assert res.ok.tolist() == [True, False, True]
+    assert np.isnan(res.costs[1]) and np.isfinite(res.costs[[0, 2]]).all()
+    bad = res[1]
+    assert 1 <= len(bad) < len(res[0]) and np.isfinite(bad.qpos).all() and bad.meta["failed"]["time"] == res.failed[1]
+    for k in (0, 2):
+        assert np.array_equal(res[k].qpos, singles["paper"].qpos)
+    with pytest.raises(BatchDiverged, match="member 1"):
+        res.raise_if_failed()
+    costs = simulate_batch([huge, G], DUR, returns="costs", failed_cost=np.inf)
+    assert list(costs.failed) == [0] and costs.costs[0] == np.inf
+    assert costs.costs[1] == pytest.approx(singles["paper"].gait_cost(), rel=1e-10)
+
+
+def test_mujoco_error_in_one_member_is_reported(monkeypatch):
+    """A SimulationError from the batch freezes only the members it names."""
+
+    class FailingBatch(mujoco.batch.Batch):
+        calls = 0
+
+        def step(self, ids=None, nstep=1, stage=0):
+            FailingBatch.calls += 1
+            if FailingBatch.calls == 20:
+                sel = np.arange(self.nsim) if ids is None else np.asarray(ids)
+                super().step(sel[sel != 1].astype(np.int32), nstep, stage)
+                raise mujoco.batch.SimulationError(np.array([1]), "injected failure")
+            return super().step(ids, nstep, stage)
+
+    monkeypatch.setattr(mujoco.batch, "Batch", FailingBatch)
+    res = simulate_batch([G, G, G], 0.01, returns="costs")
+    assert list(res.failed) == [1] and res.failed[1] == pytest.approx(19 * 2e-4)
+    assert "injected failure" in res.messages[1]
+    assert res.costs[0] == res.costs[2] and np.isnan(res.costs[1])
+
+
+def test_costs_mode_equals_trajectory_costs(mixed_batch):
+    gaits = [G, G2, PERCH, G]
+    wind = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
+    target = RollTarget(t0=0.05, T=0.05)
+    res = simulate_batch(gaits, DUR, wind=wind, returns="costs", cost_fn=roll_rate_cost(target))
+    trajs = mixed_batch["numpy"]
+    assert res.trajectories is None and np.asarray(res).shape == (4,) and list(res) == list(res.costs)
+    np.testing.assert_allclose(res.costs, [t.gait_cost() for t in trajs], rtol=1e-12)
+    for k, tr in enumerate(trajs):
+        w = target.window(tr.time)
+        expect = np.sum((tr.omega_body[w, 0] - target.rate(tr.time[w])) ** 2)
+        assert res.user_costs[k] == pytest.approx(expect, rel=1e-12)
+    both = simulate_batch([G], 0.02, cost_fn=lambda t, q, v, L: np.ones_like(t))
+    assert both.user_costs[0] == len(both[0])  # called at every sample, t = 0 included
+    with pytest.raises(ValueError, match="cost_fn must return"):
+        simulate_batch([G, G], 0.002, cost_fn=lambda t, q, v, L: np.ones(3))
+
+
+def test_deterministic_across_runs_threads_and_persistence():
+    gaits = [G, G2, PERCH]
+    ref = simulate_batch(gaits, 0.05, nthread=1)
+    for kw in ({"nthread": 1}, {"nthread": 2}, {"nthread": 0, "persistent": False}):
+        other = simulate_batch(gaits, 0.05, **kw)
+        for a, b in zip(ref, other):
+            for f in FIELDS:
+                assert np.array_equal(getattr(a, f), getattr(b, f)), (kw, f)
+
+
+def test_initial_states_per_member():
+    s0 = simulate_batch([G], 0.01)[0]
+    pert = {"qpos": s0.qpos[0], "qvel": s0.qvel[0] + 1e-9}
+    res = simulate_batch([G, G], 0.01, initial=["momentum", pert])
+    assert np.array_equal(res[0].qpos, s0.qpos)
+    assert np.array_equal(res[1].qvel[0], pert["qvel"]) and not np.array_equal(res[1].qpos, s0.qpos)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"gaits": []}, "empty"),
+        ({"gaits": G}, "list of gaits"),
+        ({"gaits": [G, 3]}, r"gaits\[1\]"),
+        ({"wind": np.zeros((3, 3))}, r"wind must have shape \(3,\) or \(nsim, 3\) = \(2, 3\)"),
+        ({"wind": (1.0, np.nan, 0.0)}, "NaN"),
+        ({"returns": "everything"}, "returns"),
+        ({"aero_kernel": "cuda"}, "aero_kernel"),
+        ({"model": load_model(), "models": [load_model()] * 2}, "not both"),
+        ({"models": [load_model()]}, "one model per member"),
+        ({"initial": ["rest"]}, "one per member"),
+        ({"timestep": -1.0}, "timestep"),
+        ({"duration": 0.0}, "duration"),
+        ({"duration": [0.01, 0.02, 0.03]}, r"one per member, shape \(2,\)"),
+        ({"duration": [0.01, -1.0]}, "positive"),
+        ({"aero": "viscous"}, "aero"),
+        ({"nthread": -2}, "nthread"),
+        ({"cost_fn": 3}, "cost_fn"),
+        ({"cost_weights": (1.0, 2.0)}, "cost_weights"),
+    ],
+)
+def test_bad_inputs(kwargs, match):
+    kw = {"gaits": [G, G], "duration": 0.01, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        simulate_batch(kw.pop("gaits"), kw.pop("duration"), **kw)
+
+
+def test_models_must_share_structure():
+    other = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
+                                           "</worldbody></mujoco>")
+    with pytest.raises(ValueError, match="structure"):
+        simulate_batch([G, G], 0.01, models=[load_model(), other])
+
+
+def test_model_is_not_modified():
+    m = load_model()
+    before = copy.copy(m)
+    simulate_batch([G], 0.01, model=m)
+    assert m.opt.timestep == before.opt.timestep
+    assert np.array_equal(m.actuator_gainprm, before.actuator_gainprm)
+
+
+def test_numpy_sample_fallback_matches_compiled():
+    from aerobat_mj import batch as B
+
+    rng = np.random.default_rng(3)
+    cinert, cvel = rng.standard_normal((5, 6, 10)), rng.standard_normal((5, 6, 6))
+    qpos, qvel = rng.standard_normal((5, 15)), rng.standard_normal((5, 14))
+    qvel[3, 2] = np.nan
+    qvel[4, 0] = np.inf  # a member that is no longer live: neither checked nor costed
+    live = np.array([True, True, True, True, False])
+    tree, Q = np.arange(1, 6), np.array(B.DEFAULT_COST_WEIGHTS)
+    out = []
+    for fn in (B._sample_numpy, B._sample_kernel()):
+        costs, h, bad = np.ones(5), np.zeros((5, 7)), np.zeros(5, dtype=bool)
+        fn(cinert, cvel, qpos, qvel, tree, Q, True, live, costs, h, bad)
+        out.append((costs, h, bad))
+    np.testing.assert_allclose(out[0][1][:3], out[1][1][:3], rtol=1e-12)
+    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-12)
+    assert out[0][0][3] == out[0][0][4] == 1.0
+    assert out[0][2].tolist() == out[1][2].tolist() == [False, False, False, True, False]
+
+
+def test_per_member_durations():
+    res = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], aero_kernel="numba")
+    assert [len(t) for t in res] == [151, 401, 251] and not res.failed
+    for tr, g, d in zip(res, [G, PERCH, G2], [0.03, 0.08, 0.05]):
+        ref = _single(g, d)
+        assert np.array_equal(tr.qpos, ref.qpos) and np.array_equal(tr.torque, ref.torque)
+        assert tr.meta["duration"] == d
+    costs = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], returns="costs", aero_kernel="numba")
+    np.testing.assert_allclose(costs.costs, [t.gait_cost() for t in res], rtol=1e-12)
+
+
+def test_roll_rate_cost_per_member_targets_bit_identical():
+    targets = [RollTarget(t0=0.01, T=0.02), RollTarget(t0=0.03, T=0.01, literal=True, sign=-1.0)]
+    many, ones = roll_rate_cost(targets), [roll_rate_cost(t) for t in targets]
+    rng = np.random.default_rng(5)
+    for t in (0.0, 0.012, 0.025, 0.031, 0.05, 0.0500000001):
+        qvel = rng.standard_normal((2, 14))
+        tt = np.full(2, t)
+        got = many(tt, None, qvel, None)
+        for k in range(2):
+            assert got[k] == ones[k](tt[k:k + 1], None, qvel[k:k + 1], None)[0]
+    with pytest.raises(ValueError, match="RollTarget"):
+        roll_rate_cost([3])
+
+
+def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the diverging member's MuJoCo warnings go to ./MUJOCO_LOG.TXT
+    from aerobat_mj.batch import BatchEvaluator
+    from aerobat_mj.optimize import DIVERGED_COST, GaitProblem, PerchProblem
+
+    gp = GaitProblem(duration=0.05)
+    ev = BatchEvaluator(gp, timestep=2e-4)
+    xs = [gp.x0, gp.x0 * 1.02, gp.x0 * 200.0]
+    c = ev(xs)
+    assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
+    for x, ci in zip(xs[:2], c[:2]):
+        assert ci == pytest.approx(_single(gp.gait(x), 0.05).gait_cost(), rel=1e-12)
+    assert ev([]).shape == (0,)
+    fine = BatchEvaluator(gp)  # OPTIM_TIMESTEP, costs rescaled to the problem's 0.2-ms sampling
+    assert fine.timestep == 1e-4
+    ref = simulate_batch([gp.gait(gp.x0)], 0.05, timestep=1e-4, returns="costs").costs[0]
+    assert fine([gp.x0])[0] == pytest.approx(ref * 0.5, rel=1e-12)
+
+    pp = PerchProblem(lower=(0.02, -90, -45, -60, -60), upper=(0.04, 90, 45, 60, 60), T=0.02)
+    xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
+    c = BatchEvaluator(pp, timestep=2e-4)(xs)
+    for x, ci in zip(xs, c):
+        tr = _single(pp.gait(x), pp.duration_for(x))
+        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=1e-12)
+    with pytest.raises(ValueError, match="GaitProblem"):
+        BatchEvaluator(object())
