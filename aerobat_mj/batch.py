@@ -577,7 +577,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
             (a member stops after its own duration).
         aero: ``"quasi-steady"`` (default), ``"paper"`` or None (no air).
         wind: air velocity, world frame, m/s: (3,) for all members or (nsim, 3).
-        timestep: s (default :data:`aerobat_mj.sim.DEFAULT_TIMESTEP`, 0.2 ms).
+        timestep: s (default :data:`aerobat_mj.sim.DEFAULT_PD_TIMESTEP`, 0.1 ms).
         integrator: default ``"implicitfast"`` (``"RK4"`` is unstable with the
             stiff servos; ``"euler"``, ``"implicit"``).
         initial: ``"momentum"`` (default), ``"rest"``, ``{"qpos", "qvel"}``, or

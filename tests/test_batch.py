@@ -150,7 +150,7 @@ def test_mujoco_error_in_one_member_is_reported(monkeypatch):
 
     monkeypatch.setattr(mujoco.batch, "Batch", FailingBatch)
     res = simulate_batch([G, G, G], 0.01, returns="costs")
-    assert list(res.failed) == [1] and res.failed[1] == pytest.approx(19 * 2e-4)
+    assert list(res.failed) == [1] and res.failed[1] == pytest.approx(19 * 1e-4)  # PD default step 0.1 ms
     assert "injected failure" in res.messages[1]
     assert res.costs[0] == res.costs[2] and np.isnan(res.costs[1])
 
@@ -258,7 +258,7 @@ def test_numpy_sample_fallback_matches_compiled():
 
 def test_per_member_durations():
     res = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], aero_kernel="numba")
-    assert [len(t) for t in res] == [151, 401, 251] and not res.failed
+    assert [len(t) for t in res] == [301, 801, 501] and not res.failed
     for tr, g, d in zip(res, [G, PERCH, G2], [0.03, 0.08, 0.05]):
         ref = _single(g, d)
         assert np.array_equal(tr.qpos, ref.qpos) and np.array_equal(tr.torque, ref.torque)
@@ -292,7 +292,7 @@ def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
     c = ev(xs)
     assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
     for x, ci in zip(xs[:2], c[:2]):
-        assert ci == pytest.approx(_single(gp.gait(x), 0.05).gait_cost(), rel=1e-12)
+        assert ci == pytest.approx(_single(gp.gait(x), 0.05, timestep=2e-4).gait_cost(), rel=1e-12)
     assert ev([]).shape == (0,)
     fine = BatchEvaluator(gp)  # OPTIM_TIMESTEP, costs rescaled to the problem's 0.2-ms sampling
     assert fine.timestep == 1e-4
@@ -303,7 +303,7 @@ def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
     xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
     c = BatchEvaluator(pp, timestep=2e-4)(xs)
     for x, ci in zip(xs, c):
-        tr = _single(pp.gait(x), pp.duration_for(x))
+        tr = _single(pp.gait(x), pp.duration_for(x), timestep=2e-4)
         assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=1e-12)
     with pytest.raises(ValueError, match="GaitProblem"):
         BatchEvaluator(object())
