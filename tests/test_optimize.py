@@ -107,10 +107,10 @@ def test_gait_run_descends_within_bounds(tmp_path):
 
 
 def test_perching_optimum_beats_no_offset(tmp_path):
-    # an early, quick manoeuvre keeps this test short; the paper's is t0 ∈ [1.0, 1.1] s, T = 0.2 s
-    p = PerchProblem(lower=(0.1, -90, -45, -60, -60), upper=(0.15, 90, 45, 60, 60), T=0.1)
+    # an early manoeuvre keeps this test short; the paper's window is t0 ∈ [1.0, 1.1] s
+    p = PerchProblem(lower=(0.2, -90, -45, -60, -60), upper=(0.25, 90, 45, 60, 60))
     res = optimize(p, method="cmaes", out=tmp_path / "p.json", max_iter=1, popsize=4,
-                   x0=[0.12, -55.7, 0.0, 0.0, -16.6], evaluator=SerialEvaluator(p), progress=False, log=None)
+                   x0=[0.22, -55.7, 0.0, 0.0, -16.6], evaluator=SerialEvaluator(p), progress=False, log=None)
     assert res.cost < p.cost([res.x[0], 0.0, 0.0, 0.0, 0.0])
 
 
