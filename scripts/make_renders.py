@@ -26,9 +26,10 @@ def perching_case(k2_path: str | None):
     """(gait, roll target, label): the optimised k2 if given, else the paper's."""
     if k2_path:
         res = json.loads(Path(k2_path).read_text())
-        k2 = res["k2"]
-        feedforward = res.get("settings", {}).get("feedforward", True)
-        sign = res.get("settings", {}).get("roll_sign", -1.0)
+        k2 = res["params"]["k2"]
+        prob = res.get("settings", {}).get("problem", {})
+        feedforward = prob.get("feedforward", True)
+        sign = prob.get("roll_sign", -1.0)
         label = "optimised"
     else:
         k2 = {"t0": 1.0724, "d_deg": [-55.7, 0.0, 0.0, -16.6]}
@@ -42,15 +43,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", choices=["gait", "perch", "figures"], default=None)
     ap.add_argument("--k2", default=None, help="perching result JSON from `aerobat optimize perch`")
+    ap.add_argument("--k1", default=None, help="gait result JSON from `aerobat optimize gait`")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
-    if args.only in (None, "gait", "figures"):
-        tr = simulate(FlappingGait.paper(), 2.0)
-        if args.only in (None, "figures"):
-            plots.plot_gait(tr, OUT / "fig5_gait_paper.png")
-        if args.only in (None, "gait"):
-            short = simulate(FlappingGait.paper(), 0.4)
-            render.render_trajectory(short, OUT / "gait_paper.mp4", fps=30, speed=0.2, width=480, height=360)
+    gaits = {"paper": FlappingGait.paper()}
+    if args.k1:
+        gaits = {"optimised": FlappingGait.from_k1(json.loads(Path(args.k1).read_text())["params"]["k1_deg"])}
+    for name, g in gaits.items():
+        if args.only in (None, "gait", "figures"):
+            tr = simulate(g, 2.0)
+            if args.only in (None, "figures"):
+                plots.plot_gait(tr, OUT / f"fig5_gait_{name}.png")
+            if args.only in (None, "gait"):
+                short = simulate(g, 0.4)
+                frames = render.render_frames(short, fps=30, speed=0.2, width=480, height=360)
+                render.write_video(frames, OUT / f"gait_{name}.mp4", fps=30)
+                render.write_filmstrip(frames, OUT / f"gait_{name}_filmstrip.png", n=8)
     if args.only in (None, "perch", "figures"):
         gait, target, label = perching_case(args.k2)
         tr = simulate(gait, 1.7)

@@ -37,7 +37,18 @@ import numpy as np
 from ..coefficients import drag_coefficient, lift_coefficient
 from ..params import PAPER, AerobatParams
 from .dynamics import _Motion, _motion
-from .kinematics import NV, SIDE_SIGN, Kinematics, _Geometry, _geometry, _kinematics, check_qd, skew, unpack_q
+from .kinematics import (
+    NV,
+    SIDE_SIGN,
+    Kinematics,
+    _as_array,
+    _Geometry,
+    _geometry,
+    _kinematics,
+    check_qd,
+    skew,
+    unpack_q,
+)
 from .so3 import cross
 
 __all__ = [
@@ -71,16 +82,10 @@ def _check_strips(n_strips) -> int:
     return int(n_strips)
 
 
+
+
 def _vector(name: str, value, shape=(3,)) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array of shape {shape}, got {value!r}") from None
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
-    return arr
+    return _as_array(name, value, shape)
 
 
 def strip_geometry(n_strips: int = DEFAULT_STRIPS, params: AerobatParams = PAPER) -> tuple[np.ndarray, float]:

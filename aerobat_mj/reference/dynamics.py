@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..params import PAPER, AerobatParams
-from .kinematics import NV, Kinematics, _Geometry, _geometry, _kinematics, check_qd, unpack_q
+from .kinematics import NV, Kinematics, _as_array, _Geometry, _geometry, _kinematics, check_qd, unpack_q
 from .so3 import cross
 
 __all__ = [
@@ -190,16 +190,6 @@ def angular_momentum(q, qd, params: AerobatParams = PAPER) -> np.ndarray:
     return _momenta(kin, mo, geo)[0]
 
 
-def _finite(name: str, value, shape) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array of shape {shape}") from None
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return arr
 
 
 def constrained_acceleration(M, h, u, theta_ddot_c, *, method: str = "paper") -> tuple[np.ndarray, np.ndarray]:
@@ -220,10 +210,10 @@ def constrained_acceleration(M, h, u, theta_ddot_c, *, method: str = "paper") ->
         (q̇_d (14,), λ (8,) hinge torques in N·m).  The hinge rows of q̇_d are
         θ̈_c (exactly for 'reduced', to round-off for 'paper').
     """
-    M = _finite("M", M, (NV, NV))
-    h = _finite("h", h, (NV,))
-    u = _finite("u", u, (NV,))
-    tc = _finite("theta_ddot_c", theta_ddot_c, (8,))
+    M = _as_array("M", M, (NV, NV))
+    h = _as_array("h", h, (NV,))
+    u = _as_array("u", u, (NV,))
+    tc = _as_array("theta_ddot_c", theta_ddot_c, (8,))
     if method == "reduced":
         return _constrained_acceleration(M, h, u, tc)
     if method != "paper":
@@ -251,7 +241,7 @@ def momentum_consistent_velocity(q, theta_dot, params: AerobatParams = PAPER) ->
     i.e. the angular momentum about p_B (body frame) and the linear momentum;
     setting both to zero gives the 6×6 solve M₁₁ x = −M₁₂ θ̇.
     """
-    thd = _finite("theta_dot", theta_dot, (8,))
+    thd = _as_array("theta_dot", theta_dot, (8,))
     M = mass_matrix(q, params)
     x = np.linalg.solve(M[0:6, 0:6], -M[0:6, 6:] @ thd)
     return x[0:3], x[3:6]

@@ -26,7 +26,7 @@ from ..params import PAPER, AerobatParams
 from .aero import AERO_READINGS, DEFAULT_STRIPS, _generalized_from_wrench, _wing_wrenches
 from .dynamics import _constrained_acceleration, _momenta, _terms, momentum_consistent_velocity
 from .integrator import rkmk4_step
-from .kinematics import _check_rotation, _geometry, _kinematics, pack_q
+from .kinematics import _as_array, _check_rotation, _geometry, _kinematics, pack_q
 from .so3 import orthogonality_error
 
 __all__ = ["CONSTRAINTS", "ReferenceTrajectory", "simulate_reference", "initial_state"]
@@ -94,16 +94,6 @@ class ReferenceTrajectory:
         return float(np.sum(z * z * q))
 
 
-def _vec(name: str, value, shape) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array of shape {shape}, got {value!r}") from None
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
-    return arr.copy()
 
 
 def _positive(name: str, value) -> float:
@@ -159,14 +149,14 @@ def initial_state(gait, initial=None, *, constraint: str = "exact",
     if constraint == "locked":
         thd0 = np.zeros(8)
     s = {
-        "R": _check_rotation("initial['R']", _vec("initial['R']", given.get("R", np.eye(3)), (3, 3))),
-        "p": _vec("initial['p']", given.get("p", [0.0, 0.0, 1.0]), (3,)),
-        "theta": _vec("initial['theta']", given.get("theta", th0), (8,)),
-        "theta_dot": _vec("initial['theta_dot']", given.get("theta_dot", thd0), (8,)),
+        "R": _check_rotation("initial['R']", _as_array("initial['R']", given.get("R", np.eye(3)), (3, 3))),
+        "p": _as_array("initial['p']", given.get("p", [0.0, 0.0, 1.0]), (3,)),
+        "theta": _as_array("initial['theta']", given.get("theta", th0), (8,)),
+        "theta_dot": _as_array("initial['theta_dot']", given.get("theta_dot", thd0), (8,)),
     }
     if "omega_body" in given:
-        s["omega_body"] = _vec("initial['omega_body']", given["omega_body"], (3,))
-        s["pdot"] = _vec("initial['pdot']", given["pdot"], (3,))
+        s["omega_body"] = _as_array("initial['omega_body']", given["omega_body"], (3,))
+        s["pdot"] = _as_array("initial['pdot']", given["pdot"], (3,))
     elif initial == "rest":
         s["omega_body"], s["pdot"] = np.zeros(3), np.zeros(3)
     else:
@@ -235,7 +225,7 @@ def simulate_reference(gait, duration: float, *, timestep: float = 2e-4, aero: s
     kp, kd = float(kp), float(kd)
     if not (np.isfinite(kp) and np.isfinite(kd)):
         raise ValueError(f"kp and kd must be finite, got {kp!r}, {kd!r}")
-    wind = _vec("wind", wind, (3,))
+    wind = _as_array("wind", wind, (3,))
     if isinstance(n_strips, bool) or not isinstance(n_strips, (int, np.integer)) or n_strips < 1:
         raise ValueError(f"n_strips must be a positive integer, got {n_strips!r}")
     n_strips = int(n_strips)
