@@ -1,0 +1,273 @@
+"""The perching controllers and the success criterion (docs/CONTROL.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from aerobat_mj.cli_control import CONTROLLERS, make_controller
+from aerobat_mj.control import (
+    PID_PAPER_GAINS,
+    AttitudeParams,
+    JointPID,
+    PerchingAttitudeController,
+    PhaseShiftedGait,
+    perching_outcome,
+    relative_attitude,
+    simulate_controlled,
+)
+from aerobat_mj.gait import FlappingGait, PerchingGait, RollTarget
+from aerobat_mj.trajectory import Trajectory, euler_zyx_continuous
+
+T0 = 1.0724
+DURATION = T0 + 1.45
+
+
+# --------------------------------------------------------------------------
+# synthetic trajectories for the criterion
+# --------------------------------------------------------------------------
+
+def _mat_to_quat(R: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(1e-12, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
+    if w > 1e-3:
+        return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2.0
+    q = np.zeros(4)
+    q[0] = (R[k, j] - R[j, k]) / s
+    q[1 + i] = s / 4.0
+    q[1 + j] = (R[j, i] + R[i, j]) / s
+    q[1 + k] = (R[k, i] + R[i, k]) / s
+    return q / np.linalg.norm(q)
+
+
+def _rot(axis: str, a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def synthetic(t: np.ndarray, attitude, R0: np.ndarray | None = None, meta: dict | None = None) -> Trajectory:
+    """A Trajectory whose torso attitude is R0·attitude(t) (3×3); ω_B by finite differences, rad/s."""
+    R0 = np.eye(3) if R0 is None else R0
+    R = np.array([R0 @ attitude(tt) for tt in t])
+    n = len(t)
+    qpos = np.zeros((n, 15))
+    qpos[:, 3:7] = [_mat_to_quat(r) for r in R]
+    Rd = np.gradient(R, t, axis=0)
+    W = np.einsum("nji,njk->nik", R, Rd)
+    omega = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], axis=1)
+    qvel = np.zeros((n, 14))
+    qvel[:, 3:6] = omega
+    z8, z3, z23 = np.zeros((n, 8)), np.zeros((n, 3)), np.zeros((n, 2, 3))
+    return Trajectory(time=t, qpos=qpos, qvel=qvel, joints=z8, joint_rates=z8, target=z8, omega_body=omega,
+                      euler=euler_zyx_continuous(R), angular_momentum=z3, com_pos=z3, com_vel=z3, torque=z8,
+                      aero_force=z23, aero_torque=z23, meta=meta or {})
+
+
+def _smooth_angle(t, t_start, duration, total):
+    u = np.clip((t - t_start) / duration, 0.0, 1.0)
+    return total * u * u * u * (10 - 15 * u + 6 * u * u)
+
+
+TIME = np.arange(0.0, 2.6, 1e-3)
+TARGET = RollTarget(t0=T0, sign=-1)
+TILTED = _rot("y", 0.4) @ _rot("z", 0.7)     # an arbitrary attitude at t0: the criterion is relative to it
+
+
+def _soft_roll(t, t_start=T0):
+    """165° in 0.2 s, then the last 15° slowly (≤ 1.2 rad/s): the band is entered gently, rad."""
+    return _smooth_angle(t, t_start, 0.2, np.deg2rad(165.0)) + _smooth_angle(t, t_start + 0.2, 0.4, np.deg2rad(15.0))
+
+
+def test_pure_roll_then_hold_is_a_success():
+    tr = synthetic(TIME, lambda t: _rot("x", -_soft_roll(t)), R0=TILTED)
+    out = perching_outcome(tr, TARGET)
+    assert out.success, out
+    assert T0 + 0.2 < out.t_reached < T0 + 0.4
+    assert out.max_rate_after < 2.0 and out.max_tilt_after <= 10.0 + 1e-6
+
+
+def test_either_roll_direction_counts_and_too_late_fails():
+    tr = synthetic(TIME, lambda t: _rot("x", _soft_roll(t)))
+    assert perching_outcome(tr, TARGET).success
+    late = synthetic(TIME, lambda t: _rot("x", _soft_roll(t, T0 + 0.3)))
+    out = perching_outcome(late, TARGET)
+    assert not out.reached and not out.success
+
+
+def test_spinning_fails():
+    tr = synthetic(TIME, lambda t: _rot("x", -10.0 * max(t - T0, 0.0)))
+    out = perching_outcome(tr, TARGET)
+    assert out.reached and not out.held
+    assert out.max_rate_after == pytest.approx(10.0, rel=1e-3)
+
+
+def test_fast_arrival_fails_the_rate_limit():
+    # a smooth 180° roll in 0.3 s still turns at ~7 rad/s when it enters the ±10° band: the hold starts there
+    tr = synthetic(TIME, lambda t: _rot("x", -_smooth_angle(t, T0, 0.3, np.pi)))
+    out = perching_outcome(tr, TARGET)
+    assert out.reached and not out.held and out.max_rate_after > 2.0
+
+
+def test_wobble_after_reaching_fails_the_tilt_limit():
+    def att(t):
+        return _rot("x", -_soft_roll(t)) @ _rot("y", np.deg2rad(20.0) * np.sin(1.5 * max(t - T0 - 0.6, 0)))
+    out = perching_outcome(synthetic(TIME, att), TARGET)
+    assert out.reached and not out.held and out.max_tilt_after > 15.0
+
+
+def test_short_or_diverged_runs_cannot_hold():
+    short = synthetic(TIME[TIME < T0 + 0.8], lambda t: _rot("x", -_soft_roll(t)))
+    assert not perching_outcome(short, TARGET).held
+    div = synthetic(TIME, lambda t: _rot("x", -_soft_roll(t)), meta={"diverged_at": 2.0})
+    assert not perching_outcome(div, TARGET).held
+
+
+def test_pitch_wobble_through_90_degrees_is_not_a_roll():
+    # the torso of the flapping model pitches by ~100° in every wingbeat; the world
+    # Euler roll then jumps by 180° although the body never turns over
+    tr = synthetic(TIME, lambda t: _rot("y", np.deg2rad(100.0) * np.sin(2 * np.pi * 10.0 * (t - T0))))
+    roll, pitch, tilt, _ = relative_attitude(tr, T0)
+    assert np.abs(roll).max() > np.deg2rad(170.0)      # the ZYX roll does jump …
+    assert not perching_outcome(tr, TARGET).reached    # … but it is not counted as a flip
+    assert tilt[TIME >= T0].min() > 60.0
+
+
+def test_criterion_rejects_bad_hold_and_t0():
+    tr = synthetic(TIME, lambda t: np.eye(3))
+    with pytest.raises(ValueError, match="hold"):
+        perching_outcome(tr, TARGET, hold=-1.0)
+    with pytest.raises(ValueError, match="outside"):
+        perching_outcome(tr, RollTarget(t0=5.0))
+
+
+# --------------------------------------------------------------------------
+# controller settings
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"k_att": -1.0}, "k_att"),
+    ({"k_rate": float("nan")}, "k_rate"),
+    ({"t_stop": 0.0}, "t_stop"),
+    ({"rate_max": -0.5}, "rate_max"),
+    ({"roll_sign": 0.5}, "roll_sign"),
+    ({"hold_sym": (0.0, 0.1, 0.2)}, "hold_sym"),
+    ({"flip_anti": (0.0, np.nan, 0.0, 0.0)}, "flip_anti"),
+    ({"phase_table": ((0.5, 0.0), (0.2, 0.1))}, "phase_table"),
+    ({"phase_table": ((0.0, 0.0),)}, "phase_table"),
+    ({"gimbal_max": "wide"}, "gimbal_max"),
+])
+def test_bad_attitude_params_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        AttitudeParams(**kwargs)
+
+
+def test_bad_controller_arguments_raise(model):
+    g = FlappingGait.paper()
+    with pytest.raises(ValueError, match="noise_rate"):
+        PerchingAttitudeController(g, model=model, noise_rate=-0.1)
+    with pytest.raises(ValueError, match="noise_attitude"):
+        PerchingAttitudeController(g, model=model, noise_attitude=float("nan"))
+    with pytest.raises(ValueError, match="update_every"):
+        PerchingAttitudeController(g, model=model, update_every=0)
+    with pytest.raises(ValueError, match="t0"):
+        PerchingAttitudeController(g, t0=float("inf"), model=model)
+    with pytest.raises(ValueError, match="reference"):
+        PerchingAttitudeController("paper", model=model)
+    with pytest.raises(ValueError, match="params"):
+        PerchingAttitudeController(g, params={"k_att": 1.0}, model=model)
+    with pytest.raises(ValueError, match="gain"):
+        JointPID(PerchingGait.paper(), kp=-1.0)
+    with pytest.raises(ValueError, match="shift"):
+        PhaseShiftedGait(g, float("nan"))
+
+
+class _BadGains:
+    def __init__(self, kp, kd):
+        self.reference, self.kp, self.kd, self.ki = FlappingGait.paper(), kp, kd, 0.0
+
+    def reset(self):
+        pass
+
+    def command(self, t, theta):
+        return self.reference(t)[0]
+
+    def advance(self, t, theta, dt):
+        pass
+
+
+@pytest.mark.parametrize("kp, kd, match", [
+    (np.ones(5), 1.0, "kp"), (1.0, -np.ones(8), "kd"), (float("nan"), 1.0, "kp"), ("x", 1.0, "kp")])
+def test_simulate_controlled_rejects_bad_gains(kp, kd, match):
+    with pytest.raises(ValueError, match=match):
+        simulate_controlled(_BadGains(kp, kd), 0.01, aero=None)
+
+
+def test_unknown_controller_name_raises():
+    with pytest.raises(ValueError, match="unknown controller"):
+        make_controller("mpc-that-does-not-exist", argparse.Namespace())
+    assert {"pid", "attitude"} <= set(CONTROLLERS)
+
+
+def test_per_joint_gains_state_hook_and_t_start(model):
+    """simulate_controlled: (8,) gains, the observe(t, qpos, qvel) hook and a resumed start time."""
+    seen = []
+
+    class Probe(_BadGains):
+        def observe(self, t, qpos, qvel):
+            seen.append((t, qpos.shape, qvel.shape))
+
+    from aerobat_mj.constraint import pd_gains
+
+    kp, kv, _ = pd_gains(model)
+    tr = simulate_controlled(Probe(kp, kv), 0.002, aero=None, t_start=0.5, model=model)
+    assert tr.time[0] == pytest.approx(0.5) and tr.time[-1] == pytest.approx(0.502)
+    assert len(seen) == len(tr.time) and seen[0] == (pytest.approx(0.5), (15,), (14,))
+    assert tr.meta["gains"]["kp"] == pytest.approx(kp.tolist())
+
+
+def test_phase_shifted_gait_and_phase_feedforward(model):
+    g = FlappingGait.paper()
+    sg = PhaseShiftedGait(g, 0.025)
+    np.testing.assert_allclose(sg(1.0)[0], g(1.025)[0])
+    c0 = PerchingAttitudeController(g, T0, model=model)
+    c1 = PerchingAttitudeController(sg, T0, model=model)
+    assert c0.phase0 == pytest.approx(0.724, abs=1e-9)
+    assert c1.phase0 == pytest.approx(0.974, abs=1e-9)
+    assert c0.trim0 != c1.trim0
+
+
+# --------------------------------------------------------------------------
+# closed loop on the paper's scenario
+# --------------------------------------------------------------------------
+
+def test_attitude_controller_lands_the_flip_nominal(model):
+    """Paper k1, t0 = 1.0724 s, quasi-steady aero, wind [−2, 0, 0]: flip within 0.4 s and hold 1 s."""
+    ctrl = PerchingAttitudeController(FlappingGait.paper(), T0, model=model)
+    tr = simulate_controlled(ctrl, DURATION, model=model)
+    out = perching_outcome(tr, TARGET)
+    assert out.success, out
+    assert out.t_reached - T0 < 0.4 and out.max_rate_after < 2.0 and out.max_tilt_after <= 15.0
+    assert tr.meta.get("diverged_at") is None
+    # only joint targets were commanded, tracked by the servos
+    assert np.rad2deg(np.abs(tr.joints - tr.target).max()) < 15.0
+    # deterministic: a second run is identical
+    tr2 = simulate_controlled(ctrl, T0 + 0.3, model=model)
+    np.testing.assert_array_equal(tr2.qpos, tr.qpos[: len(tr2)])
+
+
+def test_paper_pid_fails_on_the_same_scenario(model):
+    """The paper's PID (kp = kd = 0.0012, ki = 0.006) does not land the manoeuvre (Section V)."""
+    ctrl = JointPID(PerchingGait.paper(), **PID_PAPER_GAINS)
+    tr = simulate_controlled(ctrl, DURATION, model=model, stop_on_divergence=False)
+    out = perching_outcome(tr, TARGET)
+    assert not out.success
+    w = np.linalg.norm(tr.omega_body[tr.time > T0 + 0.4], axis=1)
+    assert w.max() > 5.0      # it keeps tumbling after the manoeuvre
