@@ -52,6 +52,7 @@ __all__ = [
     "aero_callback",
     "control_callback",
     "CallbackBusyError",
+    "ensure_callback_free",
 ]
 
 AERO_MODELS = ("quasi-steady", "paper")
@@ -424,10 +425,6 @@ class AeroForce:
         t_com = t + _cross(o - xipos[..., ids, :], f)
         return f, t, np.concatenate([f, t_com], axis=-1)
 
-    def wrench_once(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        """Evaluate and write the wrench now (for a force held over a step)."""
-        self(model, data)
-
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         if self._kernel is not None:
             self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
@@ -446,6 +443,19 @@ class CallbackBusyError(RuntimeError):
 _CALLBACK_LOCK = threading.Lock()
 
 
+def _busy() -> CallbackBusyError:
+    return CallbackBusyError(
+        "a MuJoCo control callback is already installed; MuJoCo callbacks are process-global, "
+        "so run one simulate() at a time per process (use simulate_batch for many)"
+    )
+
+
+def ensure_callback_free() -> None:
+    """Raise :class:`CallbackBusyError` if any MuJoCo control callback is installed."""
+    if mujoco.get_mjcb_control() is not None:
+        raise _busy()
+
+
 @contextmanager
 def control_callback(*hooks) -> Iterator[None]:
     """Install ``hooks`` as MuJoCo's (process-global) control callback, in order.
@@ -455,15 +465,11 @@ def control_callback(*hooks) -> Iterator[None]:
     second installation while one is active raises :class:`CallbackBusyError`
     instead of silently replacing it.
     """
-    busy = CallbackBusyError(
-        "a MuJoCo control callback is already installed; MuJoCo callbacks are process-global, "
-        "so run one simulate() at a time per process (use simulate_batch for many)"
-    )
     if not _CALLBACK_LOCK.acquire(blocking=False):
-        raise busy
+        raise _busy()
     if mujoco.get_mjcb_control() is not None:
         _CALLBACK_LOCK.release()
-        raise busy
+        raise _busy()
     try:
         if len(hooks) == 1:
             mujoco.set_mjcb_control(hooks[0])

@@ -6,8 +6,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ["register"]
 
 
@@ -54,7 +52,6 @@ def _cmd(args: argparse.Namespace) -> int:
     for nm, v in zip(names, res.x, strict=True):
         print(f"  {nm:8s} {v:10.4f}{' s' if nm == 't0' else ' deg'}")
     print(f"wrote {out}")
-    _ = np
     return 0
 
 

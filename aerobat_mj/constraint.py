@@ -261,12 +261,8 @@ class ExactConstraint:
         self.dof = self.index.dof_adr
         self.qadr = self.index.qpos_adr
         nv = model.nv
-        self._rhs = np.zeros((9, nv))
-        self._rhs[np.arange(8), self.dof] = 1.0
-        self._sol = np.zeros((9, nv))
         self._ext = np.zeros(nv)
-        self._wings = [self.index.body["wing_left"], self.index.body["wing_right"],
-                       self.index.body["arm_left"], self.index.body["arm_right"], self.index.body["torso"]]
+        self._bodies = list(self.index.body.values())
         self.lam = np.zeros(8)
         self.theta_ddot_c = np.zeros(8)
         self._M = np.zeros((nv, nv))
@@ -279,7 +275,7 @@ class ExactConstraint:
         ext = self._ext
         ext[:] = 0.0
         xf = data.xfrc_applied
-        for b in self._wings:
+        for b in self._bodies:
             row = xf[b]
             if row.any():
                 mujoco.mj_applyFT(model, data, row[0:3], row[3:6], data.xipos[b], b, ext)

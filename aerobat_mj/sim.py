@@ -14,6 +14,8 @@ step instead of re-evaluating it per stage (the batched simulator's scheme).
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
 import time as _time
 from collections.abc import Callable
@@ -122,8 +124,8 @@ class SimConfig:
 
 def prepare_model(base: mujoco.MjModel | None, cfg: SimConfig):
     """A private copy of the model set up for ``cfg``; returns (model, kp, kv, inertia)."""
-    m = inert_actuators(base if base is not None else load_model()) if cfg.constraint == "exact" else \
-        _copy(base if base is not None else load_model())
+    base = base if base is not None else load_model()
+    m = inert_actuators(base) if cfg.constraint == "exact" else copy.copy(base)
     m.opt.timestep = cfg.timestep
     m.opt.integrator = _INTEGRATORS[cfg.integrator]
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -133,12 +135,6 @@ def prepare_model(base: mujoco.MjModel | None, cfg: SimConfig):
         kp, kv, inertia = pd_gains(m, bandwidth_hz=cfg.bandwidth_hz)
         set_pd_gains(m, kp, kv)
     return m, kp, kv, inertia
-
-
-def _copy(m: mujoco.MjModel) -> mujoco.MjModel:
-    import copy
-
-    return copy.copy(m)
 
 
 def initial_state(model: mujoco.MjModel, gait, initial=None, t0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -247,10 +243,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         raise ValueError(f"gait must be callable as gait(t) -> (θ, θ̇, θ̈), got {type(gait).__name__}")
     cfg = SimConfig.make(duration, constraint, aero, wind, timestep, integrator, n_strips, aero_update,
                          bandwidth_hz)
-    if mujoco.get_mjcb_control() is not None:
-        raise _aero.CallbackBusyError(
-            "a MuJoCo control callback is already installed; MuJoCo callbacks are process-global, "
-            "so run one simulate() at a time per process (use simulate_batch for many)")
+    _aero.ensure_callback_free()  # before load_model: MuJoCo runs the callback while compiling
     m, kp, kv, inertia = prepare_model(model, cfg)
     ix = AerobatIndex(m)
     d = mujoco.MjData(m)
@@ -298,7 +291,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         if aero_hook is not None and cfg.aero_update == "step":
             mujoco.mj_fwdPosition(m, d)
             mujoco.mj_fwdVelocity(m, d)
-            aero_hook.wrench_once(m, d)
+            aero_hook(m, d)
 
     def record(i: int) -> None:
         rec_time[i] = d.time
@@ -314,7 +307,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
             rec_af[i], rec_at[i] = aero_hook.force, aero_hook.torque
 
     _check_finite(d, warn0)
-    with _aero.control_callback(*hooks) if hooks else _nullcontext():
+    with _aero.control_callback(*hooks) if hooks else contextlib.nullcontext():
         for i in range(n_steps + 1):
             set_step_inputs(d.time)
             mujoco.mj_forward(m, d)
@@ -351,14 +344,6 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         angular_momentum=rec_angmom, com_pos=rec_com, com_vel=rec_comv, torque=rec_torque,
         aero_force=rec_af, aero_torque=rec_at, meta=meta,
     )
-
-
-class _nullcontext:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
 
 
 def describe_gait(gait) -> dict:

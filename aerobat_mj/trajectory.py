@@ -7,6 +7,7 @@ kg·m²/s, N, N·m.  Joint vectors are in the paper's order (``gait.JOINT_ORDER`
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -51,17 +52,19 @@ def euler_zyx_continuous(R: np.ndarray) -> np.ndarray:
     if a.ndim == 1 or len(a) == 0:
         return a
     b = np.stack([a[:, 0] + np.pi, np.pi - a[:, 1], a[:, 2] + np.pi], axis=1)
-    out = np.empty_like(a)
-    prev = a[0]
-    for i in range(len(a)):
-        best = None
-        for cand in (a[i], b[i]):
-            c = prev + (cand - prev + np.pi) % (2 * np.pi) - np.pi  # nearest 2π-equivalent
-            dist = np.abs(c - prev).sum()
-            if best is None or dist < best[0]:
-                best = (dist, c)
-        out[i] = prev = best[1]
-    return out
+    pi, tau = math.pi, 2.0 * math.pi
+    out = []
+    prev = a[0].tolist()
+    for ca, cb in zip(a.tolist(), b.tolist(), strict=True):  # scalar loop: numpy per sample is 10× slower
+        best, best_d = None, 0.0
+        for cand in (ca, cb):
+            c = [p + (x - p + pi) % tau - pi for x, p in zip(cand, prev, strict=True)]  # nearest 2π-equivalent
+            d = abs(c[0] - prev[0]) + abs(c[1] - prev[1]) + abs(c[2] - prev[2])
+            if best is None or d < best_d:
+                best, best_d = c, d
+        out.append(best)
+        prev = best
+    return np.array(out)
 
 
 @dataclass
@@ -156,7 +159,10 @@ class Trajectory:
             with np.load(p, allow_pickle=False) as z:
                 kw = {f.name: z[f.name] for f in fields(cls) if f.name != "meta"}
                 meta = json.loads(str(z["meta"]))
-        except (KeyError, ValueError, OSError) as err:
-            raise ValueError(f"{p} is not an aerobat trajectory file: {err}") from None
+        except KeyError as err:
+            raise ValueError(f"{p} is not an aerobat trajectory file: it lacks the field {err}") from None
+        except (ValueError, OSError):
+            raise ValueError(f"{p} is not an aerobat trajectory file (a .npz written by "
+                             f"Trajectory.save / aerobat simulate --out)") from None
         return cls(meta=meta, **kw)
 

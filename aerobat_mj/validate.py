@@ -147,8 +147,8 @@ def _static_checks(report: ValidationReport, model, index, aero, wind, n_states,
 
 
 def _perturbed(initial: dict, eps: float) -> dict:
+    """The same start with the torso rate shifted by eps (the joints still follow the gait)."""
     out = {k: np.array(v, float) for k, v in initial.items()}
-    out["theta_dot"] = out["theta_dot"] + 0.0  # joints follow the gait; perturb the torso
     out["omega_body"] = out["omega_body"] + eps
     return out
 
@@ -212,17 +212,16 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
                                                                                np.zeros(model.nv - 6)]})
         rf2 = ref.simulate_reference(gait, cost_duration, timestep=timestep, aero=aero, wind=tuple(w),
                                      n_strips=n_strips, initial=_perturbed(init, perturbation))
-        for name, a, b in (("mujoco", mj, mj2), ("reference", None, None)):
-            if name == "mujoco":
-                pa, pb, ca, cb = a.body_pos, b.body_pos, a.gait_cost(), b.gait_cost()
-            else:
-                pa, pb, ca, cb = rf.p, rf2.p, rf.gait_cost(), rf2.gait_cost()
+        runs = {"mujoco": (mj.body_pos, mj2.body_pos, mj.gait_cost(), mj2.gait_cost()),
+                "reference": (rf.p, rf2.p, rf.gait_cost(), rf2.gait_cost())}
+        for name, (pa, pb, ca, cb) in runs.items():
             m_ = min(len(pa), len(pb))
             sep = np.abs(pa[:m_] - pb[:m_]).max(axis=1)
             report.sensitivity[name] = {
                 "perturbation_rad_s": perturbation,
                 "position_separation_at_end_m": float(sep[-1]),
-                "growth_factor": float(sep[-1] / max(sep[1:].min(), 1e-300)),
+                # how much the separation grew from the first step to the end
+                "growth_factor": float(sep[-1] / max(sep[1], 1e-300)),
                 "cost_change_rel": float(cb / ca - 1.0),
             }
         sep_mr = np.abs(mj.body_pos[:n] - rf.p[:n]).max(axis=1)

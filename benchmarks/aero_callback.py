@@ -13,7 +13,6 @@ import statistics
 import time
 
 import mujoco
-import numpy as np
 
 from aerobat_mj import aero
 from aerobat_mj.constraint import inert_actuators
@@ -62,7 +61,6 @@ def main() -> None:
         print(f"{label:32s} {dt * 1e6:9.1f} {dt * steps_per_s:12.3f} {dt / base:7.2f}")
     ratio = rows[1][1] / base
     print(f"target ≤ 3.0×: {'met' if ratio <= 3.0 else 'NOT met'} ({ratio:.2f}×)")
-    _ = np
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from _states import random_data
 
 from aerobat_mj import aero
 from aerobat_mj.params import PAPER
@@ -202,14 +203,7 @@ def test_bad_inputs_name_the_input():
 # --- MuJoCo glue ------------------------------------------------------------
 
 def _random_data(model, index, rng):
-    d = mujoco.MjData(model)
-    d.qpos[:] = model.qpos0
-    q = rng.normal(size=4)
-    d.qpos[3:7] = q / np.linalg.norm(q)
-    index.set_joints(d.qpos, rng.uniform(-np.pi, np.pi, 8))
-    d.qvel[:] = rng.normal(size=model.nv) * 3
-    mujoco.mj_forward(model, d)
-    return d
+    return random_data(model, index, rng, speed=3.0)
 
 
 @pytest.mark.parametrize("fast", [True, False])

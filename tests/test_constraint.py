@@ -7,6 +7,7 @@ import copy
 import mujoco
 import numpy as np
 import pytest
+from _states import random_data
 
 from aerobat_mj import aero
 from aerobat_mj.constraint import (
@@ -23,12 +24,7 @@ from aerobat_mj.gait import FlappingGait
 
 
 def _state(model, index, rng):
-    d = mujoco.MjData(model)
-    d.qpos[:] = model.qpos0
-    q = rng.normal(size=4)
-    d.qpos[3:7] = q / np.linalg.norm(q)
-    index.set_joints(d.qpos, rng.uniform(-2, 2, 8))
-    d.qvel[:] = rng.normal(size=model.nv) * 5
+    d = random_data(model, index, rng, joint_range=2.0, speed=5.0, forward=False)
     d.time = rng.uniform(0, 1)
     return d
 

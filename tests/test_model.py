@@ -7,6 +7,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from _states import random_state
 
 from aerobat_mj import params
 from aerobat_mj.gait import JOINT_ORDER
@@ -55,16 +56,6 @@ def paper_kinematics(p_B, R_B, theta):
         out[f"arm_{side}"] = (pA, R_B @ RA)
         out[f"wing_{side}"] = (pW, R_B @ RA @ RW)
     return out
-
-
-def random_state(model, index, rng):
-    qpos = model.qpos0.copy()
-    qpos[0:3] = rng.normal(size=3)
-    q = rng.normal(size=4)
-    qpos[3:7] = q / np.linalg.norm(q)
-    index.set_joints(qpos, rng.uniform(-np.pi, np.pi, size=8))
-    qvel = rng.normal(size=model.nv)
-    return qpos, qvel
 
 
 def test_model_card(model, index):

@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
+from _states import random_data
 
 from aerobat_mj.momentum import angular_momentum, center_of_mass, momentum_matrices, subtree_angular_momentum
 
 
 def test_body_sum_equals_mujoco_subtree(model, index, rng):
-    d = mujoco.MjData(model)
     for _ in range(30):
-        d.qpos[:] = model.qpos0
-        q = rng.normal(size=4)
-        d.qpos[3:7] = q / np.linalg.norm(q)
-        index.set_joints(d.qpos, rng.uniform(-np.pi, np.pi, 8))
-        d.qvel[:] = rng.normal(size=model.nv) * 4
-        mujoco.mj_forward(model, d)
+        d = random_data(model, index, rng, speed=4.0)
         pi = angular_momentum(model, d, index)
         np.testing.assert_allclose(pi, subtree_angular_momentum(model, d), rtol=1e-10, atol=1e-16)
         np.testing.assert_allclose(center_of_mass(model, d, index), d.subtree_com[index.body["torso"]], atol=1e-14)

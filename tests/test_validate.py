@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from aerobat_mj.cli import main
 from aerobat_mj.gait import FlappingGait
 from aerobat_mj.validate import TOLERANCES, validate
@@ -45,4 +43,3 @@ def test_cli_exit_status(tmp_path, capsys):
     assert "validation passed" in capsys.readouterr().out
     assert (tmp_path / "v.json").exists()
     assert set(TOLERANCES) <= set(__import__("json").loads((tmp_path / "v.json").read_text()))
-    _ = np
