@@ -8,6 +8,7 @@ The top-level names are imported lazily, so that ``import aerobat_mj.reference``
 from __future__ import annotations
 
 import importlib
+import sys
 from importlib.metadata import PackageNotFoundError, version
 
 try:
@@ -33,6 +34,12 @@ _EXPORTS = {
 }
 
 __all__ = ["__version__", *_EXPORTS]
+
+
+if "mujoco" in sys.modules:  # MuJoCo is loaded already: make sure the native plugins are registered
+    from .native import register as _register
+
+    _register()
 
 
 def __getattr__(name: str):

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["check_output_path", "atomic_output", "json_default"]
+__all__ = ["check_output_path", "atomic_output", "create_new", "write_all", "json_default"]
 
 
 def check_output_path(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Path:
@@ -66,6 +66,54 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def create_new(path: str | os.PathLike, data: bytes) -> None:
+    """Create ``path`` holding exactly ``data``, atomically, and only if it does not exist.
+
+    The bytes go to a temporary file in the same directory, are fsync'd, and
+    the file is then hard-linked to ``path`` (which fails if ``path`` exists),
+    so ``path`` is never seen empty or half-written, even after a kill.  On
+    file systems without hard links it is renamed instead (then the existence
+    check and the rename are not one atomic step).
+
+    Raises:
+        FileExistsError: ``path`` exists (nothing is written).
+    """
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
+    try:
+        try:
+            write_all(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())
+        try:
+            os.link(tmp, p)
+        except FileExistsError:
+            raise
+        except OSError:  # no hard links here: fall back to a rename
+            if p.exists():
+                raise FileExistsError(f"{p} exists") from None
+            os.replace(tmp, p)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_all(fd: int, data: bytes) -> None:
+    """Write all of ``data`` to the file descriptor ``fd``.
+
+    One ``os.write`` call on a regular file writes everything (the loop only
+    matters when the disk fills up), so a record appended this way to a file
+    opened with ``O_APPEND`` is never interleaved and never split by a Python
+    signal handler, which runs between calls, not inside one.
+    """
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
 
 
 def _umask() -> int:

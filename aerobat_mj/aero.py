@@ -30,6 +30,7 @@ image: {x_W, +y_W, z_W}.
 
 from __future__ import annotations
 
+import ctypes
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -360,6 +361,31 @@ def _fast_kernel():
     return _FAST_KERNEL
 
 
+def _address(obj) -> int:
+    """The address of the C struct behind a MuJoCo ``MjModel``/``MjData`` wrapper (``id`` if it has none)."""
+    return int(getattr(obj, "_address", id(obj)))
+
+
+def _check_body_ids(model: mujoco.MjModel, ids: np.ndarray, root: int) -> None:
+    """Raise ValueError unless the wing bodies ``ids`` and their tree ``root`` are valid rows of ``model``."""
+    nb = int(model.nbody)
+    bad = [int(i) for i in (*np.asarray(ids).tolist(), root) if not 0 <= int(i) < nb]
+    if bad or nb < 3:
+        raise ValueError(f"model has {nb} bodies but the wing ids/root are {np.asarray(ids).tolist()}/{root}: "
+                         "it is not an Aerobat model; load it with aerobat_mj.model.load_model()")
+
+
+def _check_data(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Raise ValueError unless ``data`` has the shapes of an MjData of ``model``."""
+    want = {"qpos": (model.nq,), "qvel": (model.nv,), "qfrc_applied": (model.nv,),
+            "xfrc_applied": (model.nbody, 6), "xmat": (model.nbody, 9), "cvel": (model.nbody, 6)}
+    for name, shape in want.items():
+        got = getattr(data, name).shape
+        if got != shape:
+            raise ValueError(f"data.{name} has shape {got}, the model needs {shape}: "
+                             "pass the MjData made for this model (mujoco.MjData(model))")
+
+
 class AeroForce:
     """The aerodynamic load of both wings, as a MuJoCo control-stage hook.
 
@@ -401,6 +427,11 @@ class AeroForce:
         self._kernel = _fast_kernel() if fast else None
         self._paper = aero_model == "paper"
         self._ids32 = self.body_ids.astype(np.int64)
+        # The compiled kernel indexes xmat/xpos/xipos/cvel/subtree_com/xfrc_applied by these fixed
+        # ids with no bounds check: prove them in range once, and guard every call by identity.
+        _check_body_ids(model, self.body_ids, self.root)
+        self._model_addr = _address(model)
+        self._nbody = int(model.nbody)
 
     def wrench_from_fields(self, xmat, xpos, xipos, cvel, subtree_com, wind=None):
         """Wing wrenches from MjData-shaped fields with any leading batch shape.
@@ -425,7 +456,21 @@ class AeroForce:
         t_com = t + _cross(o - xipos[..., ids, :], f)
         return f, t, np.concatenate([f, t_com], axis=-1)
 
+    def owns(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """True if ``(model, data)`` are this hook's model and an MjData of that model's shape.
+
+        MuJoCo's control callback is process-global, so it also fires for any
+        other model's ``mj_forward`` in the process; the hook acts only on the
+        model it was made for (compared by the address of the underlying
+        ``mjModel``), and only on data whose ``xfrc_applied`` has that model's
+        row count (the compiled kernel writes by fixed body ids).
+        """
+        return _address(model) == self._model_addr and data.xfrc_applied.shape[0] == self._nbody
+
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Write both wings' wrenches into ``data.xfrc_applied``; foreign (model, data) are left alone."""
+        if not self.owns(model, data):
+            return
         if self._kernel is not None:
             self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
                          self.root, self.wind, self.r, self.c, self.q, self._paper,
@@ -434,6 +479,24 @@ class AeroForce:
         f, t, xfrc = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
         data.xfrc_applied[self.body_ids] = xfrc
         self.force[:], self.torque[:] = f, t
+
+    def measure(self, model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """The wings' wrenches at ``data``'s current kinematics, without applying them.
+
+        For recording what the native plugin applies (it computes the same integral at the same
+        state); ``data.xfrc_applied`` is not touched.  Returns views of ``force`` and ``torque``
+        (2, 3): world frame, N and N·m about the elbows.
+        """
+        if self._kernel is not None:
+            if getattr(self, "_scratch", None) is None or self._scratch.shape[0] != data.xfrc_applied.shape[0]:
+                self._scratch = np.zeros_like(data.xfrc_applied)
+            self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
+                         self.root, self.wind, self.r, self.c, self.q, self._paper,
+                         self._scratch, self.force, self.torque)
+        else:
+            f, t, _ = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
+            self.force[:], self.torque[:] = f, t
+        return self.force, self.torque
 
 
 class CallbackBusyError(RuntimeError):
@@ -450,31 +513,65 @@ def _busy() -> CallbackBusyError:
     )
 
 
-def ensure_callback_free() -> None:
-    """Raise :class:`CallbackBusyError` if any MuJoCo control callback is installed."""
-    if mujoco.get_mjcb_control() is not None:
+def ensure_callback_free(*, batch: bool = False) -> None:
+    """Raise :class:`CallbackBusyError` if a MuJoCo control callback is installed.
+
+    With ``batch=True`` (the check of :func:`aerobat_mj.batch.simulate_batch`)
+    only a Python callback counts: ``mujoco.batch`` accepts C function
+    pointers (ctypes) but refuses Python functions, which it would otherwise
+    find only after the batch's set-up.
+    """
+    cb = mujoco.get_mjcb_control()
+    if cb is None:
+        return
+    if not batch:
         raise _busy()
+    if not isinstance(cb, ctypes._CFuncPtr):
+        raise CallbackBusyError(
+            "a Python MuJoCo control callback is installed (a simulate() running, or your own "
+            "mujoco.set_mjcb_control), and mujoco.batch accepts only C callbacks: run simulate_batch "
+            "after it has finished, or uninstall it with mujoco.set_mjcb_control(None)")
 
 
 @contextmanager
-def control_callback(*hooks) -> Iterator[None]:
+def control_callback(*hooks, model: mujoco.MjModel | None = None,
+                     data: mujoco.MjData | None = None) -> Iterator[None]:
     """Install ``hooks`` as MuJoCo's (process-global) control callback, in order.
 
     Each hook is called as ``hook(model, data)`` at every ``mj_forward``, hence
     at every RK4 stage.  The callback is always uninstalled on exit, and a
     second installation while one is active raises :class:`CallbackBusyError`
     instead of silently replacing it.
+
+    MuJoCo calls the one callback for *every* ``mj_forward`` in the process
+    (another model's, a user's ``progress`` callback's).  Given ``model``
+    and/or ``data``, the hooks run only when MuJoCo calls back with those very
+    structs (compared by the address of the underlying ``mjModel``/``mjData``,
+    one integer comparison each) and do nothing otherwise; ``data`` is checked
+    once here to have ``model``'s shapes.  The hooks of this package
+    (:class:`AeroForce`, :class:`aerobat_mj.constraint.ExactConstraint`) also
+    ignore every model but their own.
+
+    Raises:
+        CallbackBusyError: a callback is already installed.
+        ValueError: ``data`` does not have ``model``'s shapes.
     """
+    if model is not None and data is not None:
+        _check_data(model, data)
     if not _CALLBACK_LOCK.acquire(blocking=False):
         raise _busy()
     if mujoco.get_mjcb_control() is not None:
         _CALLBACK_LOCK.release()
         raise _busy()
+    ma = _address(model) if model is not None else None
+    da = _address(data) if data is not None else None
     try:
-        if len(hooks) == 1:
+        if ma is None and da is None and len(hooks) == 1:
             mujoco.set_mjcb_control(hooks[0])
         else:
             def _run(m, d):
+                if (ma is not None and _address(m) != ma) or (da is not None and _address(d) != da):
+                    return
                 for h in hooks:
                     h(m, d)
             mujoco.set_mjcb_control(_run)
@@ -486,12 +583,16 @@ def control_callback(*hooks) -> Iterator[None]:
 
 @contextmanager
 def aero_callback(model: mujoco.MjModel, *, wind=PAPER.wind, aero_model: str = "quasi-steady",
-                  n_strips: int | None = None, params: AerobatParams = PAPER) -> Iterator[AeroForce]:
+                  n_strips: int | None = None, params: AerobatParams = PAPER,
+                  data: mujoco.MjData | None = None) -> Iterator[AeroForce]:
     """``with aero_callback(model) as aero:`` — apply the wing aerodynamics at every stage.
 
     Yields the :class:`AeroForce` hook (its ``force``/``torque`` hold the last
-    wrenches).  The callback is uninstalled on exit, even on error.
+    wrenches).  It acts on ``model`` only (any MjData of it, or only ``data``
+    if given); other models' ``mj_forward`` calls get no forces.  The
+    callback is uninstalled on exit, even on error.
     """
     hook = AeroForce(model, wind=wind, aero_model=aero_model, n_strips=n_strips, params=params)
-    with control_callback(hook):
+    # the hook itself ignores other models (AeroForce.owns), so without ``data`` it is installed bare
+    with control_callback(hook, data=data):
         yield hook

@@ -562,7 +562,8 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
                    nthread: int | None = None, returns: str = "trajectories", cost_fn: CostFn | None = None,
                    cost_weights=DEFAULT_COST_WEIGHTS, aero_kernel: str = "numba",
                    failed_cost: float = math.nan, persistent: bool = True,
-                   progress: bool | Callable[[float], None] = False) -> BatchResult:
+                   progress: bool | Callable[[float], None] = False,
+                   allow_unvalidated_timestep: bool = False) -> BatchResult:
     """Simulate one Aerobat per gait in PD mode, all at once, and return a :class:`BatchResult`.
 
     Each member equals ``simulate(gait, duration, constraint="pd",
@@ -606,20 +607,27 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
             step continue from the previous call's position/velocity stages.
         progress: True for a tqdm bar, or a callable given the simulated time (s)
             after each step.
+        allow_unvalidated_timestep: run a step beyond
+            :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP` (PD mode) with a
+            ``UserWarning`` instead of refusing it.
 
     Returns:
         A :class:`BatchResult`; failed members are listed in ``result.failed``
         (member → time, s) and ``result.messages``, never raised.
 
     Raises:
-        ValueError: a bad argument (the message names it).
+        ValueError: a bad argument (the message names it), including a
+            timestep beyond the validated one.
+        aerobat_mj.aero.CallbackBusyError: a Python MuJoCo control callback is
+            installed (``mujoco.batch`` refuses them); raised before any set-up.
     """
+    _aero.ensure_callback_free(batch=True)
     gl = _check_gaits(gaits)
     nsim = len(gl)
     winds = _check_wind(wind, nsim)
     durations = _check_durations(duration, nsim)
     cfg = SimConfig.make(float(durations.max()), "pd", aero, winds[0], timestep, integrator, n_strips, "step",
-                         bandwidth_hz)
+                         bandwidth_hz, allow_unvalidated_timestep)
     if returns not in ("trajectories", "costs"):
         raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
     if cost_fn is not None and not callable(cost_fn):
@@ -804,6 +812,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
         "integrator": cfg.integrator, "n_strips": cfg.n_strips, "aero_update": "step",
         "bandwidth_hz": cfg.bandwidth_hz, "nsim": nsim, "nthread": nth, "persistent": bool(persistent),
         "aero_kernel": aero_kernel, "wall_time_s": wall, "mujoco": mujoco.__version__,
+        "timestep_validated": cfg.timestep_validated,
     }
     trajs = None
     if rec is not None:

@@ -1,108 +1,284 @@
-"""Subcommands of ``aerobat``: simulate, demo (argument parsing and printing only)."""
+"""Subcommands of ``aerobat``: simulate, demo (argument parsing and printing only).
+
+Also the argument types shared by every subcommand (:func:`positive_float`,
+:func:`positive_int`, :class:`Vector3Action`, :func:`output_file`): they
+reject a bad value while parsing, before anything slow starts, with one line
+that names the option and the fix.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
+import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["register", "load_gait", "summary"]
+from .gaitfile import load_gait
+
+__all__ = ["register", "load_gait", "summary", "positive_float", "nonnegative_float", "finite_float", "positive_int",
+           "Vector3Action", "add_wind_arg", "output_file", "DefaultsHelpFormatter", "REFERENCE_STEP"]
+
+REFERENCE_STEP = 2e-4
+"""The step (s) the printed gait cost is normalised to: the paper's 0.2 ms."""
 
 
-def load_gait(spec: str):
-    """'paper' or a JSON file holding k1 in degrees (a list, or {"k1_deg": [...]})."""
-    from .gait import FlappingGait
 
-    if spec == "paper":
-        return FlappingGait.paper()
-    p = Path(spec)
-    if not p.is_file():
-        raise FileNotFoundError(f"gait file not found: {p} (use 'paper' or a JSON file with k1_deg)")
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows "(default: …)" after each option's help, except where there is nothing to show
+    (no default, a flag that is off) or the help already states it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if "default" in text or d is None or d is False or d is argparse.SUPPRESS or not action.option_strings:
+            return text
+        return super()._get_help_string(action) or text
+
+    def _format_args(self, action: argparse.Action, default_metavar: str) -> str:
+        if isinstance(action, Vector3Action):
+            return "VX VY VZ"
+        return super()._format_args(action, default_metavar)
+
+
+_HELP_FMT = DefaultsHelpFormatter
+
+
+# ----------------------------------------------------------------------------
+# argument types
+# ----------------------------------------------------------------------------
+
+def _float(text: str, what: str) -> float:
     try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{p} is not valid JSON: {err}") from None
-    k1 = data.get("k1_deg") if isinstance(data, dict) else data
-    if k1 is None:
-        raise ValueError(f"{p} has no 'k1_deg' entry (11 angles in degrees)")
-    return FlappingGait.from_k1(k1)
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return v
 
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (durations in s, steps, speeds)."""
+    v = _float(text, "a positive finite number")
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return v
+
+
+def nonnegative_float(text: str) -> float:
+    """argparse type: a finite number ≥ 0."""
+    v = _float(text, "a finite number ≥ 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number ≥ 0, got {text!r}")
+    return v
+
+
+def finite_float(text: str) -> float:
+    """argparse type: any finite number."""
+    return _float(text, "a finite number")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+class Vector3Action(argparse.Action):
+    """``--wind -2 0 0`` or ``--wind=-2,0,0``: three finite numbers, stored as a tuple of floats."""
+
+    def __init__(self, option_strings, dest, unit: str = "m/s", **kw) -> None:
+        self.unit = unit
+        super().__init__(option_strings, dest, nargs="+", **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        text = " ".join(values)
+        parts = [s for s in text.replace(",", " ").split() if s]
+        try:
+            v = tuple(float(s) for s in parts)
+        except ValueError:
+            v = ()
+        if len(v) != 3 or not all(math.isfinite(x) for x in v):
+            raise argparse.ArgumentError(
+                self, f"expected three numbers 'x,y,z' in {self.unit} (or x y z), got {text!r}")
+        setattr(namespace, self.dest, v)
+
+
+def add_wind_arg(s: argparse.ArgumentParser) -> None:
+    """The ``--wind`` option (air velocity, world frame, m/s), default the paper's (−2, 0, 0)."""
+    s.add_argument("--wind", action=Vector3Action, default=(-2.0, 0.0, 0.0),
+                   help="air velocity, world frame, m/s (three numbers, as -2 0 0 or =-2,0,0)")
+
+
+def _alternatives(items: tuple[str, ...]) -> str:
+    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} or {items[-1]}"
+
+
+def output_file(suffixes: tuple[str, ...], what: str) -> Callable[[str], Path]:
+    """argparse type: a path ending in one of ``suffixes`` whose directory exists.
+
+    A wrong suffix is refused (never silently replaced or appended to), with the
+    name the user probably meant.
+    """
+
+    def check(text: str) -> Path:
+        p = Path(text)
+        if p.suffix.lower() not in suffixes:
+            stem = p.with_suffix("") if p.suffix else p
+            raise argparse.ArgumentTypeError(
+                f"{what} is written as {_alternatives(suffixes)}, got {text!r}; use e.g. '{stem}{suffixes[0]}'")
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise argparse.ArgumentTypeError(
+                f"output directory {parent} does not exist; create it first (mkdir -p {parent})")
+        if p.is_dir():
+            raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a file name ending in {suffixes[0]}")
+        return p
+
+    check.__name__ = f"{what} file"
+    return check
+
+
+# ----------------------------------------------------------------------------
+# simulate, demo
+# ----------------------------------------------------------------------------
 
 def summary(traj) -> str:
     """The run summary printed by ``aerobat simulate``."""
     pi = traj.angular_momentum.mean(axis=0)
     pitch = np.rad2deg(traj.euler[:, 1])
+    dt = traj.meta.get("timestep") or 0.0
     return "\n".join([
-        f"simulated {traj.time[-1]:.3f} s ({len(traj) - 1} steps of {traj.meta.get('timestep', 0) * 1e3:.2f} ms, "
+        f"simulated {traj.time[-1]:.3f} s ({len(traj) - 1} steps of {dt * 1e3:.2f} ms, "
         f"{traj.meta.get('constraint')} constraint, aero {traj.meta.get('aero')}), "
         f"wall {traj.meta.get('wall_time_s', 0):.1f} s",
         f"mean Π            [{pi[0]:+.3e}, {pi[1]:+.3e}, {pi[2]:+.3e}] kg·m²/s",
         f"mean ṗ_B,z        {traj.body_vel[:, 2].mean():+.4f} m/s",
         f"pitch range       {pitch.min():+.1f} .. {pitch.max():+.1f} deg (mean {pitch.mean():+.1f})",
         f"max |θ − θ_c|     {np.rad2deg(np.abs(traj.joints - traj.target).max()):.2e} deg",
-        f"gait cost Σ zᵀQz  {traj.gait_cost():.6g}   (z = [Π; ṗ_B,z], Q = diag(5, 5, 5, 1e-5))",
+        f"gait cost         {traj.gait_cost(reference_step=REFERENCE_STEP):.6g}   "
+        f"(Σ zᵀQz normalised to 0.2-ms steps: sum over steps × dt/0.2 ms; "
+        f"z = [Π; ṗ_B,z], Q = diag(5, 5, 5, 1e-5))",
     ])
 
 
-def _progress(total: float, enabled: bool):
-    if not enabled:
-        return None, None
-    from tqdm import tqdm
+class _Progress:
+    """A tqdm bar in simulated seconds, opened at the first callback (so that input errors raised
+    before the run starts print no bar)."""
 
-    bar = tqdm(total=round(total, 6), unit="sim-s", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim-s [{elapsed}<{remaining}]")
-    state = {"last": 0.0}
+    def __init__(self, total: float, enabled: bool) -> None:
+        self.total, self.enabled, self.bar, self.last = total, enabled, None, 0.0
 
-    def cb(t: float) -> None:
-        if t - state["last"] >= 0.01 or t >= total - 1e-12:
-            bar.update(t - state["last"])
-            state["last"] = t
+    def __call__(self, t: float) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
 
-    return cb, bar
+            self.bar = tqdm(total=round(self.total, 6), unit="sim-s",
+                            bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim-s [{elapsed}<{remaining}]")
+        if t - self.last >= 0.01 or t >= self.total - 1e-12:
+            self.bar.update(t - self.last)
+            self.last = t
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _check_timestep(args: argparse.Namespace) -> bool:
+    """Whether ``--timestep`` (s, with its ``--constraint`` and ``--integrator``) is within
+    :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP`; a step beyond it raises ValueError naming
+    ``--allow-unvalidated-timestep`` unless that flag was given.  Runs before anything slow."""
+    from .constraint import DEFAULT_BANDWIDTH_HZ
+    from .sim import MAX_VALIDATED_TIMESTEP, SimConfig, max_validated_timestep
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the step is judged below, with the CLI's words
+        cfg = SimConfig.make(duration=args.duration, constraint=args.constraint, aero=args.aero,
+                             wind=tuple(args.wind), timestep=args.timestep, integrator=args.integrator,
+                             n_strips=args.strips, aero_update="stage", bandwidth_hz=DEFAULT_BANDWIDTH_HZ,
+                             allow_unvalidated_timestep=True)
+    if cfg.timestep_validated or getattr(args, "allow_unvalidated_timestep", False):
+        return cfg.timestep_validated
+    limit = max_validated_timestep(cfg.constraint, cfg.integrator)
+    if limit is None:
+        known = tuple(f"{i} (--timestep <= {v:g})" for (c, i), v in MAX_VALIDATED_TIMESTEP.items()
+                      if c == cfg.constraint)
+        fix = f"use --integrator {_alternatives(known)}, or pass" if known else "pass"
+        raise ValueError(f"--integrator {cfg.integrator} has no validated timestep with --constraint "
+                         f"{cfg.constraint}; {fix} --allow-unvalidated-timestep to run it anyway")
+    raise ValueError(f"--timestep {cfg.timestep:g} s is beyond the {limit:g} s the convergence study validated "
+                     f"for --integrator {cfg.integrator} with --constraint {cfg.constraint}; use "
+                     f"--timestep {limit:g} or less, or pass --allow-unvalidated-timestep to run it anyway")
 
 
 def _run_sim(args: argparse.Namespace):
     from .sim import simulate
 
+    validated = _check_timestep(args)
     gait = load_gait(args.gait)
-    cb, bar = _progress(args.duration, not args.quiet)
+    progress = _Progress(args.duration, not args.quiet)
     try:
-        traj = simulate(gait, args.duration, constraint=args.constraint,
-                        aero=None if args.aero == "none" else args.aero, wind=tuple(args.wind),
-                        timestep=args.timestep, integrator=args.integrator, initial=args.initial,
-                        n_strips=args.strips, progress=cb)
+        with warnings.catch_warnings():
+            if not validated:  # announced once, on one line, below
+                warnings.simplefilter("ignore", UserWarning)
+            traj = simulate(gait, args.duration, constraint=args.constraint,
+                            aero=None if args.aero == "none" else args.aero, wind=tuple(args.wind),
+                            timestep=args.timestep, integrator=args.integrator, initial=args.initial,
+                            n_strips=args.strips, progress=progress if progress.enabled else None,
+                            allow_unvalidated_timestep=not validated)
     finally:
-        if bar is not None:
-            bar.close()
+        progress.close()
+    if not validated:
+        print(f"aerobat {args.command}: warning: --timestep {traj.meta.get('timestep', args.timestep):g} s is "
+              f"beyond what the convergence study validated for {traj.meta.get('integrator')}; the run is "
+              f"marked timestep_validated=false in its metadata", file=sys.stderr)
     return traj
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    if args.out is not None and not Path(args.out).parent.exists():
-        raise FileNotFoundError(f"output directory {Path(args.out).parent} does not exist; create it first")
     traj = _run_sim(args)
+    saved = traj.save(args.out) if args.out else None  # before printing: a closed stdout must not lose it
     print(summary(traj))
-    if args.out:
-        p = traj.save(args.out)
-        print(f"saved {p}")
+    if saved is not None:
+        print(f"saved {saved}")
     return 0
+
+
+def _check_pixels(width: int, height: int) -> None:
+    """The demo video's size against the scene's offscreen buffer, before the simulation starts."""
+    from .model import load_model
+
+    g = load_model(scene=True).vis.global_
+    if width > g.offwidth or height > g.offheight:
+        raise ValueError(f"--width {width} --height {height} exceed the scene's offscreen buffer "
+                         f"{g.offwidth}x{g.offheight} px; use at most that")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; give a folder for demo.npz and demo.mp4")
+    _check_pixels(args.width, args.height)
     out.mkdir(parents=True, exist_ok=True)
-    args.gait, args.constraint, args.aero, args.wind = "paper", "exact", "quasi-steady", [-2.0, 0.0, 0.0]
+    args.gait, args.constraint, args.aero, args.wind = "paper", "exact", "quasi-steady", (-2.0, 0.0, 0.0)
     args.timestep = args.integrator = args.strips = None
     args.initial = "momentum"
+    args.allow_unvalidated_timestep = False  # demo runs the default, validated step
     traj = _run_sim(args)
-    print(summary(traj))
     p = traj.save(out / "demo.npz")
+    print(summary(traj))
     print(f"saved {p}")
-    try:
-        from . import render
-    except ImportError:  # pragma: no cover - rendering lands separately
-        return 0
+    from . import render
+
     video = render.render_trajectory(traj, out / "demo.mp4", fps=30, speed=args.speed,
                                      width=args.width, height=args.height, progress=not args.quiet)
     print(f"rendered {video}")
@@ -110,29 +286,39 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _add_sim_args(s: argparse.ArgumentParser, duration: float) -> None:
-    s.add_argument("--duration", type=float, default=duration, help="simulated time, s (default %(default)s)")
+    s.add_argument("--duration", type=positive_float, default=duration, help="simulated time, s")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    s = sub.add_parser("simulate", help="simulate a gait and save the trajectory (.npz)")
-    s.add_argument("--gait", default="paper", help="'paper' or a JSON file with k1_deg (default: paper)")
+    s = sub.add_parser("simulate", help="simulate a gait and save the trajectory (.npz)", formatter_class=_HELP_FMT)
+    s.add_argument("--gait", default="paper",
+                   help="'paper', a JSON with k1_deg, or an `aerobat optimize gait` result/checkpoint")
     _add_sim_args(s, 2.0)
-    s.add_argument("--constraint", choices=["exact", "pd"], default="exact")
-    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady")
-    s.add_argument("--wind", type=float, nargs=3, default=[-2.0, 0.0, 0.0], metavar=("VX", "VY", "VZ"),
-                   help="air velocity, world frame, m/s")
-    s.add_argument("--timestep", type=float, default=None, help="s (default 2e-4)")
-    s.add_argument("--integrator", choices=["RK4", "implicitfast", "euler", "implicit"], default=None)
-    s.add_argument("--initial", choices=["momentum", "rest"], default="momentum")
-    s.add_argument("--strips", type=int, default=None, help="aero strips per wing")
-    s.add_argument("--out", default=None, help="write the trajectory here (.npz)")
+    s.add_argument("--constraint", choices=["exact", "pd"], default="exact",
+                   help="exact Lagrange multiplier, or the model's PD servos")
+    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
+                   help="wing aerodynamics reading")
+    add_wind_arg(s)
+    s.add_argument("--timestep", type=positive_float, default=None, help="s, at most 0.01 (None: 2e-4 exact, 1e-4 pd)")
+    s.add_argument("--integrator", choices=["RK4", "implicitfast", "euler", "implicit"], default=None,
+                   help="MuJoCo integrator (None: RK4 exact, implicitfast pd)")
+    s.add_argument("--allow-unvalidated-timestep", action="store_true",
+                   help="run a --timestep beyond what the convergence study validated for the constraint and "
+                        "integrator (1 ms exact/RK4, 0.2 ms pd/implicitfast or implicit; "
+                        "sim.MAX_VALIDATED_TIMESTEP) instead of refusing it; the run is marked unvalidated "
+                        "in its metadata (timestep_validated: false)")
+    s.add_argument("--initial", choices=["momentum", "rest"], default="momentum",
+                   help="initial state: zero Π with the gait's rates, or at rest")
+    s.add_argument("--strips", type=positive_int, default=None, help="aero strips per wing (None: 16)")
+    s.add_argument("--out", type=output_file((".npz",), "a trajectory"), default=None,
+                   help="write the trajectory here (.npz)")
     s.set_defaults(func=_cmd_simulate)
 
-    s = sub.add_parser("demo", help="the main job: a short simulation + render on defaults")
+    s = sub.add_parser("demo", help="the main job: a short simulation + render on defaults", formatter_class=_HELP_FMT)
     _add_sim_args(s, 0.5)
-    s.add_argument("--out", default="out", help="output folder (default: ./out)")
-    s.add_argument("--speed", type=float, default=0.25, help="playback speed (0.25 = 4× slow motion)")
-    s.add_argument("--width", type=int, default=480)
-    s.add_argument("--height", type=int, default=360)
+    s.add_argument("--out", default="out", help="output folder (demo.npz, demo.mp4)")
+    s.add_argument("--speed", type=positive_float, default=0.25, help="playback speed (0.25 = 4× slow motion)")
+    s.add_argument("--width", type=positive_int, default=480, help="video width, px")
+    s.add_argument("--height", type=positive_int, default=360, help="video height, px")
     s.set_defaults(func=_cmd_demo)

@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
+
+from .cli_commands import (
+    DefaultsHelpFormatter,
+    add_wind_arg,
+    finite_float,
+    nonnegative_float,
+    output_file,
+    positive_float,
+)
+from .gaitfile import load_gait, load_perching
 
 __all__ = ["register", "CONTROLLERS", "make_controller"]
 
@@ -16,13 +24,8 @@ CONTROLLERS: dict = {}
 
 def _base_gait(args):
     from .control import PhaseShiftedGait
-    from .gait import FlappingGait
 
-    k1 = None
-    if args.gait:
-        data = json.loads(Path(args.gait).read_text())
-        k1 = data.get("params", {}).get("k1_deg") or data.get("k1_deg")
-    base = FlappingGait.from_k1(k1) if k1 is not None else FlappingGait.paper()
+    base = load_gait(getattr(args, "gait", None) or "paper")
     phase = getattr(args, "phase", 0.0) or 0.0
     if not np.isfinite(phase):
         raise ValueError(f"--phase must be a finite number of wingbeats, got {phase!r}")
@@ -32,11 +35,8 @@ def _base_gait(args):
 def _offset(args):
     from .gait import PerchingOffset
 
-    if args.perch:
-        data = json.loads(Path(args.perch).read_text())
-        k2 = data.get("params", {}).get("k2") or data.get("k2")
-        return PerchingOffset(d=np.deg2rad(k2["d_deg"]), t0=k2["t0"])
-    return PerchingOffset.paper()
+    t0, d_deg = load_perching(getattr(args, "perch", None) or "paper")
+    return PerchingOffset(d=np.deg2rad(d_deg), t0=t0)
 
 
 def _reference(args):
@@ -76,23 +76,36 @@ def make_controller(name: str, args: argparse.Namespace):
     return factory(args)
 
 
+def _manoeuvre_start(ctrl) -> float:
+    """t0 (s) of the controller's perching manoeuvre."""
+    t0 = getattr(ctrl, "t0", None)
+    if t0 is None:
+        ref = getattr(ctrl, "reference", None)
+        t0 = ref.offset.t0 if hasattr(ref, "offset") else 1.0724
+    return float(t0)
+
+
 def _cmd(args: argparse.Namespace) -> int:
     from .control import perching_outcome, relative_attitude, simulate_controlled
     from .gait import RollTarget
 
-    if args.out and not Path(args.out).parent.exists():
-        raise FileNotFoundError(f"output directory {Path(args.out).parent} does not exist; create it first")
-    wind = np.asarray(args.wind, dtype=float)
-    if wind.shape != (3,) or not np.all(np.isfinite(wind)):
-        raise ValueError(f"--wind must be three finite numbers (m/s), got {args.wind!r}")
     ctrl = make_controller(args.name, args)
+    t0 = _manoeuvre_start(ctrl)
+    if args.duration <= t0:
+        raise ValueError(f"--duration {args.duration:g} s ends before the manoeuvre starts at t0 = {t0:.4f} s; "
+                         f"use at least {t0 + 1.4:.1f} s (t0 + 0.4 s to flip + 1 s to hold)")
     tr = simulate_controlled(ctrl, args.duration, aero=None if args.aero == "none" else args.aero,
-                             wind=tuple(wind), stop_on_divergence=False)
-    t0 = getattr(ctrl, "t0", None)
-    if t0 is None:
-        t0 = ctrl.reference.offset.t0 if hasattr(ctrl.reference, "offset") else 1.0724
+                             wind=tuple(args.wind), stop_on_divergence=False)
     target = RollTarget(t0=t0, sign=args.roll_sign)
     tr.meta["roll_target"] = {"t0": target.t0, "T": target.T, "sign": target.sign}
+    saved = tr.save(args.out) if args.out else None
+    if tr.time[-1] < t0:  # diverged before the manoeuvre: nothing to judge
+        print(f"controller {args.name}: diverged at {tr.meta.get('diverged_at', tr.time[-1]):.3f} s, "
+              f"before the manoeuvre starts at t0 = {t0:.4f} s")
+        print("  success: False")
+        if saved is not None:
+            print(f"saved {saved}")
+        return 0
     out = perching_outcome(tr, target)
     roll, _, tilt, i0 = relative_attitude(tr, t0)
     print(f"controller {args.name}: simulated {tr.time[-1]:.3f} s"
@@ -100,35 +113,48 @@ def _cmd(args: argparse.Namespace) -> int:
     print(f"  roll relative to t0 = {t0:.4f} s: final {np.rad2deg(roll[-1]):+.1f} deg, "
           f"min tilt from inverted {tilt[i0:].min():.1f} deg")
     print(f"  reached 180±10 deg within 0.4 s: {out.reached}" + (f" at t = {out.t_reached:.3f} s" if out.reached else ""))
-    print(f"  held for 1 s (|ω| < 2 rad/s, within 15 deg of inverted): {out.held} "
-          f"(max rate {out.max_rate_after:.2f} rad/s, max tilt {out.max_tilt_after:.1f} deg)")
+    if out.reached:
+        print(f"  held for 1 s (|ω| < 2 rad/s, within 15 deg of inverted): {out.held} "
+              f"(max rate {out.max_rate_after:.2f} rad/s, max tilt {out.max_tilt_after:.1f} deg)")
+    else:
+        print("  held for 1 s (|ω| < 2 rad/s, within 15 deg of inverted): False (the flip was never reached)")
     print(f"  success: {out.success}")
-    print(f"  roll-rate tracking RMS over [t0, t0+2T]: {out.tracking_rms:.3f} rad/s")
+    if np.isfinite(out.tracking_rms):
+        print(f"  roll-rate tracking RMS over [t0, t0+2T]: {out.tracking_rms:.3f} rad/s")
     print(f"  max joint tracking error: {np.rad2deg(np.abs(tr.joints - tr.target).max()):.1f} deg")
     if hasattr(ctrl, "timing"):
         tm = ctrl.timing()
         print(f"  compute: {tm['update_us']:.0f} µs per feedback update, {tm['command_us']:.0f} µs per servo command")
-    if args.out:
-        print(f"saved {tr.save(args.out)}")
+    if saved is not None:
+        print(f"saved {saved}")
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("control", help="closed-loop perching with a controller "
-                                       "(pid: the paper's Section V; attitude: stop, flip and hold)")
+                                       "(pid: the paper's Section V; attitude: stop, flip and hold)",
+                       formatter_class=DefaultsHelpFormatter)
     s.add_argument("name", choices=sorted(CONTROLLERS), help="controller")
-    s.add_argument("--duration", type=float, default=2.5, help="simulated s (default %(default)s)")
-    s.add_argument("--gait", default=None, help="gait result JSON (default: paper k1)")
-    s.add_argument("--perch", default=None, help="perching result JSON (default: paper k2; attitude uses its t0)")
-    s.add_argument("--kp", type=float, default=0.0012, help="pid: N·m/rad")
-    s.add_argument("--kd", type=float, default=0.0012, help="pid: N·m·s/rad")
-    s.add_argument("--ki", type=float, default=0.006, help="pid: N·m/(rad·s)")
-    s.add_argument("--noise-attitude", type=float, default=0.0, help="attitude: sensor noise σ, deg per axis")
-    s.add_argument("--noise-rate", type=float, default=0.0, help="attitude: rate sensor noise σ, rad/s per axis")
+    s.add_argument("--duration", type=positive_float, default=2.5, help="simulated s")
+    s.add_argument("--gait", default=None,
+                   help="gait: 'paper', a JSON with k1_deg or an `aerobat optimize gait` result (None: paper k1)")
+    s.add_argument("--perch", default=None,
+                   help="perching k2: a JSON with t0 and d_deg or an `aerobat optimize perch` result "
+                        "(None: paper k2; attitude uses its t0)")
+    s.add_argument("--kp", type=positive_float, default=0.0012, help="pid: N·m/rad")
+    s.add_argument("--kd", type=nonnegative_float, default=0.0012, help="pid: N·m·s/rad")
+    s.add_argument("--ki", type=nonnegative_float, default=0.006, help="pid: N·m/(rad·s)")
+    s.add_argument("--noise-attitude", type=nonnegative_float, default=0.0,
+                   help="attitude: sensor noise σ, deg per axis")
+    s.add_argument("--noise-rate", type=nonnegative_float, default=0.0,
+                   help="attitude: rate sensor noise σ, rad/s per axis")
     s.add_argument("--seed", type=int, default=0, help="attitude: noise seed")
-    s.add_argument("--phase", type=float, default=0.0, help="start the gait this many wingbeats ahead")
-    s.add_argument("--wind", type=float, nargs=3, default=[-2.0, 0.0, 0.0], help="air velocity, m/s, world frame")
-    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady")
-    s.add_argument("--roll-sign", type=float, choices=[-1.0, 1.0], default=-1.0)
-    s.add_argument("--out", default=None, help="save the trajectory (.npz)")
+    s.add_argument("--phase", type=finite_float, default=0.0, help="start the gait this many wingbeats ahead")
+    add_wind_arg(s)
+    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
+                   help="wing aerodynamics reading")
+    s.add_argument("--roll-sign", type=float, choices=[-1.0, 1.0], default=-1.0,
+                   help="direction of the flip: -1 or 1")
+    s.add_argument("--out", type=output_file((".npz",), "a trajectory"), default=None,
+                   help="save the trajectory (.npz)")
     s.set_defaults(func=_cmd)

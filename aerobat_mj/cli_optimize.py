@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
+import signal
+import sys
 from pathlib import Path
+
+import numpy as np
+
+from .cli_commands import DefaultsHelpFormatter
 
 __all__ = ["register"]
 
@@ -18,21 +23,59 @@ def _evaluator(args, problem):
 
 
 def _k1_from(path: str | None):
+    """k1 (degrees) of ``--gait`` through the one gait loader (:mod:`aerobat_mj.gaitfile`), or None."""
     if path is None:
         return None
-    data = json.loads(Path(path).read_text())
-    k1 = data.get("params", {}).get("k1_deg") or data.get("k1_deg")
-    if k1 is None:
-        raise ValueError(f"{path} holds no k1_deg (a result of `aerobat optimize gait`, or {{'k1_deg': [...]}})")
-    return tuple(float(v) for v in k1)
+    from .gaitfile import load_k1_deg
+
+    return tuple(float(v) for v in load_k1_deg(path))
+
+
+DEFAULT_OUT_DIR = Path("out")
+"""Where results go without --out (never the tracked ``results/``)."""
+
+
+def _out_path(args: argparse.Namespace) -> Path:
+    """The result JSON, checked against --resume before any work (one-line errors)."""
+    from .optimize import evaluation_log_path
+
+    if args.out is None:
+        out = DEFAULT_OUT_DIR / f"{args.problem}_{args.method}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        out = Path(args.out)
+        if not out.parent.is_dir():
+            raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first "
+                                    f"(mkdir -p {out.parent})")
+    log = evaluation_log_path(out)
+    if args.resume and not log.exists():
+        raise ValueError(f"--resume: nothing to resume, {log} does not exist; "
+                         f"run without --resume to start a new run at {out}")
+    if not args.resume and log.exists():
+        raise ValueError(f"{log} exists; pass --resume to continue it, or choose a new --out")
+    if not args.resume and out.exists():
+        raise ValueError(f"{out} exists (with no evaluation log to resume); choose a new --out, or delete it")
+    return out
+
+
+def _check_start(spec: str, k1, problem) -> None:
+    lo, hi = np.asarray(problem.lower), np.asarray(problem.upper)
+    bad = [f"{nm}={v:g}" for nm, v, a, b in zip(problem.names, k1, lo, hi, strict=True) if not a <= v <= b]
+    if bad:
+        raise ValueError(f"--gait {spec}: k1 {', '.join(bad)} (deg) lies outside the optimisation bounds "
+                         f"(aerobat_mj.optimize.GAIT_BOUNDS_DEG); start from a gait inside them")
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from .optimize import GaitProblem, PerchProblem, optimize
+    from .optimize import GaitProblem, OptimizationInterrupted, PerchProblem, optimize
 
     aero = None if args.aero == "none" else args.aero
+    x0 = None
     if args.problem == "gait":
         problem = GaitProblem(duration=args.duration, aero=aero)
+        if args.gait is not None:  # the starting point of the search
+            x0 = _k1_from(args.gait)
+            _check_start(args.gait, x0, problem)
     else:
         kw = {}
         k1 = _k1_from(args.gait)
@@ -40,12 +83,19 @@ def _cmd(args: argparse.Namespace) -> int:
             kw["k1_deg"] = k1
         problem = PerchProblem(aero=aero, feedforward=not args.literal_constraint,
                                literal_rate=args.literal_rate, roll_sign=args.roll_sign, **kw)
-    out = Path(args.out or f"results/{args.problem}_{args.method}.json")
-    if not out.parent.exists():
-        raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first")
-    res = optimize(problem, method=args.method, out=out, resume=args.resume, max_iter=args.max_iter,
-                   evaluator=_evaluator(args, problem), workers=args.workers, popsize=args.popsize,
-                   sigma0=args.sigma, seed=args.seed, progress=not args.quiet)
+    out = _out_path(args)
+    try:
+        res = optimize(problem, method=args.method, out=out, resume=args.resume, max_iter=args.max_iter,
+                       evaluator=_evaluator(args, problem), workers=args.workers, popsize=args.popsize,
+                       x0=x0, sigma0=args.sigma, seed=args.seed, progress=not args.quiet)
+    except OptimizationInterrupted as exc:
+        # the run is stopped and its log closed: further signals must not interrupt the exit
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        saved = f"{exc.n_logged} evaluations saved in {exc.log_path}; " if exc.log_path else ""
+        print(f"aerobat optimize: interrupted by {exc.signal_name}; {saved}run the same command with --resume "
+              f"to continue", file=sys.stderr, flush=True)
+        return exc.exit_code
     names = res.params["names"]
     print(f"{args.problem} optimum after {res.n_iterations} iterations, {res.n_evaluations} evaluations "
           f"({res.wall_time_s:.0f} s): cost {res.cost:.6g} (start {res.cost0:.6g})")
@@ -56,25 +106,37 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    s = sub.add_parser("optimize", help="the paper's gait (eq. optimizer) or perching (eq. optimizer_2) optimisation")
-    s.add_argument("problem", choices=["gait", "perch"])
+    s = sub.add_parser("optimize", help="the paper's gait (eq. optimizer) or perching (eq. optimizer_2) optimisation",
+                       formatter_class=DefaultsHelpFormatter)
+    s.add_argument("problem", choices=["gait", "perch"], help="gait: k1 (11 angles); perch: k2 (t0 and 4 offsets)")
     s.add_argument("--method", choices=["cmaes", "trust-constr"], default="cmaes",
                    help="cmaes (derivative-free) or trust-constr (interior point, as the paper)")
-    s.add_argument("--out", default=None, help="result JSON (default results/<problem>_<method>.json)")
-    s.add_argument("--resume", action="store_true", help="continue the run logged next to --out")
-    s.add_argument("--max-iter", type=int, default=40)
+    s.add_argument("--out", default=None,
+                   help="result JSON; its evaluation log (.evals.jsonl) and checkpoint (.checkpoint.json) go next "
+                        "to it. An existing log is never overwritten: pass --resume or choose a new --out "
+                        f"(default {DEFAULT_OUT_DIR}/<problem>_<method>.json)")
+    s.add_argument("--resume", action="store_true",
+                   help="continue the run logged next to --out with the same settings (only --max-iter may "
+                        "change); refused if there is no log. Ctrl-C (exit 130) or SIGTERM (143) stops a run "
+                        "within about a second, keeping every finished evaluation for --resume")
+    s.add_argument("--max-iter", type=int, default=40,
+                   help="optimiser iterations: CMA-ES generations or trust-constr iterations")
     s.add_argument("--workers", type=int, default=None, help="processes / threads (default: all cores)")
     s.add_argument("--evaluator", choices=["exact", "batch"], default="exact",
                    help="exact: Lagrange-multiplier simulations in a process pool; batch: PD servos on mujoco.batch")
     s.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
     s.add_argument("--sigma", type=float, default=0.1, help="CMA-ES initial step, fraction of the bounds")
-    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--seed", type=int, default=1, help="CMA-ES random seed (the run is deterministic given it)")
     s.add_argument("--duration", type=float, default=2.0, help="gait: simulated s per evaluation")
-    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady")
-    s.add_argument("--gait", default=None, help="perch: gait result JSON to superimpose on (default: paper k1)")
+    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
+                   help="wing aerodynamics reading")
+    s.add_argument("--gait", default=None,
+                   help="gait: the starting point (x0) of the search; perch: the gait to superimpose the "
+                        "offsets on. 'paper', a JSON with k1_deg, or an `aerobat optimize gait` result "
+                        "(default: the paper's k1)")
     s.add_argument("--literal-rate", action="store_true", help="perch: the paper's printed φ̇_r (half the derivative)")
     s.add_argument("--literal-constraint", action="store_true",
                    help="perch: closed-loop constraint without θ̈_r feed-forward (the paper's printed form)")
-    s.add_argument("--roll-sign", type=float, choices=[-1.0, 1.0], default=-1.0)
-    s.add_argument("--quiet", action="store_true")
+    s.add_argument("--roll-sign", type=float, choices=[-1.0, 1.0], default=-1.0, help="perch: direction of the flip")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd)

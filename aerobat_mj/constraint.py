@@ -103,7 +103,12 @@ def pd_gains(model: mujoco.MjModel, theta: np.ndarray | None = None, *,
 
 
 def set_pd_gains(model: mujoco.MjModel, kp: np.ndarray, kv: np.ndarray) -> None:
-    """Write position-servo gains (paper order) into the model's actuators in place."""
+    """Write position-servo gains (paper order) into the model's actuators in place.
+
+    ``kv`` becomes the actuator's velocity gain and the hinges' joint damping is
+    zeroed: the model file keeps its own (soft) servos' damping there
+    (models/aerobat.xml), and the run-time servo must be the only damping.
+    """
     ix = AerobatIndex(model)
     a = ix.actuator_id
     if np.any(a < 0):
@@ -111,6 +116,7 @@ def set_pd_gains(model: mujoco.MjModel, kp: np.ndarray, kv: np.ndarray) -> None:
     model.actuator_gainprm[a, 0] = kp
     model.actuator_biasprm[a, 1] = -kp
     model.actuator_biasprm[a, 2] = -kv
+    model.dof_damping[ix.dof_adr] = 0.0
 
 
 def pd_command(theta, theta_dot, theta_ddot, kp, kv, inertia) -> np.ndarray:
@@ -245,7 +251,7 @@ class ExactConstraint:
     (S = M_jj − M_jb·M_bb⁻¹·M_bj = (J_c M⁻¹ J_cᵀ)⁻¹), with a compiled 6×6
     Cholesky solve; :func:`lagrange_multiplier` is the paper's form, and the
     tests check that the two agree.  The model's
-    actuators must be inert (see :func:`inert_actuators`).
+    actuators must be inert and its hinges undamped (see :func:`inert_actuators`).
 
     Args:
         model: the Aerobat model.
@@ -269,6 +275,13 @@ class ExactConstraint:
         self._bdof = np.array([i for i in range(nv) if i not in set(self.dof.tolist())], dtype=np.int64)
         self._jdof = self.dof.astype(np.int64)
         self._kernel = _lambda_kernel()
+        # the compiled λ kernel indexes M and f by these dof ids with no bounds check
+        if not (np.all((self.dof >= 0) & (self.dof < nv)) and np.all((self.qadr >= 0) & (self.qadr < model.nq))
+                and self._bdof.size == nv - self.dof.size == 6):
+            raise ValueError(f"model (nq = {model.nq}, nv = {nv}) does not have the Aerobat's free joint and "
+                             "eight hinges; load it with aerobat_mj.model.load_model()")
+        self._model_addr = int(getattr(model, "_address", id(model)))
+        self._nv = nv
 
     def external_force(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """Generalized force of ``xfrc_applied`` (Jᵀ·F summed over bodies), (nv,)."""
@@ -285,7 +298,19 @@ class ExactConstraint:
         """u − h without λ: passive − bias + external, (nv,), N or N·m."""
         return data.qfrc_passive - data.qfrc_bias + self.external_force(model, data)
 
+    def owns(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        """True if ``model`` is this hook's own (same ``mjModel`` address) and ``data`` has its nv.
+
+        MuJoCo's control callback fires for every ``mj_forward`` in the process;
+        any other model's data is left untouched.
+        """
+        return (int(getattr(model, "_address", id(model))) == self._model_addr
+                and data.qfrc_applied.shape[0] == self._nv)
+
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Solve λ and write it into ``data.qfrc_applied``; foreign (model, data) are left alone."""
+        if not self.owns(model, data):
+            return
         t = data.time
         if isinstance(self.target, ClosedLoopTarget):
             th = data.qpos[self.qadr]
@@ -308,9 +333,12 @@ def inert_actuators(model: mujoco.MjModel) -> mujoco.MjModel:
     """A copy of ``model`` whose servos exert no force (for the exact constraint).
 
     The control callback still runs (MuJoCo skips it when actuation is
-    disabled), but every actuator's gain and bias are zero.
+    disabled), but every actuator's gain and bias are zero, and so is the
+    hinges' joint damping, which is where models/aerobat.xml keeps its servos'
+    velocity gain: the exact runs see Table I's undamped hinges.
     """
     m = copy.copy(model)
     m.actuator_gainprm[:] = 0.0
     m.actuator_biasprm[:] = 0.0
+    m.dof_damping[AerobatIndex(m).dof_adr] = 0.0
     return m

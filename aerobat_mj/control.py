@@ -173,7 +173,7 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
     diverged_at = None
     controller.reset()
-    ctx = _aero.control_callback(hook) if hook is not None else contextlib.nullcontext()
+    ctx = _aero.control_callback(hook, model=m, data=d) if hook is not None else contextlib.nullcontext()
     dt = cfg.timestep
     with ctx:
         for i in range(n + 1):

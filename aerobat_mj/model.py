@@ -18,13 +18,21 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from . import native
 from .gait import JOINT_ORDER
+
+native.register()  # MuJoCo is loaded: the native plugins must be registered before any model loads
 
 __all__ = [
     "MODEL_DIR",
     "BODY_NAMES",
+    "AERO_PLUGIN",
     "model_path",
     "load_model",
+    "aero_model_xml",
+    "aero_scene_xml",
+    "load_aero_model",
+    "aero_instance",
     "AerobatIndex",
 ]
 
@@ -43,9 +51,103 @@ MODEL_DIR = _find_model_dir()
 """Folder holding ``aerobat.xml`` and ``scene.xml``."""
 
 
-def model_path(scene: bool = False) -> Path:
-    """Path of the bundled ``aerobat.xml`` (or ``scene.xml`` with ``scene=True``)."""
-    return MODEL_DIR / ("scene.xml" if scene else "aerobat.xml")
+AERO_PLUGIN = "aerobat.strip_aero"
+"""The native aerodynamics plugin (aerobat_mj/native/strip_aero.c)."""
+
+
+def model_path(scene: bool = False, aero: bool = False) -> Path:
+    """Path of a bundled model file.
+
+    ``aerobat.xml`` (plain MJCF), ``scene.xml`` (``scene=True``: floor, light, cameras), or their
+    variants with the native aerodynamics plugin attached to both wings (``aero=True``:
+    ``aerobat_aero.xml``, ``scene_aero.xml``).
+    """
+    name = ("scene" if scene else "aerobat") + ("_aero" if aero else "")
+    return MODEL_DIR / f"{name}.xml"
+
+
+def _aero_config(aero_model: str, n_strips: int, wind, chord: float, span: float, density: float) -> str:
+    w = " ".join(f"{float(x):g}" for x in wind)
+    rows = [("model", aero_model, "quasi-steady | paper (docs/REPRODUCTION.md)"),
+            ("n_strips", str(int(n_strips)), "spanwise strips per wing"),
+            ("wind", w, "initial air velocity, world frame, m/s (plugin_state, per simulation)"),
+            ("chord", f"{chord:g}", "plate chord w_c, m (Table I)"),
+            ("span", f"{span:g}", "plate span w_r, m (Table I)"),
+            ("density", f"{density:g}", "air density, kg/m^3 (Table I)")]
+    return "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in rows)
+
+
+def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady", n_strips: int = 16,
+                   wind=(-2.0, 0.0, 0.0), chord: float = 0.15, span: float = 0.15,
+                   density: float = 1.0) -> str:
+    """The MJCF text of ``aerobat_aero.xml``: ``plain`` (default: the bundled ``aerobat.xml``) with
+    the ``aerobat.strip_aero`` plugin declared and attached to both wing bodies.
+
+    Same bodies, joints, actuators and order as the plain file; only the extension and the two
+    ``<plugin instance="aero"/>`` lines are added.  Units: m, m/s, kg/m³.  The committed
+    ``models/aerobat_aero.xml`` is this function's output on defaults (a test keeps them in sync).
+    """
+    text = model_path().read_text() if plain is None else plain
+    config = _aero_config(aero_model, n_strips, wind, chord, span, density)
+    ext = ("  <!-- the wing aerodynamics: a native MuJoCo engine plugin (aerobat_mj/native/strip_aero.c),\n"
+           "       registered by `import mujoco` once aerobat-mj is installed -->\n"
+           "  <extension>\n"
+           f'    <plugin plugin="{AERO_PLUGIN}">\n'
+           '      <instance name="aero">\n'
+           f"{config}\n"
+           "      </instance>\n"
+           "    </plugin>\n"
+           "  </extension>\n\n")
+    anchor = "  <worldbody>"
+    if text.count(anchor) != 1:
+        raise ValueError("the plain model must have exactly one '  <worldbody>' line")
+    text = text.replace(anchor, ext + anchor, 1)
+    for side in ("left", "right"):
+        start = text.find(f'<body name="wing_{side}"')
+        if start < 0:
+            raise ValueError(f"the plain model has no <body name=\"wing_{side}\">")
+        end = text.index(">", start) + 1
+        indent = " " * (start - text.rfind("\n", 0, start) - 1 + 2)
+        text = text[:end] + f'\n{indent}<plugin instance="aero"/>' + text[end:]
+    return text.replace('<mujoco model="aerobat">', '<mujoco model="aerobat with air">', 1)
+
+
+def aero_scene_xml() -> str:
+    """The MJCF text of ``scene_aero.xml``: ``scene.xml`` around ``aerobat_aero.xml``."""
+    text = model_path(scene=True).read_text()
+    if text.count('<include file="aerobat.xml"/>') != 1:
+        raise ValueError("scene.xml must include aerobat.xml exactly once")
+    text = text.replace('<include file="aerobat.xml"/>', '<include file="aerobat_aero.xml"/>')
+    return text.replace('<mujoco model="aerobat scene">', '<mujoco model="aerobat scene with air">', 1)
+
+
+def aero_instance(model: mujoco.MjModel) -> int:
+    """The id of the model's ``aerobat.strip_aero`` instance, or −1 if it has none."""
+    for body in ("wing_left", "wing_right"):
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if b >= 0 and model.body_plugin[b] >= 0:
+            return int(model.body_plugin[b])
+    return -1
+
+
+def load_aero_model(*, aero_model: str = "quasi-steady", n_strips: int = 16, wind=(-2.0, 0.0, 0.0),
+                    chord: float = 0.15, span: float = 0.15, density: float = 1.0) -> mujoco.MjModel:
+    """The bundled robot with the native aerodynamics plugin, configured as given.
+
+    Raises:
+        aerobat_mj.native.NativeUnavailableError: the plugin is not built (the message says why).
+        ValueError: MuJoCo refused the configuration (one line naming the key and value).
+    """
+    native.require()
+    xml = aero_model_xml(aero_model=aero_model, n_strips=n_strips, wind=wind, chord=chord, span=span,
+                         density=density)
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as err:
+        lines = [ln for ln in str(err).splitlines() if AERO_PLUGIN in ln]
+        raise ValueError(lines[-1] if lines else f"could not compile the aero model: {err}") from None
+    AerobatIndex(model)
+    return model
 
 
 def load_model(path: str | Path | None = None, *, scene: bool = False) -> mujoco.MjModel:

@@ -9,30 +9,40 @@ k2 = [t0 (s), d_p, d_m, d_e, d_f (degrees)], with T = 0.2 s, the closed-loop
 constraint θ̈_c = −120(θ − θ_r) − 120(θ̇ − θ̇_r) (+ θ̈_r feed-forward by default)
 and θ_r = gait + triangular offset.
 
-Every evaluation is appended to a JSON-lines log (flushed and fsync'd) before
-the optimiser sees it, so a run killed at any point, even by SIGKILL, resumes
-with ``resume=True`` by replaying the deterministic optimiser against the log:
-no evaluation is repeated or lost, and the result equals an uninterrupted run.
-A checkpoint JSON (best so far) is written atomically every iteration, and the
-result JSON at the end.  Units: s, rad; parameters in degrees where the paper
-gives them.
+Every evaluation is appended to a JSON-lines log (one ``write`` per line, then
+fsync) as soon as it finishes, so a run killed at any point, even by SIGKILL,
+resumes with ``resume=True`` by replaying the deterministic optimiser against
+the log: no logged evaluation is repeated, and the result equals an
+uninterrupted run.  A checkpoint JSON (best so far) is written atomically every
+iteration, and the result JSON at the end.
+
+Interrupts: while :func:`optimize` runs in the main thread, the first SIGINT or
+SIGTERM raises :class:`OptimizationInterrupted`; the process pool is then torn
+down without waiting on its workers (they ignore SIGINT and are killed), and
+further signals during that shutdown are recorded but do not interrupt it.
+Units: s, rad; parameters in degrees where the paper gives them.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
+import signal
+import threading
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
+from concurrent.futures import wait as _wait_futures
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output, json_default
+from ._atomic import atomic_output, create_new, json_default, write_all
 from .params import PAPER_K1_DEG
 
 __all__ = [
@@ -43,7 +53,9 @@ __all__ = [
     "EvaluationLog",
     "SerialEvaluator",
     "ProcessEvaluator",
+    "OptimizationInterrupted",
     "OptimizationResult",
+    "evaluation_log_path",
     "optimize",
     "DIVERGED_COST",
 ]
@@ -225,12 +237,126 @@ class PerchProblem:
 
 
 # --------------------------------------------------------------------------
+# interrupts: SIGINT/SIGTERM while optimize() runs
+# --------------------------------------------------------------------------
+
+class OptimizationInterrupted(KeyboardInterrupt):
+    """:func:`optimize` was stopped by SIGINT or SIGTERM; everything evaluated so far is in the log.
+
+    Attributes:
+        signum: the first signal received (``signal.SIGINT`` or ``signal.SIGTERM``).
+        log_path: the evaluation log, or None if the run had not created it yet.
+        n_logged: evaluations recorded in the log.
+        exit_code: the conventional shell status, 128 + signum (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(self, signum: int, log_path: Path | None = None, n_logged: int = 0) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+        self.log_path = log_path
+        self.n_logged = int(n_logged)
+
+    @property
+    def signal_name(self) -> str:
+        try:
+            return signal.Signals(self.signum).name
+        except ValueError:
+            return f"signal {self.signum}"
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        where = f"{self.n_logged} evaluations are saved in {self.log_path}; " if self.log_path else ""
+        return f"interrupted by {self.signal_name}; {where}run again with resume=True (--resume) to continue"
+
+
+class _InterruptGuard:
+    """SIGINT/SIGTERM handlers for the duration of one :func:`optimize` call (main thread only).
+
+    The first signal raises :class:`OptimizationInterrupted` where the main
+    thread is, unless it is inside :meth:`critical` (then it is raised when
+    that section ends).  After that, or after :meth:`hold`, signals are only
+    recorded, so the shutdown that follows cannot be interrupted into a
+    second blocking wait.  The previous handlers are restored on exit.
+    """
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._depth = 0
+        self._raised = False
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> _InterruptGuard:
+        global _ACTIVE_GUARD
+        if threading.current_thread() is threading.main_thread():
+            for s in self._SIGNALS:
+                if signal.getsignal(s) is not signal.SIG_IGN:  # e.g. SIGINT in a background job stays ignored
+                    self._old[s] = signal.signal(s, self._handler)
+            _ACTIVE_GUARD = self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        global _ACTIVE_GUARD
+        if _ACTIVE_GUARD is self:
+            _ACTIVE_GUARD = None
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+    def _handler(self, signum: int, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        if not (self._raised or self._depth):
+            self._raised = True
+            raise OptimizationInterrupted(signum)
+
+    def hold(self) -> None:
+        """From now on only record signals (used while shutting down)."""
+        self._raised = True
+
+    @contextlib.contextmanager
+    def critical(self) -> Iterator[None]:
+        """Defer a signal that arrives inside the block to its end."""
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+        if self.signum is not None and not self._raised and not self._depth:
+            self._raised = True
+            raise OptimizationInterrupted(self.signum)
+
+
+_ACTIVE_GUARD: _InterruptGuard | None = None
+
+
+def _critical():
+    """The active guard's :meth:`_InterruptGuard.critical` section (a no-op outside optimize())."""
+    g = _ACTIVE_GUARD
+    if g is None or threading.current_thread() is not threading.main_thread():
+        return contextlib.nullcontext()
+    return g.critical()
+
+
+# --------------------------------------------------------------------------
 # evaluation: serial, process pool; the batched evaluator lives in batch.py
 # --------------------------------------------------------------------------
 
 def _cost_worker(args):
     problem, x = args
     return problem.cost(x)
+
+
+def _worker_init() -> None:
+    """Pool initializer: a terminal's Ctrl-C reaches the whole process group, but only
+    the parent acts on it; SIGTERM gets its default action back (a forked worker
+    inherits the parent's handler), so a worker told to stop stops at once."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class SerialEvaluator:
@@ -251,22 +377,96 @@ class SerialEvaluator:
 
 
 class ProcessEvaluator:
-    """Evaluate parameter sets on a pool of worker processes (each runs :func:`simulate`)."""
+    """Evaluate parameter sets on a pool of worker processes (each runs :func:`simulate`).
+
+    Workers ignore SIGINT.  :meth:`close` waits for running evaluations;
+    :meth:`terminate` (used on interrupts and errors) does not: it cancels
+    what is pending and kills the workers, which hold nothing that needs
+    cleaning up (results reach the log through the parent only).
+    """
+
+    KILL_WAIT_S = 1.0
+    """Longest wait for killed workers and the pool's manager thread to finish, s."""
 
     def __init__(self, problem, workers: int | None = None) -> None:
         self.problem = problem
         self.workers = workers or os.cpu_count() or 1
-        self._pool = ProcessPoolExecutor(max_workers=self.workers)
+        self._pool: ProcessPoolExecutor | None = ProcessPoolExecutor(max_workers=self.workers,
+                                                                     initializer=_worker_init)
 
     def __call__(self, xs: Sequence[np.ndarray]) -> np.ndarray:
         return np.array(list(self.imap(xs)))
 
+    def _submit(self, xs: Sequence[np.ndarray]) -> list:
+        if self._pool is None:
+            raise RuntimeError("this ProcessEvaluator was closed; make a new one")
+        # no signal may land inside the executor's bookkeeping (e.g. between a fork and
+        # the record of the new worker): defer it to the end of the submissions
+        with _critical():
+            return [self._pool.submit(_cost_worker, (self.problem, np.asarray(x))) for x in xs]
+
     def imap(self, xs: Sequence[np.ndarray]):
         """Costs in order, each yielded as soon as it (and those before it) are done."""
-        yield from self._pool.map(_cost_worker, [(self.problem, np.asarray(x)) for x in xs])
+        futs = self._submit(xs)
+        try:
+            for f in futs:
+                yield self._result(f)
+        finally:
+            for f in futs:
+                f.cancel()
+
+    def imap_unordered(self, xs: Sequence[np.ndarray]):
+        """``(index, cost)`` pairs in the order the evaluations finish."""
+        futs = self._submit(xs)
+        index = {f: i for i, f in enumerate(futs)}
+        pending = set(futs)
+        try:
+            while pending:
+                done, pending = _wait_futures(pending, return_when=FIRST_COMPLETED)
+                for f in sorted(done, key=index.__getitem__):
+                    yield index[f], self._result(f)
+        finally:
+            for f in pending:
+                f.cancel()
+
+    @staticmethod
+    def _result(fut):
+        try:
+            return fut.result()
+        except BrokenProcessPool:
+            raise RuntimeError("a worker process died (killed, or out of memory); the evaluations "
+                               "finished so far are logged: run again with --resume (resume=True)") from None
 
     def close(self) -> None:
-        self._pool.shutdown(cancel_futures=True)
+        """Finish running evaluations, cancel pending ones, stop the workers."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def terminate(self) -> None:
+        """Stop now: cancel pending evaluations and kill the workers (waits at most ~2·KILL_WAIT_S)."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        manager = getattr(pool, "_executor_manager_thread", None)
+        # shutdown(wait=False) alone can leave the interpreter's exit waiting on busy
+        # workers (the pool's atexit hook joins its manager thread, which waits for them)
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.kill()
+        deadline = time.monotonic() + self.KILL_WAIT_S
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.join(max(0.0, deadline - time.monotonic()))
+        if manager is not None and manager.is_alive():
+            manager.join(self.KILL_WAIT_S)
+
+
+def evaluation_log_path(out: str | Path) -> Path:
+    """The evaluation log that belongs to the result file ``out``: ``out`` with suffix ``.evals.jsonl``."""
+    return Path(out).with_suffix(".evals.jsonl")
 
 
 class EvaluationLog:
@@ -274,7 +474,13 @@ class EvaluationLog:
 
     Line 1 is a header with the problem/optimiser fingerprint; each further
     line is ``{"x": [...], "cost": c}`` with x as exact float64 hex strings.
-    A torn last line (a kill mid-write) is ignored.
+    The header file is created atomically; each record is appended with one
+    ``write`` and fsync'd.  A line that does not parse (a torn last line, from
+    a kill in the middle of a write, or a damaged record) is dropped on
+    loading, which only means that point is evaluated again; a torn last line
+    is cut off before new records are appended.
+
+    ``resume=True`` with no log at ``path`` starts a new log (``resumed`` is then False).
     """
 
     def __init__(self, path: str | Path, fingerprint: dict, *, resume: bool) -> None:
@@ -282,20 +488,24 @@ class EvaluationLog:
         self.cache: dict[str, float] = {}
         self.settings = json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
         self.fingerprint = self._fingerprint(self.settings)
-        if self.path.exists():
+        self.n_dropped = 0
+        self.resumed = self.path.exists()
+        if self.resumed:
             if not resume:
                 raise FileExistsError(
-                    f"evaluation log {self.path} exists; pass resume=True (--resume) to continue that run, "
-                    f"or choose another output path")
+                    f"{self.path} exists; pass --resume (resume=True) to continue it, or choose a new --out")
             self._load()
         else:
             if not self.path.parent.is_dir():
                 raise FileNotFoundError(f"output directory {self.path.parent} does not exist; create it first")
-            with open(self.path, "w") as fh:
-                fh.write(json.dumps({"fingerprint": self.fingerprint, "settings": self.settings}) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-        self._fh = open(self.path, "a")
+            header = json.dumps({"fingerprint": self.fingerprint, "settings": self.settings}) + "\n"
+            try:
+                create_new(self.path, header.encode())
+            except FileExistsError:
+                raise FileExistsError(
+                    f"{self.path} exists; pass --resume (resume=True) to continue it, or choose a new --out"
+                ) from None
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_APPEND)
 
     @staticmethod
     def _fingerprint(settings: dict) -> str:
@@ -304,31 +514,64 @@ class EvaluationLog:
         return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()[:16]
 
     def _load(self) -> None:
-        with open(self.path) as fh:
-            lines = fh.read().split("\n")
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1  # bytes up to the last complete line
         try:
-            head = json.loads(lines[0])
-        except (json.JSONDecodeError, IndexError):
-            raise ValueError(f"{self.path} is not an aerobat evaluation log") from None
+            head = json.loads(data[:data.find(b"\n")] if end else b"")
+            if not isinstance(head, dict):
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"{self.path} is not an aerobat evaluation log (no header line); "
+                             f"choose a new --out, or delete it to start over") from None
         theirs = self._fingerprint(head.get("settings", {})) if "settings" in head else head.get("fingerprint")
         if theirs != self.fingerprint:
             raise ValueError(
                 f"{self.path} was written by a run with different settings (fingerprint "
                 f"{theirs} vs {self.fingerprint}); resume with the same problem and optimiser "
-                f"(only --max-iter may change)")
-        for ln in lines[1:]:
-            try:
-                rec = json.loads(ln)
-            except json.JSONDecodeError:
-                continue  # torn final line
-            self.cache[self._key(np.array([float.fromhex(h) for h in rec["x"]]))] = float(rec["cost"])
+                f"(only --max-iter may change), or choose a new --out")
+        lines = data[:end].split(b"\n")[1:-1]
+        tail = data[end:]
+        tail_rec = self._parse(tail) if tail.strip() else None
+        for ln in lines:
+            rec = self._parse(ln)
+            if rec is None:
+                self.n_dropped += 1
+            else:
+                self.cache[self._key(rec[0])] = rec[1]
+        if tail_rec is not None:  # a whole record missing only its newline
+            self.cache[self._key(tail_rec[0])] = tail_rec[1]
+            with open(self.path, "ab") as fh:
+                fh.write(b"\n")
+        elif tail:  # a torn last line: cut it off, or the next record would be glued to it
+            self.n_dropped += 1
+            os.truncate(self.path, end)
+
+    @staticmethod
+    def _parse(line: bytes) -> tuple[np.ndarray, float] | None:
+        try:
+            rec = json.loads(line)
+            x = np.array([float.fromhex(h) for h in rec["x"]], dtype=np.float64)
+            return x, float(rec["cost"])
+        except (ValueError, KeyError, TypeError):
+            return None
 
     @staticmethod
     def _key(x: np.ndarray) -> str:
         return np.ascontiguousarray(x, dtype=np.float64).tobytes().hex()
 
+    def _append(self, x: np.ndarray, cost: float) -> None:
+        if self._fd is None:
+            raise RuntimeError(f"evaluation log {self.path} is closed")
+        line = json.dumps({"x": [v.hex() for v in x.tolist()], "cost": cost}) + "\n"
+        write_all(self._fd, line.encode())
+        os.fsync(self._fd)
+
     def evaluate(self, xs: Sequence[np.ndarray], evaluator: Callable) -> tuple[np.ndarray, int]:
         """Costs of ``xs``: cached ones from the log, the rest computed and logged.
+
+        An evaluator with ``imap_unordered(xs)`` (``(index, cost)`` as each
+        finishes) or ``imap(xs)`` (costs in order) has each result logged as it
+        arrives, so an interruption loses nothing already computed.
 
         Returns (costs, number newly computed).
         """
@@ -343,20 +586,29 @@ class EvaluationLog:
                 todo.append(i)
         if todo:
             pts = [xs[i] for i in todo]
-            # evaluators with imap() yield results as they finish: each is logged at once,
-            # so an interruption loses nothing that was already computed
-            stream = evaluator.imap(pts) if hasattr(evaluator, "imap") else iter(np.asarray(evaluator(pts), float))
-            for i, c in zip(todo, stream, strict=False):
+            if hasattr(evaluator, "imap_unordered"):
+                stream = evaluator.imap_unordered(pts)
+            elif hasattr(evaluator, "imap"):
+                stream = enumerate(evaluator.imap(pts))
+            else:
+                stream = enumerate(np.asarray(evaluator(pts), float))
+            n = 0
+            for j, c in stream:
+                i = todo[j]
                 c = float(c) if math.isfinite(c) else DIVERGED_COST
-                costs[i] = c
-                self.cache[self._key(xs[i])] = c
-                self._fh.write(json.dumps({"x": [v.hex() for v in xs[i].tolist()], "cost": c}) + "\n")
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
+                with _critical():  # a signal here waits until the result is in the cache and the log
+                    costs[i] = c
+                    self.cache[self._key(xs[i])] = c
+                    self._append(xs[i], c)
+                n += 1
+            if n != len(todo):
+                raise RuntimeError(f"the evaluator returned {n} costs for {len(todo)} points")
         return costs, len(todo)
 
     def close(self) -> None:
-        self._fh.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 @dataclass
@@ -414,7 +666,8 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
             as one batch).
         out: result JSON path; its folder must exist.
         resume: continue the run recorded in ``out``.evals.jsonl (only ``max_iter``
-            may differ, to extend or cut short a run).
+            may differ, to extend or cut short a run); with no log there, a new
+            run starts (the command line refuses that case instead).
         max_iter: optimiser iterations (CMA-ES generations / trust-constr iterations).
         evaluator: maps a list of parameter vectors to costs (default: a process
             pool over :meth:`problem.cost`, or ``aerobat_mj.batch`` when given).
@@ -423,6 +676,12 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
         popsize: CMA-ES population (default: the library's 4 + 3 ln n).
         seed: CMA-ES seed (runs are deterministic given it).
         fd_step: finite-difference step, as a fraction of each bound's width.
+
+    Raises:
+        OptimizationInterrupted: SIGINT or SIGTERM arrived (handled only when
+            called from the main thread); the log holds every finished
+            evaluation, the workers are stopped, and ``resume=True`` continues.
+        FileExistsError: the log exists and ``resume`` is False.
     """
     if method not in ("cmaes", "trust-constr"):
         raise ValueError(f"method must be 'cmaes' or 'trust-constr', got {method!r}")
@@ -441,9 +700,39 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
         raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first")
     settings = {"problem": _problem_settings(problem), "method": method, "max_iter": max_iter,
                 "x0": start.tolist(), "sigma0": sigma0, "popsize": popsize, "seed": seed, "fd_step": fd_step}
-    evlog = EvaluationLog(out.with_suffix(".evals.jsonl"), settings, resume=resume)
-    own = evaluator is None
-    ev = evaluator if evaluator is not None else ProcessEvaluator(problem, workers)
+    log_file = evaluation_log_path(out)
+    held: dict = {}  # what to release if the run fails: "log", and "pool" if we made one
+    with _InterruptGuard() as guard:
+        try:
+            held["log"] = EvaluationLog(log_file, settings, resume=resume)
+            return _run(problem, method, out, settings, held, evaluator, workers, start, lo, hi, sigma0,
+                        popsize, seed, max_iter, fd_step, progress, log)
+        except BaseException as exc:
+            guard.hold()  # from here on signals are only recorded: the shutdown below must finish
+            if "pool" in held:
+                held["pool"].terminate()  # do not wait on busy workers
+            evlog = held.get("log")
+            if evlog is not None:
+                evlog.close()
+            where = (log_file, len(evlog.cache)) if evlog is not None else (None, 0)
+            if isinstance(exc, OptimizationInterrupted):
+                exc.log_path, exc.n_logged = where
+                raise
+            if guard.signum is None:
+                raise
+            # e.g. the pool broke because the same signal also reached its workers
+            raise OptimizationInterrupted(guard.signum, *where) from exc
+
+
+def _run(problem, method, out, settings, held, evaluator, workers, start, lo, hi, sigma0, popsize, seed,
+         max_iter, fd_step, progress, log) -> OptimizationResult:
+    """The body of :func:`optimize`, inside its interrupt guard.
+
+    On success it closes the log and the pool it made; on failure the caller
+    releases what ``held`` records.
+    """
+    evlog = held["log"]
+    n = lo.size
     width = hi - lo
     to_x = lambda u: lo + np.clip(u, 0.0, 1.0) * width  # noqa: E731
     u0 = (start - lo) / width
@@ -484,6 +773,10 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
             else:
                 log(msg)
 
+    if evaluator is None:
+        ev = held["pool"] = ProcessEvaluator(problem, workers)
+    else:
+        ev = evaluator
     try:
         cost0 = float(evaluate([u0])[0])
         if method == "cmaes":
@@ -493,9 +786,9 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
     finally:
         if bar is not None:
             bar.close()
-        evlog.close()
-        if own:
-            ev.close()
+    evlog.close()
+    if evaluator is None:
+        ev.close()
     result = OptimizationResult(
         problem=problem.kind, method=method, x=best["x"].tolist(), cost=best["cost"], x0=start.tolist(),
         cost0=cost0, n_evaluations=counters["evals"], n_computed=counters["computed"],

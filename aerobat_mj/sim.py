@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import math
 import time as _time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,6 +27,7 @@ import mujoco
 import numpy as np
 
 from . import aero as _aero
+from . import native
 from .constraint import (
     DEFAULT_BANDWIDTH_HZ,
     ClosedLoopTarget,
@@ -34,8 +37,8 @@ from .constraint import (
     pd_gains,
     set_pd_gains,
 )
-from .gait import FlappingGait
-from .model import AerobatIndex, load_model
+from .gait import FlappingGait, PerchingGait
+from .model import AerobatIndex, aero_instance, load_aero_model, load_model
 from .momentum import momentum_matrices
 from .params import PAPER
 from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
@@ -46,7 +49,16 @@ __all__ = [
     "DEFAULT_PD_INTEGRATOR",
     "DEFAULT_PD_TIMESTEP",
     "SimulationDiverged",
+    "MAX_VALIDATED_TIMESTEP",
+    "max_validated_timestep",
+    "FLAP_RATE_PAPER",
+    "WING_REACH",
+    "SPEED_SAFETY",
+    "DivergenceGuard",
+    "GUARD_INTERVAL",
     "SimConfig",
+    "AERO_BACKENDS",
+    "resolve_aero_backend",
     "simulate",
     "initial_state",
     "prepare_model",
@@ -72,11 +84,168 @@ _INTEGRATORS = {
 
 
 class SimulationDiverged(RuntimeError):
-    """The simulation produced NaN/inf or a MuJoCo warning; ``time`` is when (s)."""
+    """The simulation produced NaN/inf, a MuJoCo warning, or a physically impossible speed
+    (:class:`DivergenceGuard`); ``time`` is when (s)."""
 
     def __init__(self, message: str, time: float) -> None:
         super().__init__(message)
         self.time = time
+
+
+MAX_VALIDATED_TIMESTEP: dict[tuple[str, str], float] = {
+    ("exact", "RK4"): 1e-3,
+    ("pd", "implicitfast"): 2e-4,
+    ("pd", "implicit"): 2e-4,
+}
+"""The largest step, s, that the convergence studies validate, per (constraint, integrator).
+
+* exact + RK4: 1 ms (``scripts/convergence.py``, docs/convergence.json,
+  docs/REPRODUCTION.md §2: 0.9 mm position and 9e-4 quaternion error after
+  0.5 s against a 25-µs reference; the largest step studied).
+* pd + implicitfast: 0.2 ms (docs/BATCH.md §3 and §6: first order, the 2-s cost
+  15 % from its dt → 0 limit and gait ranking ρ ≈ 0.91, "will do for a coarse
+  first search"; 0.5 and 1 ms are "not usable").
+* pd + implicit: 0.2 ms (docs/BATCH.md §3 and §6: ranking ρ ≈ 0.84 with the
+  same best gait; nothing larger was validated).
+
+Every other pair was either never studied (exact + euler/implicit/implicitfast)
+or diverges at every step studied (pd + RK4, pd + euler: docs/BATCH.md §1), so
+no step of it is validated.  :func:`simulate` refuses a step beyond the entry
+unless called with ``allow_unvalidated_timestep=True``, which warns instead.
+"""
+
+
+def max_validated_timestep(constraint: str, integrator: str) -> float | None:
+    """The largest validated step (s) of :data:`MAX_VALIDATED_TIMESTEP`, or None if no step is validated."""
+    return MAX_VALIDATED_TIMESTEP.get((constraint, integrator))
+
+
+# ----------------------------------------------------------------------------
+# Divergence by physical bounds
+# ----------------------------------------------------------------------------
+
+def _flap_rate(gait) -> float:
+    """Σ_j max|θ̇_j| of one wing, rad/s: Σ|A_j|·2πf (+ Σ|d_j|/T of a perching offset); 0 if unknown."""
+    if isinstance(gait, ClosedLoopTarget):
+        return _flap_rate(gait.reference)
+    if isinstance(gait, PerchingGait):
+        return _flap_rate(gait.base) + float(np.sum(np.abs(gait.offset.d))) / gait.offset.T
+    if isinstance(gait, FlappingGait):
+        return float(np.sum(np.abs(gait.amplitude))) * 2.0 * math.pi * gait.frequency_hz
+    return 0.0
+
+
+FLAP_RATE_PAPER = _flap_rate(FlappingGait.paper())
+"""Σ_j A_j·2πΩ of the paper's gait (eq. optimized_parameters), rad/s: ≈ 130 rad/s.
+
+An upper bound on the angular rate of a wing relative to the torso, since the
+four hinge rates of one wing are each at most A_j·2πΩ and angular velocities
+of a chain add."""
+WING_REACH = float(np.linalg.norm(PAPER.l1) + np.linalg.norm(PAPER.l2)
+                   + math.hypot(PAPER.wing_chord, PAPER.wing_span))
+"""|l1| + |l2| + √(w_c² + w_r²), m: ≈ 0.297 m, the farthest point of a wing
+plate from the torso origin (shoulder offset + arm + the plate's diagonal)."""
+SPEED_SAFETY = 3.0
+"""Safety factor on the flapping speed bound (dimensionless).
+
+The hinges move any point of the robot relative to the torso frame at most at
+FLAP_RATE·WING_REACH (≈ 39 m/s for the paper's gait), and the centre of mass is
+a mass average of those points.  The torso's own rotation (its reaction spin,
+up to ≈ 380 rad/s with the light 5-g torso) adds to the bodies' speeds, so
+this is a heuristic bound, not a proof: the paper's gait, 2 s, both aero
+readings, exact or PD, reaches 6–8 % of 3× it (≈ 9 m/s, the torso origin
+relative to the CoM; ``traj.meta["divergence_guard"]``).  The optimiser's
+largest amplitudes (optimize.GAIT_BOUNDS_DEG) are 1.5× the paper's, and a
+larger gait raises the bound with its own Σ max|θ̇_j|; a numerically exploding
+run (10²–10⁷ m/s) exceeds it by far."""
+
+GUARD_INTERVAL = 1e-3
+"""Simulated time between two :class:`DivergenceGuard` checks in :func:`simulate`, s (every step when
+the step is longer; always at the last sample).  A check costs ≈ 10–40 µs, 1–4 % of a 0.2-ms RK4
+step with aero; a run that blows up does so over many steps, and the NaN check runs every step."""
+
+
+class DivergenceGuard:
+    """Physical bounds that no sound run of the Aerobat exceeds, checked every :data:`GUARD_INTERVAL`.
+
+    With V = SPEED_SAFETY · WING_REACH · max(FLAP_RATE_PAPER, the gait's Σ max|θ̇_j|)
+    (m/s; see the constants), g = |gravity| and the air velocity v_air:
+
+    1. relative speed: the torso origin's and every subtree CoM's speed relative
+       to the system CoM is ≤ V (the flapping moves the bodies about their
+       common CoM at most at the wing-tip speed, times the safety factor);
+    2. CoM speed: |v_c(t)| ≤ |v_c(0)| + |v_air| + V + g·t (gravity adds at most
+       g·t; the air can at most drag the CoM towards v_air, and the flapping
+       propel it at the speed of its wings);
+    3. CoM displacement: |p_c(t) − p_c(0)| ≤ (|v_c(0)| + |v_air| + V)·t + ½·g·t²,
+       the time integral of 2 (this catches a step that jumps far between two
+       admissible velocities).
+
+    A violated bound raises :class:`SimulationDiverged` naming the quantity,
+    the value, the bound and the time.  The peak ratios value/bound of a run
+    are kept in ``peaks`` (all < 1 on a run that passed).
+
+    Args:
+        gait: the run's gait (its amplitudes raise V above the paper's when larger).
+        com_pos0, com_vel0: the system CoM at t0, world frame, m and m/s.
+        wind: air velocity, world frame, m/s.
+        gravity: |g|, m/s².
+        t0: start time, s.
+        hint: appended to the message (the fix).
+    """
+
+    def __init__(self, gait, com_pos0, com_vel0, wind, gravity: float, t0: float = 0.0, hint: str = "") -> None:
+        self.speed_limit = SPEED_SAFETY * WING_REACH * max(FLAP_RATE_PAPER, _flap_rate(gait))
+        self.g = float(gravity)
+        self.t0 = float(t0)
+        self.p0 = np.array(com_pos0, dtype=float)
+        v0 = float(np.linalg.norm(com_vel0))
+        self.v_base = v0 + float(np.linalg.norm(wind)) + self.speed_limit
+        self.hint = hint
+        self.peaks = {"relative_speed": 0.0, "com_speed": 0.0, "com_displacement": 0.0}
+
+    def check(self, t: float, torso_vel, subtree_linvel, com_pos, com_vel) -> None:
+        """Raise :class:`SimulationDiverged` if a bound is exceeded at time ``t`` (s).
+
+        Args: torso_vel (3,) the free joint's linear velocity, m/s;
+        subtree_linvel (nbody, 3) MuJoCo's subtree CoM velocities (after
+        ``mj_subtreeVel``), m/s; com_pos (3,), com_vel (3,) the system CoM, m, m/s.
+        """
+        tau = t - self.t0
+        rel = subtree_linvel - com_vel
+        tv = torso_vel - com_vel
+        r2b, r2t = float((rel * rel).sum(axis=1).max()), float(np.dot(tv, tv))
+        r2 = r2t if (r2t > r2b or r2t != r2t) else r2b  # NaN wins
+        c2 = float(np.dot(com_vel, com_vel))
+        dp = com_pos - self.p0
+        p2 = float(np.dot(dp, dp))
+        vlim = self.v_base + self.g * tau
+        plim = self.v_base * tau + 0.5 * self.g * tau * tau
+        pk = self.peaks
+        ok = (r2 <= self.speed_limit ** 2) and (c2 <= vlim * vlim) and (p2 <= plim * plim)
+        if ok:  # the cheap path of every sample: only the running peaks
+            q = math.sqrt(r2) / self.speed_limit
+            if q > pk["relative_speed"]:
+                pk["relative_speed"] = q
+            q = math.sqrt(c2) / vlim
+            if q > pk["com_speed"]:
+                pk["com_speed"] = q
+            if plim > 0.0:
+                q = math.sqrt(p2) / plim
+                if q > pk["com_displacement"]:
+                    pk["com_displacement"] = q
+            return
+        checks = (
+            ("a body's speed relative to the centre of mass", r2, self.speed_limit, "m/s",
+             "the flapping's wing-tip speed bound"),
+            ("the centre-of-mass speed", c2, vlim, "m/s", "initial speed + wind + flapping + free fall g·t"),
+            ("the centre-of-mass displacement", p2, plim, "m", "the distance the CoM speed bound allows"),
+        )
+        for what, value2, limit, unit, why in checks:
+            if not value2 <= limit * limit:  # also catches NaN
+                raise SimulationDiverged(
+                    f"simulation diverged at t = {t:.6f} s: {what} is {math.sqrt(value2):.3g} {unit}, beyond "
+                    f"the {limit:.3g} {unit} any gait can produce ({why}); {self.hint}", float(t))
 
 
 @dataclass(frozen=True)
@@ -92,10 +261,13 @@ class SimConfig:
     n_strips: int
     aero_update: str
     bandwidth_hz: float
+    timestep_validated: bool = True
 
     @staticmethod
     def make(duration, constraint, aero, wind, timestep, integrator, n_strips, aero_update,
-             bandwidth_hz) -> SimConfig:
+             bandwidth_hz, allow_unvalidated_timestep: bool = False) -> SimConfig:
+        """Validate the settings; a step beyond :data:`MAX_VALIDATED_TIMESTEP` raises ValueError
+        unless ``allow_unvalidated_timestep`` (then a UserWarning)."""
         if not (isinstance(duration, (int, float)) and np.isfinite(duration) and duration > 0):
             raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
         if constraint not in ("exact", "pd"):
@@ -118,8 +290,83 @@ class SimConfig:
         n = _aero._check_strips(n_strips)
         if not (np.isfinite(bandwidth_hz) and bandwidth_hz > 0):
             raise ValueError(f"bandwidth_hz must be positive, got {bandwidth_hz!r}")
+        validated = _check_validated_step(constraint, integ, float(ts), allow_unvalidated_timestep)
         return SimConfig(float(duration), constraint, aero, tuple(w.tolist()), float(ts), integ, n,
-                         aero_update, float(bandwidth_hz))
+                         aero_update, float(bandwidth_hz), validated)
+
+
+def _check_validated_step(constraint: str, integrator: str, ts: float, allow: bool) -> bool:
+    """True if ``ts`` (s) is validated for (constraint, integrator); else raise, or warn if ``allow``."""
+    limit = max_validated_timestep(constraint, integrator)
+    if limit is not None and ts <= limit * (1.0 + 1e-9):
+        return True
+    known = ", ".join(f"{i} ≤ {v:g} s" for (c, i), v in MAX_VALIDATED_TIMESTEP.items() if c == constraint)
+    if limit is None:
+        what = (f"integrator {integrator!r} has no validated timestep with constraint {constraint!r} "
+                f"(validated: {known}; see sim.MAX_VALIDATED_TIMESTEP)")
+        fix = f"use one of those, or pass allow_unvalidated_timestep=True to run {ts:g} s anyway"
+    else:
+        what = (f"timestep {ts:g} s is beyond the largest validated for integrator {integrator!r} with "
+                f"constraint {constraint!r}: {limit:g} s (see sim.MAX_VALIDATED_TIMESTEP)")
+        fix = f"use timestep <= {limit:g}, or pass allow_unvalidated_timestep=True to run it anyway"
+    if not allow:
+        raise ValueError(f"{what}; {fix}")
+    warnings.warn(f"{what}: the result is not checked against a converged run", UserWarning, stacklevel=4)
+    return False
+
+
+AERO_BACKENDS = ("plugin", "python")
+"""Where the aerodynamics run: ``"plugin"``, the native MuJoCo engine plugin ``aerobat.strip_aero``
+inside the model (the default wherever it is built), or ``"python"``, the readable reference
+(:class:`aerobat_mj.aero.AeroForce` through MuJoCo's process-global control callback)."""
+
+
+def resolve_aero_backend(requested: str | None, cfg: SimConfig, model: mujoco.MjModel | None) -> str:
+    """The aerodynamics backend a run uses: ``"plugin"``, ``"python"`` or ``"none"`` (no air).
+
+    ``requested=None`` picks the plugin when it is built and the run can use it (the bundled
+    model, or a model that carries the plugin; ``aero_update="stage"``), else the Python path,
+    after a one-line notice if the plugin is not built.
+
+    Raises:
+        ValueError: an unknown backend, or a combination that would count the air twice or not
+            at all (a model that carries the plugin with ``aero=None`` or ``aero_backend="python"``).
+        aerobat_mj.native.NativeUnavailableError: ``"plugin"`` asked for but not built.
+    """
+    if requested not in (None, *AERO_BACKENDS):
+        raise ValueError(f"aero_backend must be one of {AERO_BACKENDS} or None, got {requested!r}")
+    carries = model is not None and aero_instance(model) >= 0
+    if cfg.aero is None:
+        if carries:
+            raise ValueError("the model carries the aerobat.strip_aero plugin but aero=None: pass the plain "
+                             "model (models/aerobat.xml) for a run without air")
+        return "none"
+    if carries:
+        if requested == "python":
+            raise ValueError("the model carries the aerobat.strip_aero plugin, so aero_backend='python' would "
+                             "apply the air twice: pass the plain model, or aero_backend='plugin'")
+        if cfg.aero_update != "stage":
+            raise ValueError("aero_update='step' exists only in the Python path; pass the plain model")
+        return "plugin"
+    if requested == "python":
+        return "python"
+    if cfg.aero_update != "stage" or model is not None:
+        if requested == "plugin":
+            raise ValueError("aero_backend='plugin' needs aero_update='stage' and the bundled model "
+                             "(model=None) or a model carrying the plugin (models/aerobat_aero.xml)")
+        return "python"
+    if native.available():
+        return "plugin"
+    if requested == "plugin":
+        native.require()
+    native.notice_once()
+    return "python"
+
+
+@functools.lru_cache(maxsize=8)
+def _aero_base_model(aero_model: str, n_strips: int) -> mujoco.MjModel:
+    """The bundled robot with the plugin configured so (compiled once; callers copy it)."""
+    return load_aero_model(aero_model=aero_model, n_strips=n_strips)
 
 
 def prepare_model(base: mujoco.MjModel | None, cfg: SimConfig):
@@ -205,7 +452,8 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
              wind=tuple(PAPER.wind), timestep: float | None = None, integrator: str | None = None,
              initial=None, n_strips: int | None = None, aero_update: str = "stage",
              bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, model: mujoco.MjModel | None = None,
-             progress: Callable[[float], None] | None = None) -> Trajectory:
+             progress: Callable[[float], None] | None = None,
+             allow_unvalidated_timestep: bool = False, aero_backend: str | None = None) -> Trajectory:
     """Simulate Aerobat following ``gait`` and return its :class:`Trajectory`.
 
     Args:
@@ -228,25 +476,44 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         bandwidth_hz: PD servo bandwidth (PD mode only), Hz.
         model: an Aerobat ``MjModel`` (default: the bundled one; it is copied,
             never modified).
-        progress: called with the simulated time after each step.
+        progress: called with the simulated time after each step.  It may run
+            other MuJoCo models: the run's callback acts on its own model and
+            data only.
+        allow_unvalidated_timestep: run a step beyond
+            :data:`MAX_VALIDATED_TIMESTEP` for the chosen constraint and
+            integrator with a ``UserWarning`` instead of refusing it.
+        aero_backend: ``"plugin"`` (the native engine plugin inside the model),
+            ``"python"`` (the reference callback) or None: the plugin wherever
+            it is built and usable (see :func:`resolve_aero_backend`).  Both
+            compute the same strip integral; tests/test_plugin.py holds them to
+            round-off.  The recorded wing wrenches are the same in both.
 
     Returns:
         A :class:`Trajectory` sampled at t = 0 and after every step.
 
     Raises:
-        ValueError: a bad argument (the message names it).
-        SimulationDiverged: NaN/inf or a MuJoCo warning, with the time.
+        ValueError: a bad argument (the message names it), including a
+            timestep beyond the validated one.
+        SimulationDiverged: NaN/inf, a MuJoCo warning, or a speed or CoM
+            displacement beyond :class:`DivergenceGuard`'s physical bounds, with the time.
         aerobat_mj.aero.CallbackBusyError: another simulation holds MuJoCo's callback.
     """
     gait = FlappingGait.paper() if gait is None else gait
     if not callable(gait):
         raise ValueError(f"gait must be callable as gait(t) -> (θ, θ̇, θ̈), got {type(gait).__name__}")
     cfg = SimConfig.make(duration, constraint, aero, wind, timestep, integrator, n_strips, aero_update,
-                         bandwidth_hz)
+                         bandwidth_hz, allow_unvalidated_timestep)
     _aero.ensure_callback_free()  # before load_model: MuJoCo runs the callback while compiling
-    m, kp, kv, inertia = prepare_model(model, cfg)
+    backend = resolve_aero_backend(aero_backend, cfg, model)
+    base = model
+    if backend == "plugin" and model is None:
+        base = _aero_base_model(cfg.aero, cfg.n_strips)
+    m, kp, kv, inertia = prepare_model(base, cfg)
     ix = AerobatIndex(m)
     d = mujoco.MjData(m)
+    if backend == "plugin":
+        adr = m.plugin_stateadr[aero_instance(m)]
+        d.plugin_state[adr:adr + 3] = cfg.wind  # the plugin's wind is its per-simulation state
     qpos0, qvel0 = initial_state(m, gait, initial)
     d.qpos[:], d.qvel[:] = qpos0, qvel0
     n_steps = int(round(cfg.duration / cfg.timestep))
@@ -256,7 +523,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
                  if cfg.aero else None)
     exact = ExactConstraint(m, gait) if cfg.constraint == "exact" else None
     hooks = []
-    if aero_hook is not None and cfg.aero_update == "stage":
+    if backend == "python" and cfg.aero_update == "stage":
         hooks.append(aero_hook)
     if exact is not None:
         hooks.append(exact)
@@ -283,6 +550,15 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     }[cfg.integrator]
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
     wall0 = _time.perf_counter()
+    limit = max_validated_timestep(cfg.constraint, cfg.integrator)
+    if limit is not None:
+        hint = f"try a smaller timestep (largest validated for {cfg.integrator}: {limit:g} s)"
+    else:
+        ok = [f"{i!r} (≤ {v:g} s)" for (c, i), v in MAX_VALIDATED_TIMESTEP.items() if c == cfg.constraint]
+        hint = f"try integrator {' or '.join(ok)}, or a smaller timestep"
+    guard: DivergenceGuard | None = None
+    lin = slice(ix.free_dof.start, ix.free_dof.start + 3)  # the free joint's linear velocity
+    guard_every = max(1, int(GUARD_INTERVAL / dt + 1e-9))
 
     def set_step_inputs(t: float) -> None:
         if cfg.constraint == "pd":
@@ -303,11 +579,19 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         rec_com[i] = d.subtree_com[torso]
         rec_comv[i] = d.subtree_linvel[torso]
         rec_torque[i] = exact.lam if exact is not None else d.actuator_force[act]
-        if aero_hook is not None:
+        if backend == "plugin":
+            rec_af[i], rec_at[i] = aero_hook.measure(m, d)
+        elif aero_hook is not None:
             rec_af[i], rec_at[i] = aero_hook.force, aero_hook.torque
+        nonlocal guard
+        if guard is None:
+            guard = DivergenceGuard(gait, rec_com[0], rec_comv[0], cfg.wind, float(np.linalg.norm(m.opt.gravity)),
+                                    t0=float(rec_time[0]), hint=hint)
+        if i % guard_every == 0 or i == n_steps:
+            guard.check(float(d.time), d.qvel[lin], d.subtree_linvel, rec_com[i], rec_comv[i])
 
     _check_finite(d, warn0)
-    with _aero.control_callback(*hooks) if hooks else contextlib.nullcontext():
+    with _aero.control_callback(*hooks, model=m, data=d) if hooks else contextlib.nullcontext():
         for i in range(n_steps + 1):
             set_step_inputs(d.time)
             mujoco.mj_forward(m, d)
@@ -331,9 +615,12 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         "integrator": cfg.integrator,
         "n_strips": cfg.n_strips,
         "aero_update": cfg.aero_update,
+        "aero_backend": backend,
         "initial": initial if isinstance(initial, str) or initial is None else "given",
         "wall_time_s": _time.perf_counter() - wall0,
         "mujoco": mujoco.__version__,
+        "timestep_validated": cfg.timestep_validated,
+        "divergence_guard": {"speed_limit_m_s": guard.speed_limit, "peak_ratios": dict(guard.peaks)},
     }
     if cfg.constraint == "pd":
         meta["pd"] = {"bandwidth_hz": cfg.bandwidth_hz, "kp": kp.tolist(), "kv": kv.tolist()}

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output, json_default
+from ._atomic import atomic_output, check_output_path, json_default
 
 __all__ = ["Trajectory", "euler_zyx", "euler_zyx_continuous", "quat_to_mat"]
 
@@ -138,12 +140,13 @@ class Trajectory:
         return c
 
     def save(self, path: str | Path) -> Path:
-        """Write a compressed ``.npz`` atomically (temporary name, then rename)."""
-        p = Path(path)
-        if p.suffix != ".npz":
-            p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
-        if not p.parent.exists():
-            raise FileNotFoundError(f"output directory {p.parent} does not exist; create it first")
+        """Write a compressed ``.npz`` atomically (temporary name, then rename).
+
+        Raises:
+            ValueError: ``path`` does not end in ``.npz`` (it is not renamed silently).
+            FileNotFoundError: its directory does not exist.
+        """
+        p = check_output_path(path, (".npz",))
         arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
         with atomic_output(p) as tmp, open(tmp, "wb") as fh:
             np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=json_default)), **arrays)
@@ -151,18 +154,90 @@ class Trajectory:
 
     @classmethod
     def load(cls, path: str | Path) -> Trajectory:
-        """Read a trajectory written by :meth:`save`."""
+        """Read a trajectory written by :meth:`save`, checking every array.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: not a readable ``.npz`` (truncated, a renamed ``.npy``,
+                pickled objects), or a field is missing or has the wrong dtype or
+                shape (the message names the file and the field).
+        """
         p = Path(path)
+        if p.is_dir():
+            raise ValueError(f"{p}: is a directory, expected a trajectory .npz file")
         if not p.is_file():
             raise FileNotFoundError(f"trajectory file not found: {p}")
+        what = "not an aerobat trajectory file (a .npz written by Trajectory.save / aerobat simulate --out)"
         try:
-            with np.load(p, allow_pickle=False) as z:
-                kw = {f.name: z[f.name] for f in fields(cls) if f.name != "meta"}
-                meta = json.loads(str(z["meta"]))
-        except KeyError as err:
-            raise ValueError(f"{p} is not an aerobat trajectory file: it lacks the field {err}") from None
-        except (ValueError, OSError):
-            raise ValueError(f"{p} is not an aerobat trajectory file (a .npz written by "
-                             f"Trajectory.save / aerobat simulate --out)") from None
-        return cls(meta=meta, **kw)
+            z = np.load(p, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error):
+            raise ValueError(f"{p}: {what}") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError(f"{p}: {what}; it holds a single {type(z).__name__}, not an .npz archive")
+        with z:
+            missing = [n for n in (*_FIELD_SHAPES, "meta") if n not in z.files]
+            if missing:
+                raise ValueError(f"{p}: {what}: it lacks the field{'s' if len(missing) > 1 else ''} "
+                                 f"{', '.join(missing)}")
+            try:
+                arrays = {n: z[n] for n in (*_FIELD_SHAPES, "meta")}
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+                raise ValueError(f"{p}: {what}: damaged or unreadable field ({type(err).__name__}: {err})") from None
+        kw = _check_arrays(p, arrays)
+        return cls(meta=_check_meta(p, arrays["meta"]), **kw)
 
+
+_FIELD_SHAPES: dict[str, tuple[int, ...]] = {
+    "time": (),
+    "qpos": (15,),
+    "qvel": (14,),
+    "joints": (8,),
+    "joint_rates": (8,),
+    "target": (8,),
+    "omega_body": (3,),
+    "euler": (3,),
+    "angular_momentum": (3,),
+    "com_pos": (3,),
+    "com_vel": (3,),
+    "torque": (8,),
+    "aero_force": (2, 3),
+    "aero_torque": (2, 3),
+}
+"""Trailing shape of every array of a :class:`Trajectory` (all lead with N samples)."""
+
+
+def _check_arrays(p: Path, arrays: dict) -> dict[str, np.ndarray]:
+    """The arrays as float64, after checking dtype, shape and a common N; ValueError naming the field."""
+    out: dict[str, np.ndarray] = {}
+    n = None
+    for name, tail in _FIELD_SHAPES.items():
+        a = arrays[name]
+        if a.dtype.kind != "f":
+            raise ValueError(f"{p}: field '{name}' has dtype {a.dtype}, expected floating point numbers")
+        if a.ndim != 1 + len(tail) or tuple(a.shape[1:]) != tail:
+            raise ValueError(f"{p}: field '{name}' has shape {a.shape}, expected (N, {', '.join(map(str, tail))})"
+                             if tail else f"{p}: field '{name}' has shape {a.shape}, expected (N,)")
+        if n is None:
+            n = a.shape[0]
+            if n < 1:
+                raise ValueError(f"{p}: field 'time' is empty, expected at least one sample")
+        elif a.shape[0] != n:
+            raise ValueError(f"{p}: field '{name}' has {a.shape[0]} samples but 'time' has {n}")
+        out[name] = np.asarray(a, dtype=float)
+    t = out["time"]
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError(f"{p}: field 'time' must be finite and strictly increasing")
+    return out
+
+
+def _check_meta(p: Path, meta: np.ndarray) -> dict:
+    if meta.shape != () or meta.dtype.kind not in "US":
+        raise ValueError(f"{p}: field 'meta' must be a JSON string, got an array of dtype {meta.dtype} "
+                         f"and shape {meta.shape}")
+    try:
+        d = json.loads(str(meta))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{p}: field 'meta' is not JSON ({err.msg})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: field 'meta' must be a JSON object, got a {type(d).__name__}")
+    return d

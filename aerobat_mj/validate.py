@@ -29,7 +29,7 @@ from .params import PAPER
 from .sim import simulate
 from .trajectory import quat_to_mat
 
-__all__ = ["TOLERANCES", "ValidationReport", "validate", "paper_order_permutation", "to_reference_state"]
+__all__ = ["TOLERANCES", "COST_REL_TOLERANCE", "cost_tolerance", "ValidationReport", "validate", "paper_order_permutation", "to_reference_state"]
 
 TOLERANCES = {
     "M_rel": 1e-10,
@@ -41,6 +41,21 @@ TOLERANCES = {
     "momentum_rel": 1e-5,
 }
 """Pass/fail limits for :func:`validate` (the short-horizon trajectory ones apply over ≤ 0.3 s)."""
+
+COST_REL_TOLERANCE = 1e-3
+"""Limit on |cost_reference / cost_mujoco − 1| at the 2e-4 s step (the gait cost, ``cost_duration`` > 0).
+
+Error model: both simulators are 4th-order RK schemes at the same step, so each cost carries its own
+truncation error.  Halving the exact path's step from 2e-4 s to 1e-4 s changes the cost by 9e-5
+relative (docs/BATCH.md §5), so each is within ≈ 16/15·9e-5 ≈ 1e-4 of the h → 0 limit and two correct
+simulators differ by ≤ 2e-4; the limit leaves a factor 5.  Round-off amplification is far smaller (a
+1e-9 perturbation moves the cost by ~1e-12, docs/VALIDATION.md).  A real modelling difference (the wind
+off by 0.5 m/s, a mirrored sign) moves the 2-s cost by percent."""
+
+
+def cost_tolerance(timestep: float) -> float:
+    """:data:`COST_REL_TOLERANCE` scaled to ``timestep`` (s) by the RK4 order, (h / 2e-4 s)⁴, never below it."""
+    return COST_REL_TOLERANCE * max(1.0, (float(timestep) / 2e-4) ** 4)
 
 
 def paper_order_permutation(index: AerobatIndex) -> np.ndarray:
@@ -72,12 +87,16 @@ class ValidationReport:
     cost_mujoco: float | None = None
     cost_reference: float | None = None
     cost_rel: float | None = None
+    cost_tolerance: float | None = None
     sensitivity: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
 
     @property
     def failures(self) -> list[str]:
-        return [k for k, tol in TOLERANCES.items() if not (getattr(self, k) <= tol)]
+        out = [k for k, tol in TOLERANCES.items() if not (getattr(self, k) <= tol)]
+        if self.cost_rel is not None and not (abs(self.cost_rel) <= self.cost_tolerance):
+            out.append("cost_rel")
+        return out
 
     @property
     def ok(self) -> bool:
@@ -96,8 +115,11 @@ class ValidationReport:
             lines.append(f"  {k:14s} {v:10.3e}   (limit {tol:.0e})  {'ok' if v <= tol else 'FAIL'}")
         lines.append(f"  {'so3_error':14s} {self.so3_error:10.3e}   (reference ‖RᵀR − I‖)")
         if self.cost_mujoco is not None:
+            ok = abs(self.cost_rel) <= self.cost_tolerance
             lines.append(f"  gait cost over {self.settings.get('cost_duration')} s: MuJoCo {self.cost_mujoco:.6g}, "
-                         f"reference {self.cost_reference:.6g} ({100 * self.cost_rel:+.3f} %)")
+                         f"reference {self.cost_reference:.6g}")
+            lines.append(f"  {'cost_rel':14s} {self.cost_rel:10.3e}   (limit {self.cost_tolerance:.0e})  "
+                         f"{'ok' if ok else 'FAIL'}")
         for k, v in self.sensitivity.items():
             lines.append(f"  sensitivity {k}: {v}")
         return "\n".join(lines)
@@ -206,6 +228,7 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
         report.cost_mujoco = mj.gait_cost()
         report.cost_reference = rf.gait_cost()
         report.cost_rel = report.cost_reference / report.cost_mujoco - 1.0
+        report.cost_tolerance = cost_tolerance(timestep)
         mj2 = simulate(gait, cost_duration, aero=aero, wind=tuple(w), timestep=timestep, n_strips=n_strips,
                        initial={"qpos": mj.qpos[0], "qvel": mj.qvel[0] + np.r_[0, 0, 0, perturbation,
                                                                                perturbation, perturbation,

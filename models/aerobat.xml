@@ -24,11 +24,26 @@
 
   Actuators are position servos, listed in the paper's joint order
   [plunge, mediolateral, elbow, feathering], left then right, so ctrl is in
-  paper order (qpos is in tree order: mediolateral before plunge).  Their
-  gains come from each joint's effective inertia at the paper gait's mean
-  pose and a 320 Hz, critically damped bandwidth (see aerobat_mj/constraint.py,
-  which regenerates them).  For velocity feed-forward, command
-  ctrl = θ_ref + (kv/kp)·θ̇_ref.
+  paper order (qpos is in tree order: mediolateral before plunge).  ctrlrange
+  is each hinge's working range: every pose of the paper's gait and perching
+  manoeuvre and of the committed optimised ones, with at least 20 degrees to
+  spare (docs/REPRODUCTION.md).  The hinges themselves are unlimited, so no
+  limit constraint ever acts.
+
+  The servos are matched to MuJoCo's default 2 ms step, so the robot stays
+  stable when it is attached into another world (Euler, 2 ms) and at any step
+  up to 2 ms, for every ctrl in range: kp = I·ω₀², damping 2·I·ω₀, I the
+  hinge's effective inertia at the paper gait's mean pose, ω₀ = 2π·1.17 Hz,
+  chosen so that the stiffest servo mode over the ctrlrange box (r·ω₀, r = 68: the
+  arm's 4e-9 kg·m² spin between the mediolateral and feathering servos when an
+  elbow is straight) has ω·h = 1 at h = 2 ms.  The servo damping is the
+  hinge's joint damping, which every integrator but RK4 (Euler included)
+  treats implicitly; an actuator kv is explicit under Euler.  These servos are
+  soft: they hold a pose; aerobat_mj sets its own 320 Hz servos at
+  run time (or none: its exact constraint strips them, damping included).
+  For stiffer servos at a smaller step h, scale ω₀ by 2 ms / h
+  (scripts/update_model_gains.py, option timestep, regenerates them).  For velocity
+  feed-forward, command ctrl = θ_ref + (d/kp)·θ̇_ref with d the joint damping.
 
   Nothing collides: every geom is visual (massless, contype = conaffinity = 0),
   so the mass properties are Table I's exactly and no contact disturbs the flight.
@@ -36,9 +51,9 @@
 <mujoco model="aerobat">
   <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>
 
-  <!-- 0.2 ms steps, implicitfast: the servo damping is integrated implicitly, which keeps the
-       stiff servos stable in every pose (the feathering inertia of an upright wing is only
-       4e-9 kg·m²).  aerobat_mj.simulate() picks its own integrator. Gravity in m/s². -->
+  <!-- 0.2 ms steps, implicitfast: what aerobat_mj.simulate() uses by default for the
+       aerodynamics; the servos alone would be stable up to 2 ms with Euler too.
+       aerobat_mj sets its own step and integrator at run time. Gravity in m/s². -->
   <option timestep="0.0002" integrator="implicitfast" gravity="0 0 -9.81"/>
 
   <visual>
@@ -48,32 +63,34 @@
   <default>
     <default class="aerobat">
       <joint type="hinge" limited="false" damping="0" armature="0"/>
-      <position ctrlrange="-6.2832 6.2832"/>
-      <!-- kp in N·m/rad, kv in N·m·s/rad -->
+      <!-- kp in N·m/rad; joint damping (the servo's velocity gain) in N·m·s/rad;
+           ctrlrange in rad: the working range (see the header).  Gains from
+           scripts/update_model_gains.py. -->
+      <position kv="0"/>
       <default class="plunge">
-        <joint axis="1 0 0"/>
-        <position kp="115.92" kv="0.11531"/>
+        <joint axis="1 0 0" damping="0.00042249"/>
+        <position kp="0.0015562" ctrlrange="-3.6652 1.0472"/>
         <default class="plunge_mirror">
           <joint axis="-1 0 0"/>
         </default>
       </default>
       <default class="mediolateral">
-        <joint axis="0 0 1"/>
-        <position kp="73.569" kv="0.073181"/>
+        <joint axis="0 0 1" damping="0.00026813"/>
+        <position kp="0.00098762" ctrlrange="-2.0944 1.5708"/>
         <default class="mediolateral_mirror">
           <joint axis="0 0 -1"/>
         </default>
       </default>
       <default class="elbow">
-        <joint axis="1 0 0"/>
-        <position kp="118.24" kv="0.11761"/>
+        <joint axis="1 0 0" damping="0.00043092"/>
+        <position kp="0.0015873" ctrlrange="-2.618 1.0472"/>
         <default class="elbow_mirror">
           <joint axis="-1 0 0"/>
         </default>
       </default>
       <default class="feathering">
-        <joint axis="0 0 1"/>
-        <position kp="0.84757" kv="0.0008431"/>
+        <joint axis="0 0 1" damping="3.089e-06"/>
+        <position kp="1.1378e-05" ctrlrange="-2.0944 2.0944"/>
         <default class="feathering_mirror">
           <joint axis="0 0 -1"/>
         </default>

@@ -9,7 +9,6 @@ v_air = [−2, 0, 0] m/s) unless stated in the output's name.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import numpy as np
 from aerobat_mj import plots, render
 from aerobat_mj.constraint import ClosedLoopTarget
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
+from aerobat_mj.gaitfile import load_gait, load_perching, read_json
 from aerobat_mj.sim import simulate
 
 OUT = Path(__file__).resolve().parent.parent / "renders"
@@ -25,30 +25,34 @@ OUT = Path(__file__).resolve().parent.parent / "renders"
 def perching_case(k2_path: str | None):
     """(gait, roll target, label): the optimised k2 if given, else the paper's."""
     if k2_path:
-        res = json.loads(Path(k2_path).read_text())
-        k2 = res["params"]["k2"]
-        prob = res.get("settings", {}).get("problem", {})
+        t0, d_deg = load_perching(k2_path)
+        res = read_json(k2_path, "perching file")  # the optimiser's settings, if it is a result/checkpoint
+        settings = res.get("settings") if isinstance(res, dict) else None
+        prob = settings.get("problem") if isinstance(settings, dict) else None
+        prob = prob if isinstance(prob, dict) else {}
         feedforward = prob.get("feedforward", True)
         sign = prob.get("roll_sign", -1.0)
         label = "optimised"
     else:
-        k2 = {"t0": 1.0724, "d_deg": [-55.7, 0.0, 0.0, -16.6]}
+        t0, d_deg = load_perching("paper")
         feedforward, sign, label = False, -1.0, "paper_k2"
-    off = PerchingOffset(d=np.deg2rad(k2["d_deg"]), t0=k2["t0"])
+    off = PerchingOffset(d=np.deg2rad(d_deg), t0=t0)
     gait = ClosedLoopTarget(PerchingGait(FlappingGait.paper(), off), feedforward=feedforward)
-    return gait, RollTarget(t0=k2["t0"], sign=sign), label
+    return gait, RollTarget(t0=t0, sign=sign), label
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", choices=["gait", "perch", "figures"], default=None)
-    ap.add_argument("--k2", default=None, help="perching result JSON from `aerobat optimize perch`")
-    ap.add_argument("--k1", default=None, help="gait result JSON from `aerobat optimize gait`")
+    ap.add_argument("--k2", default=None, help="perching file: an `aerobat optimize perch` result "
+                                               "(or any form aerobat_mj.gaitfile.load_perching reads)")
+    ap.add_argument("--k1", default=None, help="gait file: an `aerobat optimize gait` result "
+                                               "(or any form aerobat_mj.gaitfile.load_gait reads)")
     args = ap.parse_args()
     OUT.mkdir(exist_ok=True)
     gaits = {"paper": FlappingGait.paper()}
     if args.k1:
-        gaits = {"optimised": FlappingGait.from_k1(json.loads(Path(args.k1).read_text())["params"]["k1_deg"])}
+        gaits = {"optimised": load_gait(args.k1)}
     for name, g in gaits.items():
         if args.only in (None, "gait", "figures"):
             tr = simulate(g, 2.0)

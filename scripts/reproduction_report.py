@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
 from aerobat_mj._atomic import atomic_output, json_default
 from aerobat_mj.constraint import ClosedLoopTarget
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
-from aerobat_mj.params import PAPER_K1_DEG
+from aerobat_mj.gaitfile import load_k1_deg, load_perching, read_json
 from aerobat_mj.sim import SimulationDiverged, simulate
 
 
@@ -75,29 +74,36 @@ def perch_claims(k1_deg, t0: float, d_deg, *, feedforward: bool, aero: str, sign
     }
 
 
+def _feedforward(path: str) -> bool:
+    """The ``feedforward`` setting of an ``aerobat optimize perch`` result or checkpoint (default True)."""
+    res = read_json(path, "perching file")
+    settings = res.get("settings") if isinstance(res, dict) else None
+    prob = settings.get("problem") if isinstance(settings, dict) else None
+    return bool(prob.get("feedforward", True)) if isinstance(prob, dict) else True
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--gait", default=None)
     ap.add_argument("--perch", default=None)
     ap.add_argument("--out", default="results/reproduction.json")
     args = ap.parse_args()
-    gaits = {"paper": list(PAPER_K1_DEG)}
+    gaits = {"paper": load_k1_deg("paper")}
     if args.gait:
-        gaits["optimised"] = json.loads(Path(args.gait).read_text())["params"]["k1_deg"]
+        gaits["optimised"] = load_k1_deg(args.gait)
     out: dict = {"gait": {}, "perch": {}}
     for name, k1 in gaits.items():
         for aero in ("quasi-steady", "paper"):
             out["gait"][f"{name}/{aero}"] = r = gait_claims(k1, aero)
             print(name, aero, json.dumps(r, default=json_default))
-    cases = {"paper k2, literal constraint": (1.0724, [-55.7, 0, 0, -16.6], False),
-             "paper k2, feed-forward": (1.0724, [-55.7, 0, 0, -16.6], True)}
+    paper_t0, paper_d = load_perching("paper")
+    cases = {"paper k2, literal constraint": (paper_t0, paper_d, False),
+             "paper k2, feed-forward": (paper_t0, paper_d, True)}
     if args.perch:
-        res = json.loads(Path(args.perch).read_text())
-        k2 = res["params"]["k2"]
-        ff = res["settings"]["problem"].get("feedforward", True)
-        cases["optimised k2"] = (k2["t0"], k2["d_deg"], ff)
+        t0, d = load_perching(args.perch)
+        cases["optimised k2"] = (t0, d, _feedforward(args.perch))
     for name, (t0, d, ff) in cases.items():
-        out["perch"][name] = r = perch_claims(PAPER_K1_DEG, t0, d, feedforward=ff, aero="quasi-steady")
+        out["perch"][name] = r = perch_claims(gaits["paper"], t0, d, feedforward=ff, aero="quasi-steady")
         print(name, json.dumps(r, default=json_default))
     with atomic_output(args.out) as tmp:
         tmp.write_text(json.dumps(out, indent=1, default=json_default) + "\n")

@@ -44,7 +44,7 @@ def _ncost(tr) -> float:
 def _run(label: str, **kw):
     t = time.perf_counter()
     try:
-        tr = simulate(G, **kw)
+        tr = simulate(G, allow_unvalidated_timestep=True, **kw)  # the study runs steps beyond the table
     except SimulationDiverged as err:
         print(f"  {label:52s} diverged at t = {err.time:.4f} s")
         return None
@@ -137,8 +137,9 @@ def _section_ensembles(res: dict, D: float, timesteps, members: int, exact_membe
     pd_ref_short = simulate_batch([G], T_SHORT, timestep=2.5e-5, aero_kernel="numba")[0]
     for ts in (2.5e-5, 5e-5, 1e-4, *timesteps):
         t = time.perf_counter()
-        r = simulate_batch([G] * len(inits), D, timestep=ts, initial=inits, returns="costs", aero_kernel="numba")
-        short = simulate_batch([G], T_SHORT, timestep=ts, aero_kernel="numba")[0]
+        r = simulate_batch([G] * len(inits), D, timestep=ts, initial=inits, returns="costs", aero_kernel="numba",
+                           allow_unvalidated_timestep=True)
+        short = simulate_batch([G], T_SHORT, timestep=ts, aero_kernel="numba", allow_unvalidated_timestep=True)[0]
         nc = r.costs * ts / DT_REF
         row = {"timestep": ts, "costs": nc.tolist(), "stats": _stats(nc), "failed": r.failed,
                "short_vs_ref": _short_metrics(short, pd_ref_short)}
@@ -205,7 +206,8 @@ def _section_ranking(res: dict, D: float, n_gaits: int, rel: float = 0.03) -> No
     out = {"exact": exact.tolist(), "pd": {}}
     pd_fine = None
     for ts in (2.5e-5, 5e-5, 1e-4, 2e-4, 5e-4):
-        r = simulate_batch(gaits, D, timestep=ts, returns="costs", aero_kernel="numba")
+        r = simulate_batch(gaits, D, timestep=ts, returns="costs", aero_kernel="numba",
+                           allow_unvalidated_timestep=True)
         c = r.costs * ts / DT_REF
         if pd_fine is None:
             pd_fine = c
@@ -237,7 +239,8 @@ def _section_implicit(res: dict, D: float, n_gaits: int) -> None:
     gaits = _ranking_gaits(n_gaits)
     out = {}
     for ts in (2.5e-5, 5e-5, 1e-4, 2e-4, 5e-4):
-        r = simulate_batch(gaits, D, timestep=ts, integrator="implicit", returns="costs", aero_kernel="numba")
+        r = simulate_batch(gaits, D, timestep=ts, integrator="implicit", returns="costs", aero_kernel="numba",
+                           allow_unvalidated_timestep=True)
         c = r.costs * ts / DT_REF
         row = {"paper_gait_cost": float(c[0]), "costs": c.tolist(), "failed": r.failed}
         if exact is not None and len(exact) == len(c):

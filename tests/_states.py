@@ -27,3 +27,19 @@ def random_data(model, index, rng, *, forward: bool = True, **kw) -> mujoco.MjDa
     if forward:
         mujoco.mj_forward(model, d)
     return d
+
+
+EPS = float(np.finfo(float).eps)
+"""Unit round-off of float64 (2.2e-16): the unit of every round-off bound in the tests."""
+
+
+def roundoff(n_ops: float, scale):
+    """Worst-case round-off bound n_ops·eps·scale.
+
+    ``n_ops`` is the number of roundings along the longest chain that forms the
+    compared value (an operation count, not a fitted constant) and ``scale`` the
+    magnitude of the largest term in it (not of the result: cancelling terms
+    leave their round-off behind).  ``scale`` may be an array (one bound per
+    element).  Units are those of ``scale``.
+    """
+    return float(n_ops) * EPS * np.asarray(scale, dtype=float)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from _states import random_data
+from _states import random_data, roundoff
 
 from aerobat_mj import aero
 from aerobat_mj.params import PAPER
@@ -14,6 +14,49 @@ S = PAPER.wing_area
 RHO = PAPER.air_density
 EC = np.array([1.0, 0.0, 0.0])  # x_W
 EN_LEFT = np.array([0.0, -1.0, 0.0])  # -y_W
+
+# Round-off model of the strip forces.  C_SCALE bounds |C_L| + |C_D| (≤ 1.81 + 3.47) plus their slope
+# in α (≤ 1.58·2.13 ≈ 3.4 per rad): an error δα·|v| in the velocity direction moves a strip force by
+# q·|v|²·|C'|·δα, so a strip force's round-off is a few eps × q·g²·C_SCALE with g the gross airfoil
+# speed (the sum of the magnitudes of the terms forming it, not the result, which may cancel).
+C_SCALE = 9.0
+# roundings per strip along one path: velocity (~5), two dot products (3 each), |v|² (3), arctan2 and
+# the degree conversion (2), the coefficient (8), the strip force (~6) and, in the reference loops, the
+# lift direction (~10): ~40.  Two independent paths: 80, plus the sum over ≤ 16 strips.
+AERO_OPS = 96
+
+
+def _strip_scales(speed: float, omega: float, wind: float, n: int) -> tuple[float, float]:
+    """(Σ_k |F_k|, Σ_k |l_k|·|F_k|) bounds, N and N·m, for a wing whose origin moves at ``speed`` m/s,
+    turns at ``omega`` rad/s in air moving at ``wind`` m/s (gross magnitudes), with ``n`` strips."""
+    lever = (np.arange(n) + 0.5) / n * PAPER.wing_span + 0.25 * PAPER.wing_chord
+    g = speed + omega * lever + wind
+    f = 0.5 * RHO * S / n * g**2 * C_SCALE
+    return float(f.sum()), float((f * lever).sum())
+
+
+# eq. drag_lift_coefficients evaluated from the paper's printed constants in 40-digit decimal arithmetic
+# (Taylor series, not numpy), α in degrees: (α, C_L, C_D)
+PAPER_COEFFICIENTS = [
+    (0.0, 0.026973490968399292, 0.39270994260370389),
+    (20.0, 1.1402642523014326, 0.59111210244530279),
+    (45.0, 1.8045614397444409, 1.7037459200785058),
+    (70.0, 1.1999166827223829, 2.9767016932700621),
+    (90.0, 0.10103462875000499, 3.4608754670044488),
+]
+
+
+@pytest.mark.parametrize("alpha, cl, cd", PAPER_COEFFICIENTS)
+def test_lift_and_drag_coefficients_are_the_papers_numbers(alpha, cl, cd):
+    """C_L = 0.225 + 1.58 sin(2.13α − 7.2°), C_D = 1.92 − 1.55 cos(2.04α − 9.82°) at a few angles.
+
+    Error model: deg→rad, the affine argument, sin/cos (≤ 1 ulp) and the affine result: ≤ 8 roundings of
+    terms ≤ 1.58·(2.13·90 + 9.82)·π/180 ≈ 5.6 (the argument's error passes through |sin'| ≤ 1 times 1.58).
+    A wrong constant in the 3rd digit gives ≥ 1e-3.
+    """
+    tol = roundoff(8, 6.0)
+    assert abs(float(aero.lift_coefficient(alpha)) - cl) <= tol
+    assert abs(float(aero.drag_coefficient(alpha)) - cd) <= tol
 
 
 def _translating(alpha_deg, V=3.0, model="quasi-steady"):
@@ -35,9 +78,14 @@ def test_translation_quasi_steady_closed_form(alpha):
     vhat = v / V
     drag = -f @ vhat
     lift_vec = f + drag * vhat
-    np.testing.assert_allclose(drag, q * aero.drag_coefficient(alpha), rtol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(lift_vec), q * aero.lift_coefficient(alpha), rtol=1e-12)
-    assert abs(lift_vec @ vhat) < 1e-15
+    # AERO_OPS roundings of the strip force's scale (all strips equal here); a wrong ½, ρ, S or V² or
+    # a swapped C_L/C_D is off by ≥ 10 %
+    tol = roundoff(AERO_OPS, q * C_SCALE)
+    assert abs(drag - q * aero.drag_coefficient(alpha)) <= tol
+    assert abs(np.linalg.norm(lift_vec) - q * aero.lift_coefficient(alpha)) <= tol
+    # lift ⟂ velocity: exact in the kernel's algebra, so only the ~16 roundings of (ua·ub − ub·ua), the
+    # strip sum and the two dot products here remain, of |f|; a lift tilted by 1e-12 rad fails
+    assert abs(lift_vec @ vhat) <= roundoff(32, np.linalg.norm(f))
     assert lift_vec @ EN_LEFT > 0  # lift pushes the wing away from the face the air hits
     assert f @ v <= 0  # a translating plate can only lose energy
 
@@ -47,9 +95,11 @@ def test_translation_paper_reading_closed_form(alpha):
     V = 2.5
     v, f, _ = _translating(alpha, V, model="paper")
     q = 0.5 * RHO * S * V * V
-    np.testing.assert_allclose(f @ EN_LEFT, q * aero.lift_coefficient(alpha), rtol=1e-12)
-    np.testing.assert_allclose(-f @ EC, q * aero.drag_coefficient(alpha), rtol=1e-12)
-    assert abs(f[2]) < 1e-15
+    tol = roundoff(AERO_OPS, q * C_SCALE)  # as in the quasi-steady test above
+    assert abs(f @ EN_LEFT - q * aero.lift_coefficient(alpha)) <= tol
+    assert abs(-f @ EC - q * aero.drag_coefficient(alpha)) <= tol
+    # exact: f = F_a·e_c + F_b·e_n and both unit vectors have a zero z component (x·0 = 0 exactly)
+    assert f[2] == 0.0
 
 
 def test_paper_reading_can_inject_energy():
@@ -68,7 +118,9 @@ def test_random_translation_never_gains_energy(rng):
         v = rng.normal(size=3) * 3
         f, _ = aero.wing_wrench(R, rng.normal(size=3), v, np.zeros(3), rng.choice(["left", "right"]),
                                 wind=np.zeros(3))
-        assert f @ v <= 1e-15
+        # drag dissipates q·|v|³·C_D ≥ 0.37·q·|v|³; lift does no work up to round-off (AERO_OPS roundings
+        # of |f|·|v|).  A lift with a component along v, or drag along +v, gives positive power
+        assert f @ v <= roundoff(AERO_OPS, np.linalg.norm(f) * np.linalg.norm(v))
 
 
 def _revolving(omega, alpha_deg, n):
@@ -103,7 +155,10 @@ def test_revolving_wing_converges_to_closed_form():
         f, u = _revolving(omega, alpha, n)
         drag = -f @ u
         errs.append(abs(drag - exact_drag) / exact_drag)
-        np.testing.assert_allclose(errs[-1], 1.0 / (4 * n * n), rtol=1e-9)
+        # the midpoint rule's error on r² is exactly 1/(12N²) of ∫ = 1/3, i.e. 1/(4N²) relative: only the
+        # round-off of the strip sum (AERO_OPS + N roundings of the drag, relative) is left.  A strip
+        # placed off its midpoint, or a wrong strip width, changes the error's N² coefficient.
+        assert abs(errs[-1] - 1.0 / (4 * n * n)) <= roundoff(AERO_OPS + n, 1.0)
     assert all(e1 / e2 > 3.9 for e1, e2 in zip(errs, errs[1:]))
 
 
@@ -118,14 +173,18 @@ def test_left_right_mirror_symmetry(rng):
             f, t = aero.wing_wrench(R, o, v, w, "left", wind=wind, model=model)
             # mirror: positions and velocities reflect, angular velocity is a pseudo-vector (det S = -1)
             fr, tr = aero.wing_wrench(Sm @ R @ Sm, Sm @ o, Sm @ v, -Sm @ w, "right", wind=Sm @ wind, model=model)
-            np.testing.assert_allclose(fr, Sm @ f, atol=1e-14)
-            np.testing.assert_allclose(tr, -Sm @ t, atol=1e-14)
+            # bit-identical: the mirrored inputs are exact sign flips (products with ±1 and 0), and the
+            # kernel then performs the same operations on the same magnitudes; round-to-nearest is
+            # symmetric under negation, so every intermediate is the exact mirror image
+            np.testing.assert_array_equal(fr, Sm @ f)
+            np.testing.assert_array_equal(tr, -Sm @ t)
 
 
 def test_zero_relative_velocity_gives_zero_force():
     for model in aero.AERO_MODELS:
         wind = np.array([-2.0, 0.3, 0.1])
         f, t = aero.wing_wrench(np.eye(3), np.ones(3), wind, np.zeros(3), "left", wind=wind, model=model)
+        # exact: A = v0 − wind = 0 exactly, so |v|² = 0 and every strip force is 0·(…) = 0
         assert np.all(f == 0) and np.all(t == 0)
 
 
@@ -139,8 +198,9 @@ def test_batch_equals_single(rng):
         fb, tb = aero.wing_wrench_batch(R, o, v, w, sides, model=model)
         for i in range(B):
             f, t = aero.wing_wrench(R[i], o[i], v[i], w[i], str(sides[i]), model=model)
-            np.testing.assert_allclose(fb[i], f, atol=1e-15)
-            np.testing.assert_allclose(tb[i], t, atol=1e-15)
+            # bit-identical: wing_wrench is the batch kernel on a batch of one (same operations per row)
+            np.testing.assert_array_equal(fb[i], f)
+            np.testing.assert_array_equal(tb[i], t)
 
 
 def test_kernel_matches_strip_by_strip_loop(rng):
@@ -174,8 +234,12 @@ def test_kernel_matches_strip_by_strip_loop(rng):
                     fk = drag + 0.5 * RHO * dS * V * V * aero.lift_coefficient(al) * ldir
                 F += fk
                 T += np.cross(lf, fk)
-            np.testing.assert_allclose(f, F, atol=1e-13)
-            np.testing.assert_allclose(t, T, atol=1e-14)
+            # two independent evaluations (affine-in-r̂ kernel vs per-strip vectors): AERO_OPS roundings
+            # of the summed strip-force magnitudes.  A strip at a wrong radius or a lift of the wrong
+            # sign is off by ~|F|
+            sf, st = _strip_scales(np.linalg.norm(v), np.linalg.norm(w), np.linalg.norm(wind), n)
+            np.testing.assert_allclose(f, F, rtol=0, atol=roundoff(AERO_OPS, sf))
+            np.testing.assert_allclose(t, T, rtol=0, atol=roundoff(AERO_OPS, st))
 
 
 def test_bad_inputs_name_the_input():
@@ -219,12 +283,23 @@ def test_hook_wrench_equals_wing_wrench(model, index, rng, fast):
                 vel = np.zeros(6)
                 mujoco.mj_objectVelocity(model, d, mujoco.mjtObj.mjOBJ_XBODY, b, vel, 0)
                 f, t = aero.wing_wrench(R, d.xpos[b], vel[3:], vel[:3], side, model=aero_model)
-                np.testing.assert_allclose(hook.force[k], f, atol=1e-13)
-                np.testing.assert_allclose(hook.torque[k], t, atol=1e-14)
-                # xfrc is referred to the CoM: same force, torque shifted by (o - c) x F
-                np.testing.assert_allclose(d.xfrc_applied[b, :3], f, atol=1e-13)
+                # the hook shifts cvel (at the subtree CoM) to the wing origin itself, MuJoCo's
+                # mj_objectVelocity does it its own way: the origin speed's gross terms are |v_c| and
+                # |ω|·(|x_o| + |x_com|) (world positions); the compiled kernel (fast) may round
+                # differently from numpy's.  AERO_OPS roundings of the strip-force magnitudes
+                root = model.body_rootid[b]
+                w_norm = np.linalg.norm(d.cvel[b, :3])
+                gross = np.linalg.norm(d.cvel[b, 3:]) + w_norm * (np.linalg.norm(d.xpos[b])
+                                                                  + np.linalg.norm(d.subtree_com[root]))
+                sf, st = _strip_scales(gross, w_norm, np.linalg.norm(PAPER.wind), hook.n_strips)
+                np.testing.assert_allclose(hook.force[k], f, rtol=0, atol=roundoff(AERO_OPS, sf))
+                np.testing.assert_allclose(hook.torque[k], t, rtol=0, atol=roundoff(AERO_OPS, st))
+                # xfrc is referred to the CoM: same force, torque shifted by (o - c) x F (the shift's
+                # cross product is formed from world positions: lever |x_o| + |x_c|)
+                lever = np.linalg.norm(d.xpos[b]) + np.linalg.norm(d.xipos[b])
+                np.testing.assert_allclose(d.xfrc_applied[b, :3], f, rtol=0, atol=roundoff(AERO_OPS, sf))
                 np.testing.assert_allclose(d.xfrc_applied[b, 3:], t + np.cross(d.xpos[b] - d.xipos[b], f),
-                                           atol=1e-14)
+                                           rtol=0, atol=roundoff(AERO_OPS, st + lever * sf))
 
 
 def test_generalized_force_is_sum_of_strip_jacobians(model, index, rng):
@@ -242,6 +317,7 @@ def test_generalized_force_is_sum_of_strip_jacobians(model, index, rng):
                                       d.xipos[b].copy(), b, qfrc_mj)
             # strip by strip
             qfrc_ref = np.zeros(model.nv)
+            scale = np.zeros(model.nv)  # Σ_k |J_k|ᵀ|F_k| + |J_r|ᵀ·|p_k − c|·|F_k|: the terms summed, N or N·m
             pts = aero.strip_points(hook.n_strips)
             for k, side in enumerate(("left", "right")):
                 b = index.body[f"wing_{side}"]
@@ -250,13 +326,22 @@ def test_generalized_force_is_sum_of_strip_jacobians(model, index, rng):
                     R[None], *_origin_twist(model, d, b), np.array([1.0 if side == "left" else -1.0]),
                     PAPER.wind[None], aero_model, hook.r, hook.c, hook.q)
                 en = -(1.0 if side == "left" else -1.0) * R[:, 1]
+                jacr = np.zeros((3, model.nv))
+                mujoco.mj_jac(model, d, None, jacr, d.xipos[b], b)
                 for j in range(hook.n_strips):
                     Fk = fa[0, j] * R[:, 0] + fb[0, j] * en
                     p = d.xpos[b] + R @ pts[j]
                     jacp = np.zeros((3, model.nv))
                     mujoco.mj_jac(model, d, jacp, None, p, b)
                     qfrc_ref += jacp.T @ Fk
-            np.testing.assert_allclose(qfrc_mj, qfrc_ref, atol=1e-13, rtol=1e-10)
+                    scale += np.abs(jacp).T @ np.abs(Fk) + np.abs(jacr).T @ (np.linalg.norm(p - d.xipos[b])
+                                                                           * np.abs(Fk))
+            # Jacobian entries (~3 roundings of world lever arms), Jᵀ·F (3), the sum over 2 × 16 strips
+            # on one side; force and torque sums (16 + 18), the CoM shift (3) and Jᵀ (6) on the other:
+            # 64 roundings of the summed terms.  A strip force applied at the wrong point (e.g. the CoM
+            # instead of its strip) moves the hinge torques by |F|·lever ≫ this
+            err = np.abs(qfrc_mj - qfrc_ref)
+            assert np.all(err <= roundoff(64, scale)), np.max(err / scale)
 
 
 def _origin_twist(model, d, b):
@@ -274,9 +359,9 @@ def test_callback_writes_only_wing_rows_and_uninstalls(model, index, rng):
     assert mujoco.get_mjcb_control() is None
     wings = [index.body["wing_left"], index.body["wing_right"]]
     others = [b for b in range(model.nbody) if b not in wings]
-    assert np.all(d.xfrc_applied[others] == 0)
+    assert np.all(d.xfrc_applied[others] == 0)  # exact: rows the hook does not write stay 0.0
     assert np.all(np.abs(d.xfrc_applied[wings]) > 0)
-    np.testing.assert_array_equal(d.xfrc_applied[wings, :3], hook.force)
+    np.testing.assert_array_equal(d.xfrc_applied[wings, :3], hook.force)  # bit-identical: the same numbers copied
 
 
 def test_callback_uninstalled_on_error(model):

@@ -8,6 +8,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 import pytest
+from _states import roundoff
 
 from aerobat_mj.batch import BatchDiverged, BatchResult, GaitStack, roll_rate_cost, simulate_batch
 from aerobat_mj.constraint import ClosedLoopTarget
@@ -21,6 +22,32 @@ PERCH = PerchingGait(G, PerchingOffset(d=np.deg2rad([5.0, -3.0, 4.0, 2.0]), t0=0
 DUR = 0.2
 FIELDS = ("time", "qpos", "qvel", "joints", "target", "torque", "aero_force", "aero_torque",
           "angular_momentum", "com_pos", "com_vel", "omega_body")
+
+# Error model of batch-vs-single comparisons whose runs do not perform identical operations (the numpy
+# aero kernel, or momenta and costs evaluated by the batch's own sample kernel):
+# - drift: at every step the two runs' inputs differ by round-off (the aero kernels' AERO_OPS ~ 96
+#   roundings of |F| ~ 1 N change q̇ by dt·δF/m ~ 1e-16 m/s, below one rounding of |q̇| itself), so each step
+#   adds at most STEP_OPS roundings of each recorded quantity's own magnitude; the servo-damped 0.2-s
+#   runs do not amplify it (assumption of the model: linear accumulation, no exponential growth), so a
+#   field differs by ≤ n_steps·STEP_OPS roundings of its largest value.
+# - costs are sums of non-negative squares: relative error ≤ 2× the drift of what is squared, plus one
+#   rounding per summed sample, plus 2 × MOMENTUM_OPS for Π evaluated by another operation sequence
+#   (the count of tests/test_momentum.py).
+# The bounds are ~1e-11 of |q| and |q̇| and ~1e-11 relative on costs: a member simulated with another
+# member's wind, gait or model, or its aerodynamics applied one step late, is off by ≥ 1e-6.
+STEP_OPS = 8
+MOMENTUM_OPS = 64
+
+
+def _drift(tr, field: str) -> float:
+    """Bound on |batch − single| of one recorded field (its units) after len(tr) − 1 steps."""
+    return float(roundoff((len(tr) - 1) * STEP_OPS, np.abs(getattr(tr, field)).max()))
+
+
+def _cost_rel(tr, *, drift: bool) -> float:
+    """Relative bound on a cost summed over tr's samples (with the numpy kernel's drift if ``drift``)."""
+    rel = roundoff(len(tr) + 2 * MOMENTUM_OPS, 1.0)
+    return float(rel + (2 * roundoff((len(tr) - 1) * STEP_OPS, 1.0) if drift else 0.0))
 
 
 class _ScalarOnly:
@@ -52,10 +79,12 @@ def test_identical_members_equal_each_other_and_single(singles):
     ref = singles["paper"]
     assert isinstance(res, BatchResult) and len(res) == 4 and not res.failed
     for tr in res:
+        # bit-identical: identical members run the same operations on the same inputs, and the default
+        # numba aero kernel is the single path's compiled kernel
         assert np.array_equal(tr.qpos, res[0].qpos) and np.array_equal(tr.qvel, res[0].qvel)
         assert tr.qpos.shape == ref.qpos.shape
-        np.testing.assert_allclose(tr.qpos, ref.qpos, rtol=0, atol=1e-9)
-        np.testing.assert_allclose(tr.qvel, ref.qvel, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(tr.qpos, ref.qpos)
+        np.testing.assert_array_equal(tr.qvel, ref.qvel)
 
 
 @pytest.mark.parametrize("kernel", ["numpy", "numba"])
@@ -63,13 +92,13 @@ def test_batch_equals_single_pd_step_mode(singles, mixed_batch, kernel):
     res = mixed_batch[kernel]
     for k, name in enumerate(["paper", "g2", "perch", "paper"]):
         ref, tr = singles[name], res[k]
-        for f in ("qpos", "qvel"):
-            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=0, atol=1e-9, err_msg=f)
-        for f in ("torque", "aero_force", "com_vel"):
-            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=1e-9, atol=1e-12, err_msg=f)
-        np.testing.assert_allclose(tr.angular_momentum, ref.angular_momentum, rtol=0, atol=1e-15)
+        # the numpy kernel drifts (module error model); with numba only Π and ṗ_CoM differ, being
+        # evaluated by the batch's sample kernel: far inside the same bound
+        for f in ("qpos", "qvel", "torque", "aero_force", "com_vel", "angular_momentum"):
+            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=0, atol=_drift(ref, f), err_msg=f)
+        # bit-identical: the same time grid and the same gait evaluated at the same times
         assert np.array_equal(tr.time, ref.time) and np.array_equal(tr.target, ref.target)
-        assert tr.gait_cost() == pytest.approx(ref.gait_cost(), rel=1e-10)
+        assert tr.gait_cost() == pytest.approx(ref.gait_cost(), rel=_cost_rel(ref, drift=True), abs=0)
         if kernel == "numba":  # the single path's compiled kernel: bit-identical
             for f in ("qpos", "qvel", "torque", "aero_force", "aero_torque", "com_pos", "joints"):
                 assert np.array_equal(getattr(tr, f), getattr(ref, f)), f
@@ -82,19 +111,24 @@ def test_other_gait_kinds_and_per_member_models():
     closed = ClosedLoopTarget(G)
     gaits = [closed, _ScalarOnly(), G]
     res = simulate_batch(gaits, 0.05, models=[base, base, heavy], aero_kernel="numba")
-    assert np.array_equal(res[0].qpos, res[1].qpos)  # a ClosedLoopTarget commands its reference in PD mode
+    # a ClosedLoopTarget commands its reference in PD mode.  Bit-identical: both members evaluate G at the
+    # same times with the same operations (the gait stack's scalar and array paths agree bit for bit,
+    # test_gait_stack_bit_identical_to_each_gait)
+    assert np.array_equal(res[0].qpos, res[1].qpos)
     ref = _single(G, 0.05, model=heavy)
+    # bit-identical: the numba kernel is the single path's kernel, on the member's own model
     assert np.array_equal(res[2].qpos, ref.qpos) and np.array_equal(res[2].qvel, ref.qvel)
     assert res[2].meta["pd"]["kp"] == ref.meta["pd"]["kp"] != res[0].meta["pd"]["kp"]
     assert not np.array_equal(res[2].qpos, res[0].qpos)
 
 
 @pytest.mark.parametrize("kw", [{"aero": None}, {"aero": "paper"}, {"integrator": "implicit"},
-                                {"timestep": 5e-4, "n_strips": 4, "bandwidth_hz": 200.0}])
+                                {"timestep": 2e-4, "n_strips": 4, "bandwidth_hz": 200.0}])
 def test_options_match_single(kw):
     ref = _single(G, 0.04, **kw)
     calls = []
     res = simulate_batch([G], 0.04, aero_kernel="numba", progress=calls.append, **kw)
+    # bit-identical: the same MuJoCo steps and the same compiled aero kernel
     assert np.array_equal(res[0].qpos, ref.qpos) and np.array_equal(res[0].qvel, ref.qvel)
     assert len(calls) == res.n_steps == len(ref) - 1 and calls[-1] == pytest.approx(0.04)
     if kw.get("aero", "x") is None:
@@ -109,6 +143,7 @@ def test_gait_stack_bit_identical_to_each_gait():
         th, thd, thdd = stack(np.full(len(gaits), t))
         for k, g in enumerate(gaits):
             a = g(float(t))
+            # bit-identical: the stack performs each gait's own operations on the same float time
             assert np.array_equal(th[k], a[0]) and np.array_equal(thd[k], a[1]) and np.array_equal(thdd[k], a[2])
 
 
@@ -119,19 +154,22 @@ def test_diverging_member_reported_others_kept(singles, tmp_path, monkeypatch):
         _single(huge, 0.05)
     res = simulate_batch([G, huge, G], DUR, wind=[(-2, 0, 0), (-2, 0, 0), (-2, 0, 0)], aero_kernel="numba")
     assert list(res.failed) == [1]
-    assert res.failed[1] == pytest.approx(single_err.value.time, abs=1e-12)
+    # bit-identical: the member runs the single path's operations, so it fails at the same step and time
+    assert res.failed[1] == single_err.value.time
     assert 0 < res.failed[1] < DUR and "NaN" in res.messages[1]
     assert res.ok.tolist() == [True, False, True]
     assert np.isnan(res.costs[1]) and np.isfinite(res.costs[[0, 2]]).all()
     bad = res[1]
     assert 1 <= len(bad) < len(res[0]) and np.isfinite(bad.qpos).all() and bad.meta["failed"]["time"] == res.failed[1]
     for k in (0, 2):
-        assert np.array_equal(res[k].qpos, singles["paper"].qpos)
+        assert np.array_equal(res[k].qpos, singles["paper"].qpos)  # bit-identical (numba kernel)
     with pytest.raises(BatchDiverged, match="member 1"):
         res.raise_if_failed()
     costs = simulate_batch([huge, G], DUR, returns="costs", failed_cost=np.inf)
     assert list(costs.failed) == [0] and costs.costs[0] == np.inf
-    assert costs.costs[1] == pytest.approx(singles["paper"].gait_cost(), rel=1e-10)
+    # the same states (numba), the cost summed by the batch's sample kernel instead of gait_cost()
+    assert costs.costs[1] == pytest.approx(singles["paper"].gait_cost(), rel=_cost_rel(singles["paper"], drift=False),
+                                           abs=0)
 
 
 def test_mujoco_error_in_one_member_is_reported(monkeypatch):
@@ -162,11 +200,14 @@ def test_costs_mode_equals_trajectory_costs(mixed_batch):
     res = simulate_batch(gaits, DUR, wind=wind, returns="costs", cost_fn=roll_rate_cost(target))
     trajs = mixed_batch["numpy"]
     assert res.trajectories is None and np.asarray(res).shape == (4,) and list(res) == list(res.costs)
-    np.testing.assert_allclose(res.costs, [t.gait_cost() for t in trajs], rtol=1e-12)
+    # res ran the numba kernel, trajs the numpy one: drift plus the sample kernel's own summation
+    np.testing.assert_allclose(res.costs, [t.gait_cost() for t in trajs],
+                               rtol=max(_cost_rel(t, drift=True) for t in trajs), atol=0)
     for k, tr in enumerate(trajs):
         w = target.window(tr.time)
         expect = np.sum((tr.omega_body[w, 0] - target.rate(tr.time[w])) ** 2)
-        assert res.user_costs[k] == pytest.approx(expect, rel=1e-12)
+        # a sum of squares of the body roll rate (the drift of ω) minus the same target rates
+        assert res.user_costs[k] == pytest.approx(expect, rel=_cost_rel(tr, drift=True), abs=0)
     both = simulate_batch([G], 0.02, cost_fn=lambda t, q, v, L: np.ones_like(t))
     assert both.user_costs[0] == len(both[0])  # called at every sample, t = 0 included
     with pytest.raises(ValueError, match="cost_fn must return"):
@@ -180,6 +221,7 @@ def test_deterministic_across_runs_threads_and_persistence():
         other = simulate_batch(gaits, 0.05, **kw)
         for a, b in zip(ref, other):
             for f in FIELDS:
+                # bit-identical: members are independent, so threads only change who runs which member
                 assert np.array_equal(getattr(a, f), getattr(b, f)), (kw, f)
 
 
@@ -187,7 +229,8 @@ def test_initial_states_per_member():
     s0 = simulate_batch([G], 0.01)[0]
     pert = {"qpos": s0.qpos[0], "qvel": s0.qvel[0] + 1e-9}
     res = simulate_batch([G, G], 0.01, initial=["momentum", pert])
-    assert np.array_equal(res[0].qpos, s0.qpos)
+    assert np.array_equal(res[0].qpos, s0.qpos)  # bit-identical: the same run
+    # the initial state is stored as given (a copy, no arithmetic)
     assert np.array_equal(res[1].qvel[0], pert["qvel"]) and not np.array_equal(res[1].qpos, s0.qpos)
 
 
@@ -232,7 +275,7 @@ def test_model_is_not_modified():
     before = copy.copy(m)
     simulate_batch([G], 0.01, model=m)
     assert m.opt.timestep == before.opt.timestep
-    assert np.array_equal(m.actuator_gainprm, before.actuator_gainprm)
+    assert np.array_equal(m.actuator_gainprm, before.actuator_gainprm)  # exact: untouched, not recomputed
 
 
 def test_numpy_sample_fallback_matches_compiled():
@@ -250,8 +293,21 @@ def test_numpy_sample_fallback_matches_compiled():
         costs, h, bad = np.ones(5), np.zeros((5, 7)), np.zeros(5, dtype=bool)
         fn(cinert, cvel, qpos, qvel, tree, Q, True, live, costs, h, bad)
         out.append((costs, h, bad))
-    np.testing.assert_allclose(out[0][1][:3], out[1][1][:3], rtol=1e-12)
-    np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-12)
+    # h = Σ_b cinert_b·cvel_b mapped by the 0/±1 matrix _INERT_MAP: bilinear, so its gross terms are
+    # the same map of |cinert|·|cvel|.  Each side: a 10-term product per body (10), the 5-body sum (5)
+    # and the map's sum (≤ 10): 2 × 25 = 50 roundings of them.  A wrong map entry or body is off by O(1)
+    gross = (np.matmul(np.abs(cinert[:, tree]).transpose(0, 2, 1), np.abs(cvel[:, tree])).reshape(5, 60)
+             @ np.abs(B._INERT_MAP))
+    dh = roundoff(50, gross)
+    dmass = roundoff(5, np.abs(cinert[:, tree, 9]).sum(axis=1))  # the 5-body mass sum, each side
+    ok = live & np.isfinite(qvel).all(axis=1)  # the compiled kernel skips the other members entirely
+    assert np.all(np.abs(out[0][1] - out[1][1])[ok, :6] <= dh[ok])
+    assert np.all(np.abs(out[0][1] - out[1][1])[ok, 6] <= 2 * dmass[ok])
+    # cost = 1 + Σ Q_i Π_i² + Q_3 v_z²: each Π_i² moves by ≤ 2|Π_i|·δΠ_i + δΠ_i², plus 8 roundings of it
+    pi, dpi = out[0][1][:, :3], dh[:, :3]
+    dcost = (2 * np.abs(pi) * dpi + dpi**2) @ Q[0:3] + roundoff(8, out[0][0])
+    assert np.all(np.abs(out[0][0] - out[1][0])[ok] <= dcost[ok])
+    np.testing.assert_array_equal(out[0][0][~ok], out[1][0][~ok])  # exact: not costed, both left at 1.0
     assert out[0][0][3] == out[0][0][4] == 1.0
     assert out[0][2].tolist() == out[1][2].tolist() == [False, False, False, True, False]
 
@@ -261,10 +317,13 @@ def test_per_member_durations():
     assert [len(t) for t in res] == [301, 801, 501] and not res.failed
     for tr, g, d in zip(res, [G, PERCH, G2], [0.03, 0.08, 0.05]):
         ref = _single(g, d)
+        # bit-identical: a member stops at its own duration, running the single path's operations
         assert np.array_equal(tr.qpos, ref.qpos) and np.array_equal(tr.torque, ref.torque)
         assert tr.meta["duration"] == d
     costs = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], returns="costs", aero_kernel="numba")
-    np.testing.assert_allclose(costs.costs, [t.gait_cost() for t in res], rtol=1e-12)
+    # the same states (numba): only the sample kernel's summation differs from gait_cost()
+    for c, t in zip(costs.costs, res):
+        assert c == pytest.approx(t.gait_cost(), rel=_cost_rel(t, drift=False), abs=0)
 
 
 def test_roll_rate_cost_per_member_targets_bit_identical():
@@ -276,6 +335,7 @@ def test_roll_rate_cost_per_member_targets_bit_identical():
         tt = np.full(2, t)
         got = many(tt, None, qvel, None)
         for k in range(2):
+            # bit-identical: per member, the same target and the same operations
             assert got[k] == ones[k](tt[k:k + 1], None, qvel[k:k + 1], None)[0]
     with pytest.raises(ValueError, match="RollTarget"):
         roll_rate_cost([3])
@@ -292,18 +352,21 @@ def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
     c = ev(xs)
     assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
     for x, ci in zip(xs[:2], c[:2]):
-        assert ci == pytest.approx(_single(gp.gait(x), 0.05, timestep=2e-4).gait_cost(), rel=1e-12)
+        tr = _single(gp.gait(x), 0.05, timestep=2e-4)
+        assert ci == pytest.approx(tr.gait_cost(), rel=_cost_rel(tr, drift=False), abs=0)  # same states (numba)
     assert ev([]).shape == (0,)
     fine = BatchEvaluator(gp)  # OPTIM_TIMESTEP, costs rescaled to the problem's 0.2-ms sampling
     assert fine.timestep == 1e-4
     ref = simulate_batch([gp.gait(gp.x0)], 0.05, timestep=1e-4, returns="costs").costs[0]
-    assert fine([gp.x0])[0] == pytest.approx(ref * 0.5, rel=1e-12)
+    # bit-identical: the same run, and the rescale 1e-4/2e-4 is exactly 0.5 (fl(2e-4) = 2·fl(1e-4))
+    assert fine([gp.x0])[0] == ref * 0.5
 
     pp = PerchProblem(lower=(0.02, -90, -45, -60, -60), upper=(0.04, 90, 45, 60, 60), T=0.02)
     xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
     c = BatchEvaluator(pp, timestep=2e-4)(xs)
     for x, ci in zip(xs, c):
         tr = _single(pp.gait(x), pp.duration_for(x), timestep=2e-4)
-        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=1e-12)
+        # same states (numba); the roll-rate squares are summed in another order
+        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=_cost_rel(tr, drift=False), abs=0)
     with pytest.raises(ValueError, match="GaitProblem"):
         BatchEvaluator(object())

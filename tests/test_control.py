@@ -258,16 +258,32 @@ def test_attitude_controller_lands_the_flip_nominal(model):
     assert tr.meta.get("diverged_at") is None
     # only joint targets were commanded, tracked by the servos
     assert np.rad2deg(np.abs(tr.joints - tr.target).max()) < 15.0
-    # deterministic: a second run is identical
+    # deterministic: a second run is identical (bit identity: same operations in the same order)
     tr2 = simulate_controlled(ctrl, T0 + 0.3, model=model)
     np.testing.assert_array_equal(tr2.qpos, tr.qpos[: len(tr2)])
 
 
 def test_paper_pid_fails_on_the_same_scenario(model):
-    """The paper's PID (kp = kd = 0.0012, ki = 0.006) does not land the manoeuvre (Section V)."""
+    """The paper's PID (kp = kd = 0.0012, ki = 0.006) fails the way Section V / Fig. 7 reports.
+
+    The paper: the torso does reach −180° of roll, then goes unstable, and the joints track poorly.  A
+    simulation that merely breaks (NaN, no motion, a torso that never turns over) fails this test.
+    """
     ctrl = JointPID(PerchingGait.paper(), **PID_PAPER_GAINS)
     tr = simulate_controlled(ctrl, DURATION, model=model, stop_on_divergence=False)
+    assert tr.meta.get("diverged_at") is None and np.all(np.isfinite(tr.qpos))
     out = perching_outcome(tr, TARGET)
-    assert not out.success
-    w = np.linalg.norm(tr.omega_body[tr.time > T0 + 0.4], axis=1)
-    assert w.max() > 5.0      # it keeps tumbling after the manoeuvre
+    assert not out.success and not out.reached          # no flip within the criterion's 0.4 s
+    _, _, tilt, i0 = relative_attitude(tr, T0)
+    after = tr.time >= T0
+    # it does turn over: the torso comes within 10° of inverted relative to t0 …
+    inverted = np.flatnonzero(after & (tilt < 10.0))
+    assert inverted.size, tilt[after].min()
+    k = inverted[0]
+    assert tr.time[k] - T0 > 0.4                          # … late (the criterion's window is 0.4 s) …
+    # … and then it does not stay there: within the following second it tilts away by more than 40°
+    hold = (tr.time > tr.time[k]) & (tr.time <= tr.time[k] + 1.0)
+    assert tilt[hold].max() > 40.0
+    # the joints track poorly (the paper: large tracking errors), unlike the servo-tracked 15° of the
+    # attitude controller
+    assert np.rad2deg(np.abs(tr.joints - tr.target).max()) > 30.0

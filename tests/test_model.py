@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import mujoco
@@ -163,30 +164,229 @@ def test_mirror_symmetry(model, index, rng):
             np.testing.assert_allclose(d2.ximat[ib].reshape(3, 3), S @ d1.ximat[ia].reshape(3, 3) @ S, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["aerobat.xml", "scene.xml"])
-def test_scenes_step_without_warnings(name, rng):
-    """Menagerie-style: 2 s under deterministic ctrl noise, no MuJoCo warning, no NaN."""
-    model = mujoco.MjModel.from_xml_path(str(Path(model_path()).parent / name))
+# ----------------------------------------------------------------------------
+# the model file on its own: stable in plain MuJoCo for every ctrl in range
+# ----------------------------------------------------------------------------
+
+MODEL_DIR = Path(model_path()).parent
+SERVO_SPAN_S = 10.0
+"""Simulated time of every random-ctrl run, s (the menagerie standard)."""
+
+
+def _warnings(data: mujoco.MjData) -> dict[str, int]:
+    """Every MuJoCo warning raised so far, by name."""
+    return {mujoco.mjtWarning(i).name: int(data.warning[i].number) for i in range(len(data.warning))
+            if data.warning[i].number}
+
+
+def _random_ctrl_run(model: mujoco.MjModel, seed: int, duration: float = SERVO_SPAN_S) -> mujoco.MjData:
+    """``duration`` s at the model's own step under piecewise-constant ctrl drawn uniformly in
+    ctrlrange, each target held 20–100 ms; starts from qpos0 (the robot at rest, hinges at zero)."""
     data = mujoco.MjData(model)
-    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home")
-    mujoco.mj_resetDataKeyframe(model, data, key)
+    rng = np.random.default_rng(seed)
     lo, hi = model.actuator_ctrlrange.T
-    steps = int(round(2.0 / model.opt.timestep))
-    noise = np.random.default_rng(7)
-    for _ in range(steps):
-        data.ctrl[:] = np.clip(data.ctrl + 0.01 * noise.standard_normal(model.nu), lo, hi)
-        mujoco.mj_step(model, data)
-    assert np.all(np.isfinite(data.qpos))
-    for w in mujoco.mjtWarning.__members__.values():
-        if w == mujoco.mjtWarning.mjNWARNING:
-            continue
-        assert data.warning[w].number == 0, f"MuJoCo warning {w.name} in {name}"
+    n_total = int(round(duration / model.opt.timestep))
+    done = 0
+    while done < n_total:
+        data.ctrl[:] = rng.uniform(lo, hi)
+        n = min(n_total - done, max(1, int(round(rng.uniform(0.02, 0.1) / model.opt.timestep))))
+        mujoco.mj_step(model, data, nstep=n)
+        done += n
+    return data
 
 
-def test_keyframes_store_qpos_and_ctrl(model):
-    assert model.nkey >= 2
-    for k in range(model.nkey):
-        assert np.all(np.isfinite(model.key_qpos[k])) and model.key_ctrl.shape[1] == model.nu
+def _load_spec_model(name: str) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(str(MODEL_DIR / name))
+
+
+@pytest.mark.parametrize("name", ["aerobat.xml", "scene.xml"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_ctrl_in_range_raises_no_warning(name, seed):
+    """Menagerie-style: 10 s of random targets within ctrlrange at the file's own step, no warning.
+
+    With the previous stiff servos (320 Hz) this failed within 0.1 s (mjWARN_BADQACC).
+    """
+    model = _load_spec_model(name)
+    assert np.all(model.actuator_ctrllimited == 1)
+    data = _random_ctrl_run(model, seed)
+    assert data.time == pytest.approx(SERVO_SPAN_S, abs=0.5 * model.opt.timestep)  # no auto-reset happened
+    assert not _warnings(data), f"{name}, seed {seed}: {_warnings(data)}"
+    assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
+
+
+def _attached_world(n_robots: int = 2) -> mujoco.MjModel:
+    """``n_robots`` Aerobats attached with MjSpec.attach into a world on MuJoCo's default options."""
+    world = mujoco.MjSpec()  # MuJoCo's default options; the child's 0.2 ms implicitfast are dropped
+    for k in range(n_robots):
+        robot = mujoco.MjSpec.from_file(str(MODEL_DIR / "aerobat.xml"))
+        frame = world.worldbody.add_frame(pos=[0.0, 1.0 * k, 0.0])
+        frame.attach_body(robot.body("torso"), f"bat{k}_", "")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attach conflict")  # "keeping parent value": wanted
+        return world.compile()
+
+
+def test_attached_into_a_default_world_under_random_ctrl_raises_no_warning():
+    """Two robots in someone else's world (2 ms, Euler: MuJoCo's defaults), 10 s of random ctrl."""
+    model = _attached_world()
+    defaults = mujoco.MjModel.from_xml_string("<mujoco/>").opt
+    assert model.opt.timestep == defaults.timestep == 0.002
+    assert model.opt.integrator == defaults.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert model.nu == 16 and model.njnt == 18
+    for seed in range(4):
+        data = _random_ctrl_run(model, seed)
+        assert data.time == pytest.approx(SERVO_SPAN_S, abs=1e-9)
+        assert not _warnings(data), f"seed {seed}: {_warnings(data)}"
+        assert np.all(np.isfinite(data.qpos))
+
+
+def test_stiffer_servos_do_diverge_in_the_default_world():
+    """The check above can fail: servos 4× faster (ω·h = 4 > 2 for the stiffest mode) blow up."""
+    model = _attached_world()
+    model.actuator_gainprm[:, 0] *= 16.0
+    model.actuator_biasprm[:, 1] *= 16.0
+    model.dof_damping[:] *= 4.0
+    warned = [_warnings(_random_ctrl_run(model, seed)).get("mjWARN_BADQACC", 0) > 0 for seed in range(2)]
+    assert all(warned), warned
+
+
+def _step_map_radius(Lam: np.ndarray, kp: np.ndarray, damping: np.ndarray, h: float, *,
+                     implicit_damping: bool) -> float:
+    """Spectral radius of one linearized Euler step of the servo system, in hinge space.
+
+    MuJoCo's Euler (eulerdamp on) solves (M + h·D)·q̈ = f for joint damping D, then
+    v⁺ = v + h·q̈, x⁺ = x + h·v⁺; an actuator's kv is not in D (explicit).  With forces only
+    on the hinges this reduces, through the Schur complement Λ of M, to
+    (Λ + h·D)·v⁺ = Λ·v − h·Kp·x (joint damping) or Λ·v⁺ = Λ·v − h·(Kp·x + D·v) (actuator kv).
+    """
+    n = kp.size
+    K, D = np.diag(kp), np.diag(damping)
+    if implicit_damping:
+        A = np.linalg.solve(Lam + h * D, np.hstack([-h * K, Lam]))  # v⁺ from (x, v)
+    else:
+        A = np.linalg.solve(Lam, np.hstack([-h * K, Lam - h * D]))
+    step = np.vstack([np.hstack([np.eye(n), np.zeros((n, n))]) + h * A, A])
+    return float(np.abs(np.linalg.eigvals(step)).max())
+
+
+def test_servo_damping_must_be_joint_damping_for_euler(model, index):
+    """Why the file's servo damping is the hinges' joint damping: linearized at sampled poses in
+    the ctrlrange box, the 2-ms Euler step map is stable (ρ < 1) with it, and unstable (ρ > 1)
+    had the same damping been the actuators' kv (explicit: the light modes get h·D/Λ ≫ 2).
+
+    ρ < 1 holds with margin in exact arithmetic (every mode is damped); the eigenvalue error,
+    ~n·eps·‖step‖ ≈ 16·2.2e-16·O(10), is far below the 1e-9 slack.
+    """
+    rng = np.random.default_rng(5)
+    lo, hi = model.actuator_ctrlrange[index.actuator_id].T
+    kp = model.actuator_gainprm[index.actuator_id, 0]
+    damping = model.dof_damping[index.dof_adr]
+    assert np.all(model.actuator_biasprm[index.actuator_id, 2] == 0)  # no actuator kv
+    d = mujoco.MjData(model)
+    M = np.zeros((model.nv, model.nv))
+    worst_joint = worst_kv = 0.0
+    for _ in range(500):
+        d.qpos[:] = model.qpos0
+        index.set_joints(d.qpos, rng.uniform(lo, hi))
+        mujoco.mj_fwdPosition(model, d)
+        mujoco.mj_fullM(model, d, M)
+        Lam = np.linalg.inv(np.linalg.inv(M)[np.ix_(index.dof_adr, index.dof_adr)])
+        worst_joint = max(worst_joint, _step_map_radius(Lam, kp, damping, 0.002, implicit_damping=True))
+        worst_kv = max(worst_kv, _step_map_radius(Lam, kp, damping, 0.002, implicit_damping=False))
+    assert worst_joint < 1.0 - 1e-9, worst_joint
+    assert worst_kv > 1.0 + 1e-9, worst_kv
+
+
+def _load_script(name: str):
+    import importlib.util
+
+    path = MODEL_DIR.parent / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_model_file_gains_follow_the_documented_rule(model, index):
+    """kp = Ī·ω₀², joint damping = 2Ī·ω₀, ω₀ = 1/(r·2 ms) (scripts/update_model_gains.py).
+
+    The file stores 5 significant digits: relative error ≤ 5e-5.
+    """
+    rule = _load_script("update_model_gains")
+    kp, damping, f0, r = rule.file_gains(model)
+    np.testing.assert_allclose(model.actuator_gainprm[index.actuator_id, 0], kp, rtol=5e-5)
+    np.testing.assert_allclose(model.dof_damping[index.dof_adr], damping, rtol=5e-5)
+    np.testing.assert_allclose(model.actuator_biasprm[index.actuator_id, 1], -model.actuator_gainprm[:, 0])
+    np.testing.assert_array_equal(model.actuator_biasprm[index.actuator_id, 2], 0.0)
+    np.testing.assert_array_equal(model.dof_damping[:6], 0.0)  # the free joint is undamped
+    np.testing.assert_array_equal(model.dof_armature, 0.0)  # Table I has no reflected rotor inertia
+    assert not np.any(model.jnt_limited)  # no limit constraint: the exact constraint assumes none
+    # the numbers the header quotes
+    text = (MODEL_DIR / "aerobat.xml").read_text()
+    assert f"ω₀ = 2π·{f0:.3g} Hz" in text and f"r = {r:.0f}" in text
+
+
+def test_ctrlrange_covers_every_committed_gait_with_margin(model, index):
+    """ctrlrange holds the paper's gait and perching offsets and the committed optimised k1/k2
+    (θ̄ ± A, plus |d| for the perching offset on the paper gait) with at least 20° to spare."""
+    import json
+
+    results = MODEL_DIR.parent / "results"
+    k1s = [np.asarray(params.PAPER_K1_DEG)]
+    k1s += [np.asarray(json.loads((results / f"{n}.json").read_text())["params"]["k1_deg"])
+            for n in ("gait_cmaes_exact", "gait_cmaes_batch", "gait_trustconstr_batch")]
+    d_perch = [np.asarray(params.PAPER_K2[1]),
+               np.asarray(json.loads((results / "perch_cmaes.json").read_text())["params"]["k2"]["d_deg"])]
+    lo = np.min([k[:4] - k[4:8] for k in k1s] + [params.PAPER_K1_DEG[:4] - params.PAPER_K1_DEG[4:8] - np.abs(d)
+                                                for d in d_perch], axis=0)
+    hi = np.max([k[:4] + k[4:8] for k in k1s] + [params.PAPER_K1_DEG[:4] + params.PAPER_K1_DEG[4:8] + np.abs(d)
+                                                for d in d_perch], axis=0)
+    rng_lo, rng_hi = np.rad2deg(model.actuator_ctrlrange[index.actuator_id].T)
+    np.testing.assert_array_equal(rng_lo[:4], rng_lo[4:])  # mirrored hinges: equal ranges
+    np.testing.assert_array_equal(rng_hi[:4], rng_hi[4:])
+    assert np.all(rng_lo[:4] <= lo - 20.0), (rng_lo[:4], lo)
+    assert np.all(rng_hi[:4] >= hi + 20.0), (rng_hi[:4], hi)
+
+
+# ----------------------------------------------------------------------------
+# keyframes
+# ----------------------------------------------------------------------------
+
+def test_home_keyframe_is_the_upright_pose(model, index):
+    """home: torso at qpos0, every hinge zero, arms and wings straight up: each wingtip at
+    torso + l1 + l2 + w_r·ẑ (Table I), to round-off (~1e-16 m)."""
+    key = model.key("home")
+    np.testing.assert_array_equal(key.qpos[:7], model.qpos0[:7])
+    np.testing.assert_array_equal(index.joints(key.qpos), np.zeros(8))
+    np.testing.assert_array_equal(key.ctrl, np.zeros(8))
+    d = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, d, key.id)
+    mujoco.mj_kinematics(model, d)
+    up = np.array([0.0, 0.0, 1.0])
+    for side in ("left", "right"):
+        expect = key.qpos[:3] + P.side_l1(side) + P.l2 + P.wing_span * up
+        np.testing.assert_allclose(d.site(f"wingtip_{side}").xpos, expect, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(d.site(f"elbow_{side}").xpos, key.qpos[:3] + P.side_l1(side) + P.l2,
+                                   rtol=0, atol=1e-14)
+
+
+def test_paper_gait_keyframe_is_the_gait_at_t0(model, index):
+    """paper_gait: the hinges at FlappingGait.paper()(0) (qpos in tree order, ctrl in paper
+    order).  The file prints 6 decimals: |error| ≤ 5e-7 rad."""
+    from aerobat_mj.gait import FlappingGait
+
+    key = model.key("paper_gait")
+    theta0 = FlappingGait.paper()(0.0)[0]
+    np.testing.assert_array_equal(key.qpos[:7], model.qpos0[:7])
+    np.testing.assert_allclose(index.joints(key.qpos), theta0, rtol=0, atol=5e-7)
+    np.testing.assert_allclose(key.ctrl, theta0, rtol=0, atol=5e-7)
+    # tree order really differs from paper order: mediolateral comes first in qpos
+    expect = model.qpos0.copy()
+    index.set_joints(expect, theta0)
+    np.testing.assert_allclose(key.qpos, expect, rtol=0, atol=5e-7)
+    assert key.qpos[7] == pytest.approx(theta0[1], abs=5e-7)  # mediolateral_left
+    lo, hi = model.actuator_ctrlrange.T
+    assert np.all((key.ctrl >= lo) & (key.ctrl <= hi))
 
 
 def test_bad_model_path_is_clear(tmp_path):

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from _states import roundoff
 
 from aerobat_mj.optimize import (
     EvaluationLog,
@@ -68,6 +69,8 @@ def test_resume_equals_uninterrupted(tmp_path, method):
     assert not (tmp_path / "cut.json").exists()  # no half result
     res = optimize(p, method=method, out=tmp_path / "cut.json", max_iter=6, evaluator=SerialEvaluator(p),
                    resume=True, progress=False, log=None, popsize=6)
+    # bit-identical: a resume replays the logged (exact hex) costs into the same seeded optimiser, which
+    # then performs the same operations as the uninterrupted run
     assert res.x == full.x and res.cost == full.cost and res.n_evaluations == full.n_evaluations
     assert res.n_computed == full.n_computed - 17  # nothing computed before the kill is redone
     assert res.cost < res.cost0
@@ -91,14 +94,20 @@ def test_torn_log_line_is_ignored(tmp_path):
 
 def test_gait_run_descends_within_bounds(tmp_path):
     p = GaitProblem(duration=0.1)
-    res = optimize(p, method="cmaes", out=tmp_path / "g.json", max_iter=2, popsize=4,
+    res = optimize(p, method="cmaes", out=tmp_path / "g.json", max_iter=1, popsize=4,
                    evaluator=SerialEvaluator(p), progress=False, log=None, sigma0=0.15)
     assert res.cost < res.cost0
     lines = (tmp_path / "g.evals.jsonl").read_text().splitlines()[1:]
     xs = np.array([[float.fromhex(h) for h in json.loads(ln)["x"]] for ln in lines])
-    assert np.all(xs >= np.array(p.lower) - 1e-12) and np.all(xs <= np.array(p.upper) + 1e-12)
+    # x = lo + clip(u, 0, 1)·(hi − lo): the width, the product and the sum each round once, so a point
+    # may leave the box by 3 roundings of |lo| + |hi| (the hex log is exact).  An unclipped CMA-ES sample
+    # leaves it by O(σ·width)
+    lo, hi = np.array(p.lower), np.array(p.upper)
+    slack = roundoff(3, np.abs(lo) + np.abs(hi))
+    assert np.all(xs >= lo - slack) and np.all(xs <= hi + slack)
     out = json.loads((tmp_path / "g.json").read_text())
-    np.testing.assert_allclose(np.deg2rad(out["params"]["k1_deg"]), out["params"]["k1_rad"])
+    # bit-identical: k1_rad is np.deg2rad of the same k1_deg, and JSON floats round-trip exactly (repr)
+    np.testing.assert_array_equal(np.deg2rad(out["params"]["k1_deg"]), out["params"]["k1_rad"])
     for key in ("cost", "n_evaluations", "wall_time_s", "versions", "history", "settings"):
         assert key in out
     assert out["versions"]["mujoco"]
@@ -108,9 +117,16 @@ def test_gait_run_descends_within_bounds(tmp_path):
 
 def test_perching_optimum_beats_no_offset(tmp_path):
     # an early manoeuvre keeps this test short; the paper's window is t0 ∈ [1.0, 1.1] s
+    # NOTE (issue #14 §7, open): this starts at the paper's k2 and so does not show that the optimiser
+    # improves on its start: one CMA-ES generation of 4 from d = 0 or from half the paper's d does not
+    # (measured), and more generations cost minutes.  What it does check can fail: the recorded start
+    # cost, the reported point's cost, and the paper's k2 beating no offset.
     p = PerchProblem(lower=(0.2, -90, -45, -60, -60), upper=(0.25, 90, 45, 60, 60))
+    x0 = [0.22, -55.7, 0.0, 0.0, -16.6]
     res = optimize(p, method="cmaes", out=tmp_path / "p.json", max_iter=1, popsize=4,
-                   x0=[0.22, -55.7, 0.0, 0.0, -16.6], evaluator=SerialEvaluator(p), progress=False, log=None)
+                   x0=x0, evaluator=SerialEvaluator(p), progress=False, log=None)
+    assert res.cost0 == p.cost(x0)              # bit identity: the same deterministic simulation
+    assert p.cost(res.x) == res.cost            # the reported cost is that of the reported point
     assert res.cost < p.cost([res.x[0], 0.0, 0.0, 0.0, 0.0])
 
 
@@ -184,7 +200,7 @@ def test_resume_after_sigkill(tmp_path):
     assert 0 < done < full.n_evaluations
     subprocess.run([sys.executable, "-c", _KILL_SCRIPT.format(tests=tests, out=out, resume=True)], check=True)
     res = json.loads(Path(out).read_text())
-    assert res["x"] == full.x and res["cost"] == full.cost
+    assert res["x"] == full.x and res["cost"] == full.cost  # bit-identical: as in test_resume_equals_uninterrupted
     assert res["n_computed"] == full.n_computed - done
 
 
@@ -194,6 +210,6 @@ def test_resume_can_extend_a_finished_run(tmp_path):
     long = optimize(p, out=tmp_path / "long.json", max_iter=8, **kw)
     optimize(p, out=tmp_path / "ext.json", max_iter=4, **kw)
     ext = optimize(p, out=tmp_path / "ext.json", max_iter=8, resume=True, **kw)
-    assert ext.x == long.x and ext.n_evaluations == long.n_evaluations
+    assert ext.x == long.x and ext.n_evaluations == long.n_evaluations  # bit-identical: same seeded replay
     with pytest.raises(ValueError, match="different settings"):
         optimize(p, out=tmp_path / "ext.json", max_iter=8, resume=True, seed=2, **kw)

@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+from _states import roundoff
 from matplotlib.image import imread
 
 from aerobat_mj import plots
@@ -76,7 +77,13 @@ def test_joint_offsets_recover_the_perching_offset():
     g = PerchingGait(FlappingGait.paper(), PerchingOffset(d=np.deg2rad([-20.0, 0.0, 0.0, -10.0]), t0=0.05, T=0.1))
     tr = synthetic_trajectory(gait=g)
     d = plots.joint_offsets(tr)
-    np.testing.assert_allclose(d, g.offset(tr.time)[0], atol=1e-12)
+    # target = fl(base + offset), and joint_offsets subtracts the same base samples again: one rounding of
+    # |base + offset| and one of the difference (scale |base| + |offset|).  Subtracting another base gait
+    # (or another time grid) leaves O(1 rad) residuals
+    base = g.base(tr.time)[0]
+    off = g.offset(tr.time)[0]
+    err = np.abs(d - off)
+    assert np.all(err <= roundoff(2, np.abs(base) + np.abs(off))), err.max()
     assert np.rad2deg(np.abs(d).max()) == pytest.approx(20.0, abs=0.5)
 
 

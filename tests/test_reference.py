@@ -12,6 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from _states import roundoff
 
 from aerobat_mj import aero as mj_aero
 from aerobat_mj import reference as ref
@@ -21,6 +22,13 @@ from aerobat_mj.trajectory import quat_to_mat
 
 G = PAPER.gravity
 EZ = np.array([0.0, 0.0, 1.0])
+
+# Round-off model of the comparisons below (see _states.roundoff: roundings × eps × the largest term).
+KIN_OPS = 64
+"""A body pose is a chain of ≤ 3 rotations from the torso (each a quaternion or Rodrigues rotation,
+≈ 10 roundings, then a 3-term mat-vec and an add): ≈ 30 roundings per implementation, 2 implementations."""
+N_ROWS = 30
+"""Rows of the stacked body Jacobian G (5 bodies × [linear, angular]): M = Gᵀ W G sums 30 products."""
 
 
 # ----------------------------------------------------------------------------
@@ -54,6 +62,17 @@ def load_mj(model, index, d, quat, p, theta, qd):
     return ref.pack_q(quat_to_mat(quat), p, theta)
 
 
+STRIP_REL = 1e-12
+"""Relative agreement of two strip-sum codings (n_strips × ~40 roundings, see its uses); a wrong
+strip point, area or angle is ≥ 1e-3 relative."""
+
+
+MODEL_REL = 1e-10
+"""Agreement of MuJoCo's recursive algorithms with the reference's Jacobian assembly (M, h, Π, aero).
+Round-off: both are backward stable, ≤ ~100 roundings of terms no larger than the result's maximum,
+≈ 2e-14; 1e-10 leaves a 5000× margin for cancellation, while a wrong inertia, lever or axis is ≥ 1e-6."""
+
+
 def rel_err(a, b):
     return np.max(np.abs(np.asarray(a) - np.asarray(b))) / max(np.max(np.abs(b)), 1e-300)
 
@@ -75,9 +94,12 @@ def test_mass_matrix_and_bias_match_mujoco(model, index, rng):
         h_ref = ref.bias(q, qd)
         worst_M = max(worst_M, rel_err(M_ref, M_mj[np.ix_(perm, perm)]))
         worst_h = max(worst_h, rel_err(h_ref, d.qfrc_bias[perm]))
-        np.testing.assert_allclose(M_ref, M_ref.T, rtol=0, atol=1e-18)
-    assert worst_M < 1e-10, worst_M
-    assert worst_h < 1e-10, worst_h
+        # M = Gᵀ W G: M_ij and M_ji sum the same 30 products rounded in different orders; by
+        # Cauchy–Schwarz each product sum is ≤ sqrt(M_ii M_jj), so |M_ij − M_ji| ≤ 2·30·eps·sqrt(M_ii M_jj)
+        dM = np.sqrt(np.outer(np.diag(M_ref), np.diag(M_ref)))
+        assert np.all(np.abs(M_ref - M_ref.T) <= roundoff(2 * N_ROWS, 1.0) * dM)
+    assert worst_M < MODEL_REL, worst_M
+    assert worst_h < MODEL_REL, worst_h
 
 
 def test_bias_without_gravity_matches_mujoco(index, rng):
@@ -90,11 +112,12 @@ def test_bias_without_gravity_matches_mujoco(index, rng):
     for _ in range(10):
         quat, p, theta, qd = random_state(rng)
         q = load_mj(m0, index, d, quat, p, theta, qd)
-        assert rel_err(ref.bias(q, qd, gravity=False), d.qfrc_bias[perm]) < 1e-10
+        assert rel_err(ref.bias(q, qd, gravity=False), d.qfrc_bias[perm]) < MODEL_REL
     # and the gravity part alone is the generalized weight
     q = ref.pack_q(np.eye(3), [0, 0, 1], np.zeros(8))
     h0 = ref.bias(q, np.zeros(14))
-    np.testing.assert_allclose(h0[3:6], [0, 0, PAPER.total_mass * G], rtol=1e-14)
+    # Σ m_F g over 5 bodies against (Σ m_F)·g: ≤ 2·5 roundings of non-negative terms, relative
+    np.testing.assert_allclose(h0[3:6], [0, 0, PAPER.total_mass * G], rtol=roundoff(10, 1.0), atol=0)
 
 
 def test_kinematics_energy_and_momenta_match_mujoco(model, index, rng):
@@ -104,30 +127,40 @@ def test_kinematics_energy_and_momenta_match_mujoco(model, index, rng):
         quat, p, theta, qd = random_state(rng)
         q = load_mj(model, index, d, quat, p, theta, qd)
         kin = ref.kinematics(q)
+        # positions: KIN_OPS roundings of terms ≤ |p_B| + 0.25 m (torso offset plus the arm and wing)
+        tol_x, tol_r = roundoff(KIN_OPS, np.abs(p).max() + 0.25), roundoff(KIN_OPS, 1.0)
         for i, name in enumerate(ref.BODIES):
             b = index.body[name]
-            np.testing.assert_allclose(kin.com[i], d.xipos[b], atol=1e-13)
-            np.testing.assert_allclose(kin.rotation[i], d.xmat[b].reshape(3, 3), atol=1e-13)
+            np.testing.assert_allclose(kin.com[i], d.xipos[b], rtol=0, atol=tol_x)
+            np.testing.assert_allclose(kin.rotation[i], d.xmat[b].reshape(3, 3), rtol=0, atol=tol_r)
         for k, side in enumerate(ref.SIDES):
-            np.testing.assert_allclose(kin.elbow[k], d.xpos[index.body[f"wing_{side}"]], atol=1e-13)
-            np.testing.assert_allclose(kin.shoulder[k], d.xpos[index.body[f"arm_{side}"]], atol=1e-13)
+            np.testing.assert_allclose(kin.elbow[k], d.xpos[index.body[f"wing_{side}"]], rtol=0, atol=tol_x)
+            np.testing.assert_allclose(kin.shoulder[k], d.xpos[index.body[f"arm_{side}"]], rtol=0, atol=tol_x)
         M = ref.mass_matrix(q)
         T = ref.kinetic_energy(q, qd)
-        assert abs(T - 0.5 * qd @ M @ qd) <= 1e-12 * T
+        # T from body velocities against ½ q_dᵀ M q_d: M's 30-term sums, a 14-term mat-vec and a 14-term dot,
+        # of terms ≤ ½|q_d|ᵀ|M||q_d|
+        assert abs(T - 0.5 * qd @ M @ qd) <= roundoff(2 * (N_ROWS + 28), 0.5 * np.abs(qd) @ np.abs(M) @ np.abs(qd))
         Pi = ref.angular_momentum(q, qd)
-        assert rel_err(Pi, d.sensordata[sens:sens + 3]) < 1e-10
+        assert rel_err(Pi, d.sensordata[sens:sens + 3]) < MODEL_REL
         root = index.body["torso"]
-        np.testing.assert_allclose(ref.center_of_mass(q), d.subtree_com[root], atol=1e-13)
-        assert rel_err(ref.com_velocity(q, qd), d.subtree_linvel[root]) < 1e-10
+        np.testing.assert_allclose(ref.center_of_mass(q), d.subtree_com[root], rtol=0, atol=tol_x)
+        assert rel_err(ref.com_velocity(q, qd), d.subtree_linvel[root]) < MODEL_REL
         U = ref.potential_energy(q)
-        np.testing.assert_allclose(U, PAPER.total_mass * G * d.subtree_com[root][2], rtol=1e-12)
+        # Σ m_F g z_F: z_F can cancel, so the scale is the weight times the largest height
+        np.testing.assert_allclose(U, PAPER.total_mass * G * d.subtree_com[root][2], rtol=0,
+                                   atol=roundoff(KIN_OPS + 10, PAPER.total_mass * G * (np.abs(p).max() + 0.25)))
         # the first six rows of M q_d are the body-frame angular momentum about p_B and P
         gm = M[0:6] @ qd
         P = ref.linear_momentum(q, qd)
         c = ref.center_of_mass(q)
         L_pB = Pi + np.cross(c - p, P)
-        np.testing.assert_allclose(gm[3:6], P, rtol=1e-10, atol=1e-16)
-        np.testing.assert_allclose(gm[0:3], quat_to_mat(quat).T @ L_pB, rtol=1e-9, atol=1e-15)
+        # row by row: the terms of each momentum component are the |M_ij q_dj| (and the lever |c − p| ≤ 0.25 m
+        # times the linear ones for L_pB); the components can cancel to ~0, so the bound is not relative
+        s = np.abs(M[0:6]) @ np.abs(qd)
+        assert np.all(np.abs(gm[3:6] - P) <= roundoff(N_ROWS + KIN_OPS, s[3:6]))
+        L_scale = s[0:3].max() + 0.25 * s[3:6].max()
+        assert np.all(np.abs(gm[0:3] - quat_to_mat(quat).T @ L_pB) <= roundoff(N_ROWS + 2 * KIN_OPS, L_scale))
 
 
 def test_jacobians_are_consistent(rng):
@@ -139,11 +172,16 @@ def test_jacobians_are_consistent(rng):
         Jb = ref.body_jacobians(q, frame="body")[1]
         rot, com = ref.body_poses(q)
         w, v = ref.body_velocities(q, qd)
-        np.testing.assert_allclose(v, Jl @ qd, atol=1e-14)
-        np.testing.assert_allclose(np.einsum("bji,bj->bi", rot, w), Jb @ qd, atol=1e-13)
-        np.testing.assert_allclose(ref.point_jacobian(q, "wing_left", PAPER.l3), Jl[2], atol=1e-14)
-        np.testing.assert_allclose(ref.point_jacobian(q, "arm_right", PAPER.l2 / 2), Jl[3], atol=1e-14)
-        np.testing.assert_allclose(ref.point_jacobian(q, "torso", np.zeros(3)), Jl[0], atol=1e-14)
+        # velocities: a 14-term mat-vec of terms ≤ |J||q_d| plus the KIN_OPS of forming J itself
+        v_scale = np.abs(Jl).max() * np.abs(qd).sum()
+        np.testing.assert_allclose(v, Jl @ qd, rtol=0, atol=roundoff(KIN_OPS + 28, v_scale))
+        np.testing.assert_allclose(np.einsum("bji,bj->bi", rot, w), Jb @ qd, rtol=0,
+                                   atol=roundoff(KIN_OPS + 28 + 6, np.abs(Jb).max() * np.abs(qd).sum()))
+        # Jacobian entries: levers x − o ≤ 0.25 m formed from positions of size |p_B|, and unit axes
+        tol_j = roundoff(KIN_OPS, np.abs(p).max() + 1.0)
+        np.testing.assert_allclose(ref.point_jacobian(q, "wing_left", PAPER.l3), Jl[2], rtol=0, atol=tol_j)
+        np.testing.assert_allclose(ref.point_jacobian(q, "arm_right", PAPER.l2 / 2), Jl[3], rtol=0, atol=tol_j)
+        np.testing.assert_allclose(ref.point_jacobian(q, "torso", np.zeros(3)), Jl[0], rtol=0, atol=tol_j)
         # velocity of a point by finite differences of the kinematics along the flow
         R, p0, th = ref.unpack_q(q)
         eps = 1e-6
@@ -212,7 +250,9 @@ def test_wing_wrench_matches_aero_module(reading, rng):
         for side in ("left", "right"):
             f0, t0 = mj_aero.wing_wrench(R, o, v, w, side, wind=wind, model=reading, n_strips=n)
             f1, t1 = ref.strip_wrench(R, o, v, w, side, wind=wind, model=reading, n_strips=n)
-            assert rel_err(f1, f0) < 1e-12 and rel_err(t1, t0) < 1e-12
+            # two codings of the same strip sum: ≤ 24 strips × ~40 roundings each ≈ 1e3·eps of the largest
+        # strip term; the 1e-12 bound (4500·eps) leaves a factor 4 for strips partly cancelling the total
+        assert rel_err(f1, f0) < STRIP_REL and rel_err(t1, t0) < STRIP_REL
 
 
 @pytest.mark.parametrize("reading", ["quasi-steady", "paper"])
@@ -231,13 +271,13 @@ def test_aero_generalized_force_matches_mujoco(model, index, rng, reading):
             mujoco.mj_applyFT(model, d, d.xfrc_applied[b, 0:3].copy(), d.xfrc_applied[b, 3:6].copy(),
                               d.xipos[b].copy(), int(b), qf)
         Q = ref.aero_generalized_force(q, qd, wind, reading, 16)
-        assert rel_err(Q, qf[perm]) < 1e-10
+        assert rel_err(Q, qf[perm]) < MODEL_REL
         f, t = ref.wing_wrenches(q, qd, wind, reading, 16)
-        assert rel_err(f, hook.force) < 1e-12 and rel_err(t, hook.torque) < 1e-12
+        assert rel_err(f, hook.force) < STRIP_REL and rel_err(t, hook.torque) < STRIP_REL
         # the three routes to the generalized force agree
         Qs = ref.aero_generalized_force(q, qd, wind, reading, 16, method="strips")
         Qb = ref.aero_input_matrix(q) @ ref.aero_input(q, qd, wind, reading, 16)
-        assert rel_err(Qs, Q) < 1e-12 and rel_err(Qb, Q) < 1e-12
+        assert rel_err(Qs, Q) < STRIP_REL and rel_err(Qb, Q) < STRIP_REL
 
 
 def test_quasi_steady_aero_does_no_positive_work(rng):
@@ -245,12 +285,24 @@ def test_quasi_steady_aero_does_no_positive_work(rng):
     for _ in range(30):
         quat, p, theta, qd = random_state(rng)
         q = ref.pack_q(quat_to_mat(quat), p, theta)
-        assert ref.aero_generalized_force(q, qd, np.zeros(3)) @ qd <= 1e-15
+        # each strip's power F_k·v_k ≤ 0 exactly; Q·q_d regroups it with round-off ≤ (30 + 14)·eps·Σ|Q_i q_di|
+        Q = ref.aero_generalized_force(q, qd, np.zeros(3))
+        assert Q @ qd <= roundoff(N_ROWS + 14, np.abs(Q) @ np.abs(qd))
 
 
 # ----------------------------------------------------------------------------
 # simulation: invariants and closed forms
 # ----------------------------------------------------------------------------
+
+SO3_OPS_PER_STEP = 16
+"""R_{n+1} = R_n·exp(S(ξ)): a Rodrigues exponential (≈ 10 roundings) and a 3-term mat-mat product
+(≈ 5), each adding ≤ eps to ‖RᵀR − I‖."""
+
+
+def so3_bound(n_steps: int) -> float:
+    """Worst-case ‖RᵀR − I‖ after n RKMK4 steps: linear growth of the per-step round-off."""
+    return roundoff(SO3_OPS_PER_STEP * (n_steps + 1), 1.0)
+
 
 def _series(tr, fn):
     return np.array([fn(tr.q(i), tr.qd(i)) for i in range(len(tr))])
@@ -267,8 +319,9 @@ def test_locked_rigid_body_conserves_energy_and_momenta(rng):
     assert np.max(np.abs(E - E[0])) < 1e-9 * E[0]
     assert np.max(np.abs(Pi - Pi[0])) < 1e-9 * np.max(np.abs(Pi[0]))
     assert np.max(np.abs(P - P[0])) < 1e-9 * np.max(np.abs(P[0]))
+    # bit identity: locked joints have θ̇ = θ̈ = 0 exactly, so every RK4 increment of θ is an exact 0
     np.testing.assert_array_equal(tr.theta, np.broadcast_to(init["theta"], tr.theta.shape))
-    assert tr.so3_error.max() < 1e-12
+    assert tr.so3_error.max() < so3_bound(len(tr) - 1)
 
 
 def test_flapping_conserves_angular_momentum_falling_cat():
@@ -281,48 +334,95 @@ def test_flapping_conserves_angular_momentum_falling_cat():
         tr = ref.simulate_reference(gait, 0.1, timestep=h, aero=None, gravity=False, initial=init)
         Pi0 = tr.angular_momentum[0]
         assert np.linalg.norm(Pi0) > 5e-4
-        out[h] = (np.max(np.abs(tr.angular_momentum - Pi0)), np.max(np.abs(tr.com_vel - tr.com_vel[0])))
-        # joints follow the gait
-        assert np.max(np.abs(tr.theta - gait(tr.time)[0])) < 1e-8
-    drift_pi, drift_v = out[2e-4]
+        out[h] = (np.max(np.abs(tr.angular_momentum - Pi0)), np.max(np.abs(tr.com_vel - tr.com_vel[0])),
+                  np.max(np.abs(tr.theta - gait(tr.time)[0])))
+    drift_pi, drift_v, drift_th = out[2e-4]
+    # the joints follow the gait: θ integrates the exact θ̈_c(t), so the error is RK4 quadrature error
+    # (a wrong λ, which leaves θ̈ ≠ θ̈_c, gives errors of order θ̈·t² ≈ rad)
+    assert drift_th < 1e-8
     assert drift_pi < 1e-6 * np.linalg.norm(Pi0) and drift_v < 1e-6
-    # ... and the drift is RK4 truncation error: halving h divides it by ~2⁴
-    assert out[4e-4][0] / drift_pi > 10 and out[4e-4][1] / drift_v > 10
+    # ... and all three drifts are RK4 truncation error: halving h divides them by ~2⁴ (> 10 allows for the
+    # next-order term; a first- or second-order error source would give 2 or 4)
+    assert out[4e-4][0] / drift_pi > 10 and out[4e-4][1] / drift_v > 10 and out[4e-4][2] / drift_th > 10
     # from the momentum-consistent default start Π stays ≈ 0 while the torso pitches
     tr = ref.simulate_reference(gait, 0.1, aero=None, gravity=False)
-    assert np.max(np.abs(tr.angular_momentum[0])) < 1e-15 and np.max(np.abs(tr.com_vel[0])) < 1e-14
-    assert np.max(np.abs(tr.angular_momentum)) < 1e-9
+    # Π(0) = 0 and v_CoM(0) = 0 come from a 6×6 solve of the torso rows of M q_d: the residual is round-off
+    # of the terms |M_ij q_dj| (the wings' momenta), ≤ 4·14 roundings (solve + mat-vec), plus the lever
+    # |c − p_B| ≤ 0.25 m that moves the linear terms into Π
+    s = np.abs(ref.mass_matrix(tr.q(0))[0:6]) @ np.abs(tr.qd(0))
+    assert np.max(np.abs(tr.angular_momentum[0])) <= roundoff(4 * 14 + KIN_OPS, s[0:3].max() + 0.25 * s[3:6].max())
+    assert np.max(np.abs(tr.com_vel[0])) <= roundoff(4 * 14 + KIN_OPS, s[3:6].max() / PAPER.total_mass)
+    # then Π stays 0 up to RK4 truncation: relative to the wing momentum scale s, the falling-cat drift
+    # above (≤ 1e-6 relative at this step, and of RK4 order) bounds it
+    assert np.max(np.abs(tr.angular_momentum)) < 1e-6 * s[0:3].max()
     assert np.max(np.abs(tr.omega_body[:, 1])) > 10.0
+
+
+def _parabola_errors(tr) -> np.ndarray:
+    """Largest deviation of (v_CoM, p_CoM, Π) from the free-fall parabola (m/s, m, kg·m²/s)."""
+    t = tr.time[:, None]
+    return np.array([np.max(np.abs(tr.com_vel + G * t * EZ)),
+                     np.max(np.abs(tr.com_pos - tr.com_pos[0] + 0.5 * G * t**2 * EZ)),
+                     np.max(np.abs(tr.angular_momentum))])
 
 
 def test_free_fall_is_exactly_parabolic():
     """Gravity only: the CoM falls with exactly g whatever the wings do, and Π is unchanged."""
     gait = FlappingGait.paper()
-    tr = ref.simulate_reference(gait, 0.2, aero=None, gravity=True)
-    t = tr.time[:, None]
-    np.testing.assert_allclose(tr.com_vel, -G * t * EZ, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(tr.com_pos, tr.com_pos[0] - 0.5 * G * t**2 * EZ, rtol=0, atol=1e-8)
-    assert np.max(np.abs(tr.angular_momentum)) < 1e-9
-    # locked joints at rest: a non-rotating rigid body, whose quadratic fall RK4 integrates exactly
+    errs = {h: _parabola_errors(ref.simulate_reference(gait, 0.2, timestep=h, aero=None, gravity=True))
+            for h in (4e-4, 2e-4)}
+    # Flapping: the only deviation is the RK4 truncation of the joint motion, which is 4th order: halving h
+    # must divide each error by ≈ 16 (> 8 allows the next-order term).  A gravity force or moment that does
+    # not cancel exactly (wrong lever, wrong mass) gives an error that does not shrink with h.
+    assert np.all(errs[4e-4] / errs[2e-4] > 8), errs
+    assert np.all(errs[2e-4] < [1e-6, 1e-7, 1e-9]), errs     # and it is small: ≤ 1 µm/s, 0.1 µm
+    # Locked joints at rest: a non-rotating rigid body.  RK4 integrates its quadratic fall exactly, so only
+    # round-off is left: per step the RK4 update adds 4 stage increments to v (size ≤ g·T) and to p (size
+    # ≤ |p|), each rounding once, and the CoM average adds 2·5 roundings at the end.
     tr = ref.simulate_reference(gait, 0.2, aero=None, gravity=True, constraint="locked", initial="rest")
-    np.testing.assert_allclose(tr.com_vel, -G * t * EZ, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.com_pos, tr.com_pos[0] - 0.5 * G * t**2 * EZ, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr.omega_body, 0.0, atol=1e-15)
+    n = len(tr) - 1
+    t = tr.time[:, None]
+    np.testing.assert_allclose(tr.com_vel, -G * t * EZ, rtol=0, atol=roundoff(4 * n + 10, G * tr.time[-1]))
+    np.testing.assert_allclose(tr.com_pos, tr.com_pos[0] - 0.5 * G * t**2 * EZ, rtol=0,
+                               atol=roundoff(4 * n + 10, np.abs(tr.com_pos).max()))
+    # ω_B stays 0 in exact arithmetic: gravity's moments about p_B (the wings' weights, ≈ m_w g × 0.2 m) are
+    # cancelled by the torso's fall through M_ωp·p̈.  In floating point, each stage's ω̇ carries the round-off
+    # of a backward-stable 6×6 solve M₁₁ a = b (|δa| ≤ 2·6·eps·‖M₁₁⁻¹‖·‖b‖, forming b included) and the four
+    # stage weights sum to 1, so |ω(T)| ≤ T·12·eps·‖M₁₁⁻¹‖·‖h₁‖ with h the gravity bias at the start pose.
+    # A moment that does not cancel (a wrong lever or mass) gives |ω| ~ m_w g l T / I ≫ 1 rad/s.
+    q0 = tr.q(0)
+    M11 = ref.mass_matrix(q0)[0:6, 0:6]
+    h1 = ref.bias(q0, np.zeros(14))[0:6]
+    omega_bound = tr.time[-1] * roundoff(12, np.linalg.norm(np.linalg.inv(M11), 2) * np.linalg.norm(h1))
+    assert np.max(np.abs(tr.omega_body)) <= omega_bound, (np.max(np.abs(tr.omega_body)), omega_bound)
 
 
 def test_attitude_stays_on_so3_with_aero_and_mirror_symmetry():
     gait = FlappingGait.paper()
     tr = ref.simulate_reference(gait, 0.3)           # quasi-steady aero, wind, gravity
-    assert tr.so3_error.max() < 1e-12
-    np.testing.assert_allclose(np.linalg.det(tr.R), 1.0, atol=1e-12)
-    # symmetric gait, wind along x: no roll, no yaw, no sideslip
-    assert np.max(np.abs(tr.omega_body[:, [0, 2]])) < 1e-9
-    assert np.max(np.abs(tr.p[:, 1])) < 1e-12
-    assert np.max(np.abs(tr.aero_force[:, 0, 1] + tr.aero_force[:, 1, 1])) < 1e-12
+    assert tr.so3_error.max() < so3_bound(len(tr) - 1)
+    # det(RᵀR) − 1 ≈ trace(RᵀR − I) ≤ 3‖RᵀR − I‖, so |det R − 1| ≤ 1.5·‖RᵀR − I‖ plus the det's 12 roundings
+    np.testing.assert_allclose(np.linalg.det(tr.R), 1.0, rtol=0, atol=1.5 * so3_bound(len(tr) - 1) + roundoff(12, 1))
+    # symmetric gait, wind along x: no roll, no yaw, no sideslip.  Only round-off breaks the mirror symmetry:
+    # each stage's torso acceleration has the round-off of the 6×6 solve, ≤ 12·eps·‖M₁₁⁻¹‖·‖b‖ with
+    # b = h₁ + M₁₂θ̈_c (largest over the run), integrated once for ω and twice for p over T.
+    T = tr.time[-1]
+    acc_scale = 0.0
+    for i in range(0, len(tr), 25):
+        M = ref.mass_matrix(tr.q(i))
+        b = ref.bias(tr.q(i), tr.qd(i))[0:6] + M[0:6, 6:] @ gait(tr.time[i])[2]
+        acc_scale = max(acc_scale, np.linalg.norm(np.linalg.inv(M[0:6, 0:6]), 2) * np.linalg.norm(b))
+    assert np.max(np.abs(tr.omega_body[:, [0, 2]])) < T * roundoff(12, acc_scale)
+    assert np.max(np.abs(tr.p[:, 1])) < 0.5 * T**2 * roundoff(12, acc_scale)
+    # the two wings' side forces cancel up to the round-off of two 16-strip sums (≈ 40 roundings a strip)
+    Fy = tr.aero_force[:, :, 1]
+    assert np.max(np.abs(Fy[:, 0] + Fy[:, 1])) < roundoff(2 * 16 * 40, np.abs(Fy).max())
     assert np.all(np.isfinite(tr.lam)) and np.max(np.abs(tr.aero_force)) > 1e-3
     z = np.concatenate([tr.angular_momentum, tr.pdot[:, 2:3]], axis=1)[1:]
-    assert tr.gait_cost() == pytest.approx(float(np.sum(z * z * [5, 5, 5, 1e-5])), rel=1e-12)
-    assert tr.gait_cost((1, 0, 0, 0)) == pytest.approx(float(np.sum(z[:, 0] ** 2)), rel=1e-12)
+    # sums of len(z) non-negative terms in two orders: relative error ≤ 2·(len(z) + 3)·eps
+    rel = roundoff(2 * (len(z) + 3), 1.0)
+    assert tr.gait_cost() == pytest.approx(float(np.sum(z * z * [5, 5, 5, 1e-5])), rel=rel, abs=0)
+    assert tr.gait_cost((1, 0, 0, 0)) == pytest.approx(float(np.sum(z[:, 0] ** 2)), rel=rel, abs=0)
 
 
 def test_rkmk4_is_fourth_order():
@@ -361,6 +461,7 @@ def test_closed_loop_constraint_matches_its_linear_ode():
     tr2 = ref.simulate_reference(gait, 0.05, aero=None, constraint="closed-loop")
     assert np.max(np.abs(tr2.theta - gait(tr2.time)[0])) > 1e-3
     tr3 = ref.simulate_reference(gait, 0.02, constraint="locked")
+    # bit identity: locked means θ̈_c = 0 and θ̇(0) = 0, so θ's RK4 increments are exact zeros
     np.testing.assert_array_equal(tr3.theta, np.broadcast_to(th0, tr3.theta.shape))
     np.testing.assert_array_equal(tr3.theta_dot, 0.0)
 
@@ -376,10 +477,12 @@ def test_constraint_solve_forms_agree(rng):
         a2, l2 = ref.constrained_acceleration(M, h, u, tc, method="reduced")
         assert rel_err(a2, a1) < 1e-9 and rel_err(l2, l1) < 1e-9
         np.testing.assert_allclose(a1[6:], tc, rtol=1e-9)
-        # eq. accel_constraint holds: M q̇_d + h = u + J_cᵀ λ
+        # eq. accel_constraint holds: M q̇_d + h = u + J_cᵀ λ.  The residual of a backward-stable solve
+        # and a 14-term mat-vec is ≤ 4·14·eps·(|M||a| + |h| + |u|), row by row (the rows cancel to ~0).
         lhs = M @ a2 + h - u
-        np.testing.assert_allclose(lhs[0:6], 0.0, atol=1e-12 * np.max(np.abs(h)))
-        np.testing.assert_allclose(lhs[6:], l2, rtol=1e-10, atol=1e-15)
+        scale = np.abs(M) @ np.abs(a2) + np.abs(h) + np.abs(u)
+        assert np.all(np.abs(lhs[0:6]) <= roundoff(4 * 14, scale[0:6]))
+        assert np.all(np.abs(lhs[6:] - l2) <= roundoff(4 * 14, scale[6:]))
 
 
 # ----------------------------------------------------------------------------

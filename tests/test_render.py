@@ -86,7 +86,8 @@ def test_force_arrows_are_drawn(traj, scene):
     assert changed > 30, f"only {changed} pixels changed: no force arrows drawn"
     with pytest.warns(UserWarning, match="zero"):
         zero = _render(traj.qpos[:1], show_forces=True, aero_force=0 * f[:1], **kw)
-    np.testing.assert_array_equal(zero, plain)  # zero force: no arrow
+    # zero force: no arrow.  Bit-identical: with no arrow geom the same scene is drawn by the same renderer
+    np.testing.assert_array_equal(zero, plain)
 
 
 def test_frame_indices_real_time_and_slow_motion():
@@ -125,6 +126,7 @@ def test_filmstrip(frames, tmp_path):
     p = render.write_filmstrip(frames, tmp_path / "strip.png", n=4)
     img = mediapy.read_image(p)
     assert img.shape[:2] == (H, 4 * W)
+    # bit-identical: the filmstrip copies uint8 frames into a lossless PNG
     np.testing.assert_array_equal(img[:, :W], frames[0])  # first frame first
     np.testing.assert_array_equal(img[:, -W:], frames[-1])  # last frame last
     p = render.write_filmstrip(frames, tmp_path / "all.png", n=50)  # more than available

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _states import roundoff
 
 from aerobat_mj import aero
 from aerobat_mj.constraint import ClosedLoopTarget
@@ -29,9 +30,18 @@ def test_exact_constraint_holds_joints_on_gait(exact_short):
 def test_momentum_consistent_initial_state(model):
     qpos, qvel = initial_state(model, G, "momentum")
     tr = simulate(G, 0.001, aero=None, initial="momentum")
-    np.testing.assert_allclose(tr.angular_momentum[0], 0.0, atol=1e-15)
-    np.testing.assert_allclose(tr.com_vel[0], 0.0, atol=1e-14)
-    np.testing.assert_allclose(tr.qvel[0], qvel)
+    # Π(0) = 0 and v_CoM(0) = 0 by a 6×6 solve: the residual is the round-off (≤ 4·14 roundings) of the
+    # momentum terms that cancel, the wings' |A_ij q̇_j| (A = [CoM Jacobian; momentum matrix])
+    import mujoco
+
+    from aerobat_mj.momentum import momentum_matrices
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_fwdPosition(model, d)
+    jc, am = momentum_matrices(model, d)
+    np.testing.assert_allclose(tr.angular_momentum[0], 0.0, rtol=0, atol=roundoff(4 * 14, (np.abs(am) @ np.abs(qvel)).max()))
+    np.testing.assert_allclose(tr.com_vel[0], 0.0, rtol=0, atol=roundoff(4 * 14, (np.abs(jc) @ np.abs(qvel)).max()))
+    np.testing.assert_array_equal(tr.qvel[0], qvel)      # bit identity: the same function, the same inputs
     rest = simulate(G, 0.001, aero=None, initial="rest")
     assert np.all(rest.qvel[0, :6] == 0) and np.linalg.norm(rest.angular_momentum[0]) > 1e-4
 
@@ -94,11 +104,29 @@ def test_closed_loop_constraint_tracks_from_the_reference():
     assert np.abs(lit.joints - lit.target).max() > 0.05  # the literal form lags the 10 Hz gait
 
 
+@pytest.mark.filterwarnings("ignore:timestep .* is beyond the largest validated")
 def test_divergence_names_the_time():
-    huge = FlappingGait.from_k1([0, 0, 0, 0, 5000, 5000, 5000, 5000, 0, 0, 0])
+    """The reported time is the step at which the state first blows up, not just some time in the run."""
+    dt = 5e-3
+    wild = FlappingGait.from_k1([0, 0, 0, 0, 100, 100, 100, 100, 0, 0, 0])   # blows up after ~50 steps
+    kw = dict(timestep=dt, allow_unvalidated_timestep=True)   # a step far too coarse, on purpose
     with pytest.raises(SimulationDiverged, match=r"t = \d+\.\d+ s") as info:
-        simulate(huge, 0.5, timestep=5e-3)
-    assert 0 <= info.value.time <= 0.5
+        simulate(wild, 0.5, **kw)
+    t_bad = info.value.time
+    assert f"t = {t_bad:.6f} s" in str(info.value)          # the message and the attribute agree
+    n_bad = int(round(t_bad / dt))
+    assert 5 < n_bad < 90                                   # neither the start nor the end of the run
+    # one step earlier the same run is still finite and completes (its final check is the full one) ...
+    before = simulate(wild, (n_bad - 1) * dt, **kw)
+    assert np.all(np.isfinite(before.qvel)) and before.time[-1] == pytest.approx((n_bad - 1) * dt)
+    # ... and stayed within every physical bound of the divergence guard up to its last sample, so the
+    # reported step is the first bad one (a guard reporting late would leave a ratio ≥ 1 here)
+    peaks = before.meta["divergence_guard"]["peak_ratios"]
+    assert peaks and max(peaks.values()) < 1.0, peaks
+    # stopping exactly at the reported time reproduces the same failure at the same step
+    with pytest.raises(SimulationDiverged) as again:
+        simulate(wild, n_bad * dt, **kw)
+    assert again.value.time == t_bad
 
 
 def test_bad_arguments_are_clear():

@@ -1,0 +1,448 @@
+// aerobat.strip_aero: strip-integrated quasi-steady aerodynamics of Aerobat's wing plates,
+// as a MuJoCo engine plugin with the passive capability.
+//
+// The native mirror of aerobat_mj/aero.py (the readable reference; tests/test_plugin.py holds the two
+// to round-off).  Units: SI (m, m/s, rad/s, N, N*m, kg/m^3); the lift and drag fits take the angle of
+// attack in degrees (paper eq. drag_lift_coefficients).
+//
+// Geometry.  Each body the instance is attached to is a flat plate whose frame W has its origin at
+// the plate's root (the elbow), its span along e_r = +z_W (0 .. span) and its chord along
+// e_c = +x_W (-chord/2 .. +chord/2, leading edge at +x).  The plate is cut into n_strips spanwise
+// strips at the midpoints r_k = (k + 1/2)/N * span; strip k's force acts at its quarter-chord point
+// l_k = (chord/4) e_c + r_k e_r and its area is chord*span/N.  The side comes from where the body
+// sits in its root body's frame at the reference configuration: a body at +y is a left wing, whose
+// aerodynamic normal is e_n = -y_W; a body at -y is a right wing, e_n = +y_W (the mirror image).
+//
+// Air.  The airfoil velocity of a strip is its point's velocity minus the wind.  The wind is the
+// plugin instance's state (plugin_state, 3 numbers, m/s, world frame), set to the `wind` config on
+// every reset, so each simulation of a mujoco.batch.Batch or mujoco.rollout may have its own.
+//
+// Forces.  At every call (every integrator stage: 4 per RK4 step) each wing's force and torque about
+// its root are added to qfrc_passive through mj_applyFT.  Nothing is overwritten and xfrc_applied is
+// left to the user.  Disabling both springs and dampers (mjDSBL_SPRING | mjDSBL_DAMPER) makes MuJoCo
+// skip passive plugins, and with them the air.
+//
+// The plugin keeps no global state: its configuration lives in plugin_data, one copy per mjData.
+
+#include <errno.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+// ---------------------------------------------------------------------------------------------
+// Configuration attributes (MJCF <config key=... value=...>), each checked once, in init.
+
+static const char* const kAttributes[] = {
+  "model",     // "quasi-steady" (default) or "paper": the two readings of the paper's equations
+  "n_strips",  // spanwise strips per wing, integer in [1, 4096]; default 16
+  "wind",      // initial air velocity, world frame, m/s: three numbers; default "-2 0 0" (paper)
+  "chord",     // plate chord w_c, m, > 0; default 0.15 (Table I)
+  "span",      // plate span w_r, m, > 0; default 0.15 (Table I)
+  "density",   // air density rho, kg/m^3, >= 0; default 1.0 (Table I)
+};
+#define NATTRIBUTE ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
+#define MAX_STRIPS 4096
+#define NSTATE 3  // plugin_state: the wind, m/s
+#define NPIECE 8   // quasi-steady fits: pieces of tau = tan(alpha/2) in [0, 1]
+#define NCHEB 13   // Chebyshev coefficients per piece (degree 12)
+
+static const char kName[] = "aerobat.strip_aero";
+
+typedef struct {
+  int paper;         // 1: the paper's literal reading, 0: quasi-steady
+  int n_strips;
+  mjtNum chord;      // m
+  mjtNum span;       // m
+  mjtNum density;    // kg/m^3
+  mjtNum c;          // chordwise lever of the force points, chord/4, m
+  mjtNum q;          // 1/2 rho * strip area, kg/m
+  mjtNum cl[NPIECE][NCHEB];  // Chebyshev coefficients of C_L(tau) on each piece (quasi-steady)
+  mjtNum cd[NPIECE][NCHEB];  // the same for C_D(tau)
+  int nwing;         // bodies this instance is attached to
+  int* body;         // (nwing,) body ids
+  mjtNum* sign;      // (nwing,) +1 left, -1 right: e_n = -sign * y_W
+  mjtNum* r;         // (n_strips,) strip radii, m
+} AeroConfig;
+
+// ---------------------------------------------------------------------------------------------
+// Config parsing: every failure names the key and the value, through mju_warning, and fails init.
+
+static int fail(int instance, const char* key, const char* value, const char* expected) {
+  mju_warning("%s (instance %d): config %s=\"%s\" is invalid: expected %s", kName, instance, key,
+              value, expected);
+  return -1;
+}
+
+static int is_blank(const char* s) {
+  for (; *s; s++) {
+    if (*s != ' ' && *s != '\t' && *s != '\n' && *s != '\r') return 0;
+  }
+  return 1;
+}
+
+// parse exactly n finite numbers separated by white space; returns 0 on success
+static int parse_numbers(const char* s, mjtNum* out, int n) {
+  const char* p = s;
+  for (int i = 0; i < n; i++) {
+    char* end = NULL;
+    errno = 0;
+    double v = strtod(p, &end);
+    if (end == p || errno == ERANGE || !isfinite(v)) return -1;
+    out[i] = v;
+    p = end;
+  }
+  return is_blank(p) ? 0 : -1;
+}
+
+static const char* config_value(const mjModel* m, int instance, const char* key) {
+  const char* v = mj_getPluginConfig(m, instance, key);
+  return (v == NULL || v[0] == '\0') ? NULL : v;
+}
+
+static int read_positive(const mjModel* m, int instance, const char* key, mjtNum dflt,
+                         int allow_zero, mjtNum* out) {
+  const char* v = config_value(m, instance, key);
+  if (!v) {
+    *out = dflt;
+    return 0;
+  }
+  if (parse_numbers(v, out, 1) || *out < 0 || (!allow_zero && *out == 0)) {
+    return fail(instance, key, v, allow_zero ? "one finite number >= 0" : "one finite number > 0");
+  }
+  return 0;
+}
+
+static int read_wind(const mjModel* m, int instance, mjtNum wind[3]) {
+  const char* v = config_value(m, instance, "wind");
+  if (!v) {
+    wind[0] = -2;
+    wind[1] = 0;
+    wind[2] = 0;
+    return 0;
+  }
+  if (parse_numbers(v, wind, 3)) {
+    return fail(instance, "wind", v, "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"");
+  }
+  return 0;
+}
+
+static void free_config(AeroConfig* cfg) {
+  if (!cfg) return;
+  free(cfg->body);
+  free(cfg->sign);
+  free(cfg->r);
+  free(cfg);
+}
+
+// the side of body b: the sign of its y coordinate in its root body's frame, hinges at qpos0
+static int body_side(const mjModel* m, int b, mjtNum* sign) {
+  int root = m->body_rootid[b];
+  mjtNum p[3] = {0, 0, 0};
+  for (int k = b; k != root && k > 0; k = m->body_parentid[k]) {
+    mjtNum rotated[3];
+    mju_rotVecQuat(rotated, p, m->body_quat + 4 * k);
+    mju_add3(p, rotated, m->body_pos + 3 * k);
+  }
+  if (b == root || fabs(p[1]) < 1e-9) return -1;
+  *sign = p[1] > 0 ? 1.0 : -1.0;
+  return 0;
+}
+
+
+// ---------------------------------------------------------------------------------------------
+// The lift and drag fits (eq. drag_lift_coefficients), alpha in degrees:
+//   C_L = 0.225 + 1.58 sin(2.13 alpha - 7.2),  C_D = 1.92 - 1.55 cos(2.04 alpha - 9.82).
+// The paper reading evaluates them directly.  In the quasi-steady reading alpha lies in [0, 90]
+// degrees, and the fits are evaluated as functions of tau = tan(alpha/2) = |b| / (|v| + |a|) in
+// [0, 1], which needs no atan2, sin or cos per strip: each fit is interpolated at Chebyshev nodes
+// on NPIECE pieces of tau (degree NCHEB - 1).  Both are analytic in tau (singularities at
+// tau = +-i), so the interpolants converge geometrically; at this degree they agree with the
+// direct formulas to a few 1e-15 (round-off), which init checks on every model.
+
+static const mjtNum kDeg = 180.0 / mjPI;
+static const mjtNum kRad = mjPI / 180.0;
+
+static mjtNum lift_fit(mjtNum alpha_deg) { return 0.225 + 1.58 * sin((2.13 * alpha_deg - 7.2) * kRad); }
+static mjtNum drag_fit(mjtNum alpha_deg) { return 1.92 - 1.55 * cos((2.04 * alpha_deg - 9.82) * kRad); }
+
+static void fit_pieces(AeroConfig* cfg) {
+  for (int p = 0; p < NPIECE; p++) {
+    mjtNum fl[NCHEB], fd[NCHEB];
+    for (int k = 0; k < NCHEB; k++) {
+      mjtNum x = cos(mjPI * (k + 0.5) / NCHEB);
+      mjtNum tau = (p + 0.5 * (x + 1)) / NPIECE;
+      mjtNum alpha_deg = 2 * atan(tau) * kDeg;
+      fl[k] = lift_fit(alpha_deg);
+      fd[k] = drag_fit(alpha_deg);
+    }
+    for (int j = 0; j < NCHEB; j++) {
+      mjtNum sl = 0, sd = 0;
+      for (int k = 0; k < NCHEB; k++) {
+        mjtNum w = cos(mjPI * j * (k + 0.5) / NCHEB);
+        sl += fl[k] * w;
+        sd += fd[k] * w;
+      }
+      mjtNum scale = (j == 0 ? 1.0 : 2.0) / NCHEB;
+      cfg->cl[p][j] = scale * sl;
+      cfg->cd[p][j] = scale * sd;
+    }
+  }
+}
+
+// C_L and C_D at tau in [0, 1] (Clenshaw's recurrence on the piece holding tau)
+static inline void fits_at(const AeroConfig* cfg, mjtNum tau, mjtNum* cl, mjtNum* cd) {
+  mjtNum s = tau * NPIECE;
+  int p = (int)s;
+  if (p > NPIECE - 1) p = NPIECE - 1;
+  if (p < 0) p = 0;
+  mjtNum x = 2 * (s - p) - 1, x2 = 2 * x;
+  const mjtNum* a = cfg->cl[p];
+  const mjtNum* b = cfg->cd[p];
+  mjtNum l1 = 0, l2 = 0, d1 = 0, d2 = 0;
+  for (int j = NCHEB - 1; j >= 1; j--) {
+    mjtNum l0 = x2 * l1 - l2 + a[j];
+    mjtNum d0 = x2 * d1 - d2 + b[j];
+    l2 = l1;
+    l1 = l0;
+    d2 = d1;
+    d1 = d0;
+  }
+  *cl = x * l1 - l2 + a[0];
+  *cd = x * d1 - d2 + b[0];
+}
+
+// the interpolants against the direct formulas over [0, 90] degrees; 0 if within round-off
+static int check_fits(const AeroConfig* cfg) {
+  for (int i = 0; i <= 4096; i++) {
+    mjtNum tau = i / 4096.0;
+    mjtNum alpha_deg = 2 * atan(tau) * kDeg;
+    mjtNum cl, cd;
+    fits_at(cfg, tau, &cl, &cd);
+    if (fabs(cl - lift_fit(alpha_deg)) > 1e-13 || fabs(cd - drag_fit(alpha_deg)) > 1e-13) return -1;
+  }
+  return 0;
+}
+
+static AeroConfig* make_config(const mjModel* m, int instance) {
+  AeroConfig* cfg = calloc(1, sizeof(AeroConfig));
+  if (!cfg) {
+    mju_warning("%s: out of memory", kName);
+    return NULL;
+  }
+
+  const char* v = config_value(m, instance, "model");
+  if (!v || strcmp(v, "quasi-steady") == 0) {
+    cfg->paper = 0;
+  } else if (strcmp(v, "paper") == 0) {
+    cfg->paper = 1;
+  } else {
+    fail(instance, "model", v, "\"quasi-steady\" or \"paper\"");
+    free_config(cfg);
+    return NULL;
+  }
+
+  v = config_value(m, instance, "n_strips");
+  cfg->n_strips = 16;
+  if (v) {
+    char* end = NULL;
+    errno = 0;
+    long n = strtol(v, &end, 10);
+    if (end == v || errno == ERANGE || !is_blank(end) || n < 1 || n > MAX_STRIPS) {
+      fail(instance, "n_strips", v, "an integer in [1, 4096]");
+      free_config(cfg);
+      return NULL;
+    }
+    cfg->n_strips = (int)n;
+  }
+
+  mjtNum wind[3];
+  if (read_positive(m, instance, "chord", 0.15, 0, &cfg->chord) ||
+      read_positive(m, instance, "span", 0.15, 0, &cfg->span) ||
+      read_positive(m, instance, "density", 1.0, 1, &cfg->density) ||
+      read_wind(m, instance, wind)) {
+    free_config(cfg);
+    return NULL;
+  }
+
+  // the wings: every body carrying this instance
+  for (int b = 0; b < m->nbody; b++) {
+    if (m->body_plugin[b] == instance) cfg->nwing++;
+  }
+  if (cfg->nwing == 0) {
+    mju_warning("%s (instance %d): attached to no body; put <plugin instance=\"...\"/> inside each "
+                "wing's <body>", kName, instance);
+    free_config(cfg);
+    return NULL;
+  }
+  cfg->body = malloc(sizeof(int) * cfg->nwing);
+  cfg->sign = malloc(sizeof(mjtNum) * cfg->nwing);
+  cfg->r = malloc(sizeof(mjtNum) * cfg->n_strips);
+  if (!cfg->body || !cfg->sign || !cfg->r) {
+    mju_warning("%s: out of memory", kName);
+    free_config(cfg);
+    return NULL;
+  }
+  int k = 0;
+  for (int b = 0; b < m->nbody; b++) {
+    if (m->body_plugin[b] != instance) continue;
+    if (body_side(m, b, cfg->sign + k)) {
+      const char* name = mj_id2name(m, mjOBJ_BODY, b);
+      mju_warning("%s (instance %d): cannot tell the side of body '%s': a wing must sit off its "
+                  "root body's x-z plane (+y: left, -y: right)", kName, instance, name ? name : "?");
+      free_config(cfg);
+      return NULL;
+    }
+    cfg->body[k++] = b;
+  }
+
+  for (int j = 0; j < cfg->n_strips; j++) {
+    cfg->r[j] = (j + 0.5) / cfg->n_strips * cfg->span;
+  }
+  cfg->c = 0.25 * cfg->chord;
+  cfg->q = 0.5 * cfg->density * (cfg->chord * cfg->span) / cfg->n_strips;
+  fit_pieces(cfg);
+  if (check_fits(cfg)) {
+    mju_warning("%s: internal error: the lift/drag interpolants miss the fits", kName);
+    free_config(cfg);
+    return NULL;
+  }
+  return cfg;
+}
+
+// ---------------------------------------------------------------------------------------------
+// The strip integral of one wing (mirrors aero._wrench_kernel term by term).
+
+static mjtNum sgn(mjtNum x) { return (x > 0) - (x < 0); }
+
+// force (world, N) and torque about the wing origin (world, N*m)
+static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[3],
+                        const mjtNum w[3], mjtNum s, const mjtNum wind[3],
+                        mjtNum force[3], mjtNum torque[3]) {
+  // columns of the row-major rotation matrix: e_c = x_W, e_y = y_W, e_r = z_W; e_n = -s*y_W
+  mjtNum ec[3] = {R[0], R[3], R[6]};
+  mjtNum ey[3] = {R[1], R[4], R[7]};
+  mjtNum er[3] = {R[2], R[5], R[8]};
+  mjtNum en[3] = {-s * ey[0], -s * ey[1], -s * ey[2]};
+  const mjtNum c = cfg->c, q = cfg->q;
+
+  // v_w,k = A + r_k B with A = v0 + c (w x e_c) - wind and B = w x e_r
+  mjtNum wxec[3], B[3], A[3];
+  mju_cross(wxec, w, ec);
+  mju_cross(B, w, er);
+  for (int i = 0; i < 3; i++) A[i] = v0[i] + c * wxec[i] - wind[i];
+  mjtNum Aa = mju_dot3(A, ec), Ab = mju_dot3(A, en);
+  mjtNum Ba = mju_dot3(B, ec), Bb = mju_dot3(B, en);
+  mjtNum AA = mju_dot3(A, A), AB = mju_dot3(A, B), BB = mju_dot3(B, B);
+
+  mjtNum Fa = 0, Fb = 0, Ma = 0, Mb = 0;
+  for (int j = 0; j < cfg->n_strips; j++) {
+    mjtNum rj = cfg->r[j];
+    mjtNum a = Aa + rj * Ba;  // airfoil velocity along e_c
+    mjtNum b = Ab + rj * Bb;  // airfoil velocity along e_n
+    mjtNum fa, fb;
+    if (cfg->paper) {
+      // eq. aerodynamic_formulation_2 literally: signed alpha, full |v_w|^2
+      mjtNum vv = AA + 2.0 * rj * AB + rj * rj * BB;
+      mjtNum al = atan2(b, a) * kDeg;
+      mjtNum cl = lift_fit(al), cd = drag_fit(al);
+      fa = -q * vv * cd * sgn(a);
+      fb = q * vv * cl;
+    } else {
+      // blade element: chord-normal plane only, alpha = atan2(|b|, |a|) in [0, 90] degrees,
+      // drag D along -v_w, lift L perpendicular to it and opposing the plate's normal motion:
+      // with u = v_w / |v_w|, f_a = L sab u_b - D u_a and f_b = -L sab u_a - D u_b, where
+      // L, D = q |v_w|^2 C_L, C_D (the reference's form; here |v_w|^2 / |v_w| is folded in)
+      mjtNum vv = a * a + b * b;
+      if (vv <= 0) continue;
+      mjtNum sp = sqrt(vv);
+      mjtNum cl, cd;
+      fits_at(cfg, fabs(b) / (sp + fabs(a)), &cl, &cd);
+      mjtNum sab = sgn(b) * (a >= 0 ? 1.0 : -1.0);
+      mjtNum qs = q * sp;
+      fa = qs * (sab * cl * b - cd * a);
+      fb = -qs * (sab * cl * a + cd * b);
+    }
+    Fa += fa;
+    Fb += fb;
+    Ma += fa * rj;
+    Mb += fb * rj;
+  }
+  // sum of l_k x F_k with e_c x e_n = -s z_W, e_r x e_c = y_W, e_r x e_n = s x_W
+  for (int i = 0; i < 3; i++) {
+    force[i] = Fa * ec[i] + Fb * en[i];
+    torque[i] = -s * c * Fb * er[i] + Ma * ey[i] + s * Mb * ec[i];
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Plugin callbacks.
+
+static int aero_nstate(const mjModel* m, int instance) {
+  (void)m;
+  (void)instance;
+  return NSTATE;
+}
+
+static int aero_init(const mjModel* m, mjData* d, int instance) {
+  AeroConfig* cfg = make_config(m, instance);
+  if (!cfg) return -1;
+  d->plugin_data[instance] = (uintptr_t)cfg;
+  return 0;
+}
+
+static void aero_destroy(mjData* d, int instance) {
+  free_config((AeroConfig*)d->plugin_data[instance]);
+  d->plugin_data[instance] = 0;
+}
+
+static void aero_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
+  (void)src;
+  // the configuration depends on the model only: rebuild it for the copy
+  free_config((AeroConfig*)dest->plugin_data[instance]);
+  dest->plugin_data[instance] = (uintptr_t)make_config(m, instance);
+}
+
+static void aero_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
+  (void)plugin_data;
+  // the wind from the config (checked in init, so a parse failure cannot happen here)
+  if (read_wind(m, instance, plugin_state)) mju_zero3(plugin_state);
+}
+
+static void aero_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
+  if (!(capability_bit & mjPLUGIN_PASSIVE)) return;
+  const AeroConfig* cfg = (const AeroConfig*)d->plugin_data[instance];
+  if (!cfg) return;
+  const mjtNum* wind = d->plugin_state + m->plugin_stateadr[instance];
+  for (int k = 0; k < cfg->nwing; k++) {
+    int b = cfg->body[k];
+    const mjtNum* cvel = d->cvel + 6 * b;  // [angular, linear at the root's subtree CoM], world
+    const mjtNum* com = d->subtree_com + 3 * m->body_rootid[b];
+    const mjtNum* origin = d->xpos + 3 * b;
+    mjtNum offset[3], wxd[3], v0[3];
+    mju_sub3(offset, origin, com);
+    mju_cross(wxd, cvel, offset);
+    mju_add3(v0, cvel + 3, wxd);  // velocity of the wing origin
+    mjtNum force[3], torque[3];
+    wing_wrench(cfg, d->xmat + 9 * b, v0, cvel, cfg->sign[k], wind, force, torque);
+    mj_applyFT(m, d, force, torque, origin, b, d->qfrc_passive);
+  }
+}
+
+mjPLUGIN_LIB_INIT(aerobat_strip_aero) {
+  mjpPlugin plugin;
+  mjp_defaultPlugin(&plugin);
+  plugin.name = kName;
+  plugin.capabilityflags |= mjPLUGIN_PASSIVE;
+  plugin.nattribute = NATTRIBUTE;
+  plugin.attributes = kAttributes;
+  plugin.nstate = aero_nstate;
+  plugin.init = aero_init;
+  plugin.destroy = aero_destroy;
+  plugin.copy = aero_copy;
+  plugin.reset = aero_reset;
+  plugin.compute = aero_compute;
+  mjp_registerPlugin(&plugin);
+}

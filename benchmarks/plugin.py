@@ -1,0 +1,116 @@
+"""Cost of the native aerodynamics plugin: one step of the aero model against the plain model.
+
+    .venv/bin/python benchmarks/plugin.py            # about 1 minute
+    .venv/bin/python benchmarks/plugin.py --repeats 9
+
+Every number is a ratio of medians measured in this run, interleaved so that a change in machine
+load affects both sides alike (these 2-core machines are noisy: read them as ±20 %).
+
+* native plugin: ``mj_step`` of ``aerobat_aero.xml`` against ``aerobat.xml``, with the same
+  integrator and step: RK4 at 0.2 ms with the servos off (as the exact constraint runs it) and the
+  file's own integrator with its servos holding the paper-gait keyframe.  Single ``MjData``, and
+  ``mujoco.batch`` with 16 and 128 members (``Batch.step``).  Target: at most 1.2×.
+* for comparison, the Python callback path: ``mj_step`` with ``aero.aero_callback`` installed
+  (the compiled numba kernel writing ``xfrc_applied`` at every stage), against the bare step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from functools import partial
+
+import mujoco
+import mujoco.batch
+
+from aerobat_mj import aero
+from aerobat_mj.model import load_aero_model, load_model
+
+
+def _variant(m: mujoco.MjModel, integrator: str) -> mujoco.MjModel:
+    if integrator == "RK4":
+        m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+        m.opt.timestep = 2e-4
+        m.actuator_gainprm[:] = 0
+        m.actuator_biasprm[:] = 0
+    return m
+
+
+def _start(m: mujoco.MjModel) -> mujoco.MjData:
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("paper_gait").id)
+    return d
+
+
+def _single(m: mujoco.MjModel, nstep: int) -> float:
+    """Seconds per mj_step."""
+    d = _start(m)
+    t = time.perf_counter()
+    for _ in range(nstep):
+        mujoco.mj_step(m, d)
+    return (time.perf_counter() - t) / nstep
+
+
+def _callback(m: mujoco.MjModel, nstep: int) -> float:
+    d = _start(m)
+    with aero.aero_callback(m):
+        mujoco.mj_step(m, d)  # compile the numba kernel outside the timing
+        t = time.perf_counter()
+        for _ in range(nstep):
+            mujoco.mj_step(m, d)
+        return (time.perf_counter() - t) / nstep
+
+
+def _batch(m: mujoco.MjModel, nsim: int, nstep: int, nthread: int) -> float:
+    """Seconds per member-step of Batch.step."""
+    b = mujoco.batch.Batch(m, nsim=nsim, nthread=nthread)
+    b.reset(keyframe=m.key("paper_gait").id)
+    b.step(nstep=2)
+    t = time.perf_counter()
+    b.step(nstep=nstep)
+    return (time.perf_counter() - t) / (nstep * nsim)
+
+
+def _ratio(fa, fb, repeats: int) -> tuple[float, float, float]:
+    """(median a, median b, median of per-repeat ratios a/b), interleaved."""
+    a, b, r = [], [], []
+    for _ in range(repeats):
+        ta, tb = fa(), fb()
+        a.append(ta)
+        b.append(tb)
+        r.append(ta / tb)
+    return statistics.median(a), statistics.median(b), statistics.median(r)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=5, help="interleaved repeats per figure (median)")
+    p.add_argument("--nthread", type=int, default=2, help="batch threads")
+    args = p.parse_args(argv)
+    rows = []
+    for integ in ("RK4", "file"):
+        plain = _variant(load_model(), integ)
+        withair = _variant(load_aero_model(), integ)
+        name = "RK4 0.2 ms, servos off" if integ == "RK4" else \
+            f"{mujoco.mjtIntegrator(plain.opt.integrator).name[7:].lower()} {plain.opt.timestep * 1e3:g} ms, servos on"
+        n1 = 4000
+        ta, tb, r = _ratio(partial(_single, withair, n1), partial(_single, plain, n1), args.repeats)
+        rows.append((name, "single MjData, native plugin", ta, tb, r))
+        ta, tb, r = _ratio(partial(_callback, plain, n1), partial(_single, plain, n1), args.repeats)
+        rows.append((name, "single MjData, Python callback", ta, tb, r))
+        for nsim in (16, 128):
+            nb = max(20, 8000 // nsim)
+            ta, tb, r = _ratio(partial(_batch, withair, nsim, nb, args.nthread),
+                               partial(_batch, plain, nsim, nb, args.nthread), args.repeats)
+            rows.append((name, f"mujoco.batch {nsim} members, native plugin", ta, tb, r))
+    print(f"{'integrator':<28} {'what':<42} {'with air µs':>11} {'plain µs':>9} {'ratio':>6}")
+    for name, what, ta, tb, r in rows:
+        print(f"{name:<28} {what:<42} {ta * 1e6:>11.2f} {tb * 1e6:>9.2f} {r:>5.2f}×")
+    print("target: native plugin at most 1.2× the plain step; the Python callback is shown for comparison "
+          "(the batch cannot run a Python callback at all)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
