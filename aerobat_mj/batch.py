@@ -43,22 +43,34 @@ of :mod:`aerobat_mj.optimize`.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
+import time
 import time as _time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import mujoco
 import mujoco.batch as _mjbatch
+import mujoco.rollout
 import numpy as np
 
 from . import aero as _aero
-from .constraint import DEFAULT_BANDWIDTH_HZ, ClosedLoopTarget, pd_command
-from .gait import FlappingGait, PerchingGait, RollTarget
-from .model import AerobatIndex
+from . import native
+from .constraint import DEFAULT_BANDWIDTH_HZ, GAIT_STATE_SIZE, ClosedLoopTarget, gait_state, pd_command
+from .gait import JOINT_ORDER, FlappingGait, PerchingGait, RollTarget
+from .model import AerobatIndex, aero_instance, gait_instance
 from .params import PAPER
-from .sim import SimConfig, initial_state, prepare_model
+from .sim import (
+    _INTEGRATORS,
+    DEFAULT_TIMESTEP,
+    SimConfig,
+    describe_gait,
+    initial_state,
+    native_exact_model,
+    prepare_model,
+)
 from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
 
 __all__ = [
@@ -563,7 +575,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
                    cost_weights=DEFAULT_COST_WEIGHTS, aero_kernel: str = "numba",
                    failed_cost: float = math.nan, persistent: bool = True,
                    progress: bool | Callable[[float], None] = False,
-                   allow_unvalidated_timestep: bool = False) -> BatchResult:
+                   allow_unvalidated_timestep: bool = False, constraint: str = "pd") -> BatchResult:
     """Simulate one Aerobat per gait in PD mode, all at once, and return a :class:`BatchResult`.
 
     Each member equals ``simulate(gait, duration, constraint="pd",
@@ -626,6 +638,14 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
     nsim = len(gl)
     winds = _check_wind(wind, nsim)
     durations = _check_durations(duration, nsim)
+    if constraint == "exact":
+        return _simulate_batch_exact(gl, durations, winds, aero=aero, timestep=timestep, integrator=integrator,
+                                     initial=initial, n_strips=n_strips, model=model, models=models,
+                                     nthread=nthread, returns=returns, cost_fn=cost_fn, cost_weights=cost_weights,
+                                     failed_cost=failed_cost, progress=progress,
+                                     allow_unvalidated_timestep=allow_unvalidated_timestep)
+    if constraint != "pd":
+        raise ValueError(f"constraint must be 'pd' or 'exact', got {constraint!r}")
     cfg = SimConfig.make(float(durations.max()), "pd", aero, winds[0], timestep, integrator, n_strips, "step",
                          bandwidth_hz, allow_unvalidated_timestep)
     if returns not in ("trajectories", "costs"):
@@ -837,6 +857,174 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
 # The optimisers' evaluator
 # ----------------------------------------------------------------------------
 
+EXACT_CHUNK_STEPS = 500
+"""Steps per rollout call of the exact batch (bounds its per-sample memory in costs mode)."""
+
+
+def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, initial, n_strips, model, models,
+                          nthread, returns, cost_fn, cost_weights, failed_cost, progress,
+                          allow_unvalidated_timestep) -> BatchResult:
+    """The exact constraint for every member, natively: one ``mujoco.rollout`` of the flight model
+    (air and constraint plugins) whose per-member gait and wind are plugin state.  Each member equals
+    ``simulate(gait, constraint="exact", ...)`` on the native backend bit for bit."""
+    wall0 = time.perf_counter()
+    nsim = len(gl)
+    if model is not None or models is not None:
+        raise ValueError("constraint='exact' in the batch runs the bundled model (its plugins carry the "
+                         "physics); per-member models are for constraint='pd'")
+    states = [gait_state(g) for g in gl]
+    bad = [k for k, s in enumerate(states) if s is None]
+    if bad:
+        raise ValueError(f"constraint='exact': members {bad[:5]} are not FlappingGait, PerchingGait or "
+                         "ClosedLoopTarget gaits, which the native constraint cannot express; use simulate() "
+                         "with backend='python' for them")
+    if returns not in ("trajectories", "costs"):
+        raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
+    if cost_fn is not None and not callable(cost_fn):
+        raise ValueError(f"cost_fn must be callable as cost_fn(time, qpos, qvel, angmom), got {cost_fn!r}")
+    Q = np.asarray(cost_weights, dtype=float)
+    if Q.shape != (4,) or not np.all(np.isfinite(Q)):
+        raise ValueError(f"cost_weights must be 4 finite numbers (Q diagonal), got {cost_weights!r}")
+    cfg = SimConfig.make(float(durations.max()), "exact", aero, winds[0], timestep, integrator, n_strips,
+                         "stage", DEFAULT_BANDWIDTH_HZ, allow_unvalidated_timestep)
+    m = copy.copy(native_exact_model(cfg.aero, cfg.n_strips))
+    m.opt.timestep = cfg.timestep
+    m.opt.integrator = _INTEGRATORS[cfg.integrator]
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    ix = AerobatIndex(m)
+    inits = _check_initial(initial, nsim)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(m, spec)
+    d = mujoco.MjData(m)
+    gadr = m.plugin_stateadr[gait_instance(m)]
+    aadr = m.plugin_stateadr[aero_instance(m)] if cfg.aero is not None else None
+    x0 = np.empty((nsim, nstate))
+    for k in range(nsim):
+        mujoco.mj_resetData(m, d)
+        d.plugin_state[gadr:gadr + GAIT_STATE_SIZE] = states[k]
+        if aadr is not None:
+            d.plugin_state[aadr:aadr + 3] = winds[k]
+        d.qpos[:], d.qvel[:] = initial_state(m, gl[k], inits[k])
+        mujoco.mj_getState(m, d, x0[k], spec)
+    steps = np.rint(durations / cfg.timestep).astype(int)
+    n_steps = int(steps.max())
+    nth = _nthread(nthread, nsim)
+    sid = {m.sensor(i).name: (m.sensor_adr[i], m.sensor_dim[i]) for i in range(m.nsensor)}
+    am, cp, cv = (slice(sid[n][0], sid[n][0] + sid[n][1]) for n in ("angular_momentum", "com_pos", "com_vel"))
+    nq, nv = m.nq, m.nv
+    N = n_steps + 1
+    keep = returns == "trajectories"
+    all_state = np.empty((nsim, N, nstate)) if keep else None
+    all_sens = np.empty((nsim, N, m.nsensordata)) if keep else None
+    costs = np.zeros(nsim)
+    user = np.zeros(nsim) if cost_fn is not None else None
+    failed: dict[int, float] = {}
+    messages: dict[int, str] = {}
+    good = np.full(nsim, N)   # samples per member
+    cur = x0.copy()
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, unit="step", desc=f"exact batch of {nsim}")
+    datas = [mujoco.MjData(m) for _ in range(nth)]
+    roll = mujoco.rollout.Rollout(nthread=nth)
+    sens_prev = None
+    try:
+        done = 0
+        while done < n_steps:
+            k = min(EXACT_CHUNK_STEPS, n_steps - done)
+            st, sd = roll.rollout(m, datas, cur, nstep=k)
+            # samples done .. done+k-1 are the states before each step, whose sensors are sd
+            block_state = np.concatenate([cur[:, None], st[:, :-1]], axis=1)
+            _accumulate(block_state, sd, done, steps, Q, cost_fn, costs, user, good, failed, messages, nq, nv,
+                        am, cfg.timestep)
+            if keep:
+                all_state[:, done:done + k] = block_state
+                all_sens[:, done:done + k] = sd
+            cur = st[:, -1].copy()
+            done += k
+            if bar is not None:
+                bar.update(k)
+            elif callable(progress):
+                progress(done * cfg.timestep)
+        # the last sample: its sensors need one forward
+        sens_prev = np.empty((nsim, m.nsensordata))
+        for j in range(nsim):
+            mujoco.mj_setState(m, d, cur[j], spec)
+            mujoco.mj_forward(m, d)
+            sens_prev[j] = d.sensordata
+        _accumulate(cur[:, None], sens_prev[:, None], n_steps, steps, Q, cost_fn, costs, user, good, failed,
+                    messages, nq, nv, am, cfg.timestep)
+        if keep:
+            all_state[:, n_steps] = cur
+            all_sens[:, n_steps] = sens_prev
+    finally:
+        roll.close()
+        if bar is not None:
+            bar.close()
+    for j in failed:
+        costs[j] = failed_cost
+        if user is not None:
+            user[j] = failed_cost
+    meta = {"constraint": "exact", "backend": "native", "aero": cfg.aero, "timestep": cfg.timestep,
+            "integrator": cfg.integrator, "n_strips": cfg.n_strips, "nthread": nth, "nsim": nsim,
+            "timestep_validated": cfg.timestep_validated, "mujoco": mujoco.__version__}
+    trajs = None
+    if keep:
+        trajs = []
+        lam_cols = [sid[f"lambda_{n}"][0] for n in JOINT_ORDER]
+        for j in range(nsim):
+            n = int(min(good[j], steps[j] + 1))
+            stt, sen = all_state[j, :n], all_sens[j, :n]
+            qp, qv = stt[:, 1:1 + nq].copy(), stt[:, 1 + nq:1 + nq + nv].copy()
+            tt = stt[:, 0].copy()
+            if cfg.aero is not None:
+                a0 = sid["wing_wrench"][0]
+                w = sen[:, a0:a0 + 12].reshape(n, 2, 6)
+                af, at = w[:, :, 0:3].copy(), w[:, :, 3:6].copy()
+            else:
+                af = at = np.zeros((n, 2, 3))
+            mm = {**meta, "gait": describe_gait(gl[j]), "duration": float(durations[j]), "wind": list(winds[j]),
+                  "initial": inits[j] if isinstance(inits[j], str) or inits[j] is None else "given"}
+            trajs.append(Trajectory(
+                time=tt, qpos=qp, qvel=qv, joints=ix.joints(qp), joint_rates=ix.joint_rates(qv),
+                target=np.asarray(gl[j](tt)[0]), omega_body=qv[:, ix.free_dof][:, 3:6].copy(),
+                euler=euler_zyx_continuous(quat_to_mat(qp[:, 3:7])), angular_momentum=sen[:, am].copy(),
+                com_pos=sen[:, cp].copy(), com_vel=sen[:, cv].copy(), torque=sen[:, lam_cols].copy(),
+                aero_force=af, aero_torque=at, meta=mm))
+    return BatchResult(returns=returns, trajectories=trajs, costs=costs, user_costs=user, failed=failed,
+                       messages=messages, n_steps=n_steps, wall_time_s=time.perf_counter() - wall0, meta=meta)
+
+
+def _accumulate(block_state, block_sens, first, steps, Q, cost_fn, costs, user, good, failed, messages, nq, nv,
+                am, dt) -> None:
+    """Add the samples first .. first+k-1 of every live member to its costs; record failures."""
+    nsim, k = block_state.shape[:2]
+    idx = first + np.arange(k)
+    for j in range(nsim):
+        if j in failed:
+            continue
+        fin = np.isfinite(block_state[j]).all(axis=1)
+        if not fin.all():
+            i = int(np.argmin(fin))
+            good[j] = first + i
+            failed[j] = float((first + i) * dt)
+            messages[j] = f"NaN/inf state at t = {failed[j]:.6f} s"
+    live = np.array([j not in failed for j in range(nsim)])
+    use = (idx[None, :] >= 1) & (idx[None, :] <= steps[:, None]) & live[:, None]
+    z = np.concatenate([block_sens[:, :, am], block_state[:, :, 1 + nq + 2:1 + nq + 3]], axis=2)
+    contrib = np.where(use, (z * z * Q).sum(axis=2), 0.0)
+    costs += contrib.sum(axis=1)
+    if cost_fn is not None:
+        for i in range(k):
+            if not use[:, i].any():
+                continue
+            val = np.asarray(cost_fn(block_state[:, i, 0], block_state[:, i, 1:1 + nq],
+                                     block_state[:, i, 1 + nq:1 + nq + nv], block_sens[:, i, am]), dtype=float)
+            user += np.where(use[:, i], val, 0.0)
+
+
 class BatchEvaluator:
     """Costs of many parameter vectors of an :mod:`aerobat_mj.optimize` problem, one batch per call.
 
@@ -851,21 +1039,27 @@ class BatchEvaluator:
       reference θ_r (as ``simulate(constraint="pd")`` does); the servos, not the
       kp = kd = 120 constraint, then smooth the offset's kinks.
 
-    The problem's ``constraint`` is ignored (the batch is PD only).  Both
-    costs are sums over samples, so they are rescaled by dt / dt_problem
-    (dt_problem = ``problem.timestep`` or 0.2 ms, the step the exact evaluator
-    samples at) to keep the exact evaluator's scale.  Failed members cost
+    With ``constraint="exact"`` (the default when the problem's constraint is
+    exact and the native plugins are built) every member is instead the exact
+    constraint with RK4 at the problem's step, natively (no approximation
+    between the optimiser and the model), and equals the serial exact
+    evaluator's simulation bit for bit.  In PD mode both costs are sums over
+    samples, so they are rescaled by dt / dt_problem (dt_problem =
+    ``problem.timestep`` or 0.2 ms, the step the exact evaluator samples at) to
+    keep the exact evaluator's scale.  Failed members cost
     :data:`aerobat_mj.optimize.DIVERGED_COST`.
 
     Args:
         problem: a ``GaitProblem`` or ``PerchProblem`` (``kind`` "gait" or "perch").
         nthread: batch threads (default: CPUs).
-        timestep: s; default ``problem.timestep`` if set, else :data:`OPTIM_TIMESTEP`.
-        aero_kernel: "numba" (default: faster, and bit-identical to ``simulate``) or "numpy".
+        timestep: s; default ``problem.timestep`` if set, else :data:`OPTIM_TIMESTEP` (PD) or
+            :data:`aerobat_mj.sim.DEFAULT_TIMESTEP` (exact).
+        aero_kernel: "numba" (default: faster, and bit-identical to ``simulate``) or "numpy" (PD only).
+        constraint: "exact", "pd", or None (exact if the problem's is and the plugins are built).
     """
 
     def __init__(self, problem, *, nthread: int | None = None, timestep: float | None = None,
-                 aero_kernel: str = "numba") -> None:
+                 aero_kernel: str = "numba", constraint: str | None = None) -> None:
         kind = getattr(problem, "kind", None)
         if kind not in ("gait", "perch"):
             raise ValueError(f"BatchEvaluator needs a GaitProblem or PerchProblem (kind 'gait'/'perch'), "
@@ -874,8 +1068,14 @@ class BatchEvaluator:
             raise ValueError(f"aero_kernel must be one of {AERO_KERNELS}, got {aero_kernel!r}")
         self.problem = problem
         self.nthread = nthread
+        if constraint is None:
+            constraint = "exact" if getattr(problem, "constraint", "exact") == "exact" and native.available() else "pd"
+        if constraint not in ("exact", "pd"):
+            raise ValueError(f"constraint must be 'exact' or 'pd', got {constraint!r}")
+        self.constraint = constraint
         ts = timestep if timestep is not None else getattr(problem, "timestep", None)
-        self.timestep = float(ts) if ts is not None else OPTIM_TIMESTEP
+        dflt = DEFAULT_TIMESTEP if constraint == "exact" else OPTIM_TIMESTEP
+        self.timestep = float(ts) if ts is not None else dflt
         self.aero_kernel = aero_kernel
         self.last_result: BatchResult | None = None
 
@@ -889,7 +1089,7 @@ class BatchEvaluator:
         gaits = [p.gait(x) for x in pts]
         common = {"aero": p.aero, "wind": p.wind, "timestep": self.timestep, "initial": p.initial,
                   "n_strips": p.n_strips, "nthread": self.nthread, "returns": "costs",
-                  "aero_kernel": self.aero_kernel}
+                  "aero_kernel": self.aero_kernel, "constraint": self.constraint}
         if p.kind == "gait":
             res = simulate_batch(gaits, p.duration, cost_weights=p.Q, **common)
             costs = res.costs.copy()
@@ -898,12 +1098,14 @@ class BatchEvaluator:
             res = simulate_batch(gaits, [p.duration_for(x) for x in pts], cost_fn=roll_rate_cost(targets),
                                  **common)
             costs = res.user_costs.copy()
-        from .sim import DEFAULT_TIMESTEP
-
         costs *= self.timestep / (p.timestep if p.timestep is not None else DEFAULT_TIMESTEP)
         costs[~res.ok] = DIVERGED_COST
         self.last_result = res
         return costs
+
+    def describe(self) -> dict:
+        """What this evaluator computes (part of an optimisation's settings, so a resumed log matches)."""
+        return {"type": "batch", "constraint": self.constraint, "timestep": self.timestep}
 
     def close(self) -> None:
         """Nothing to release (the batch lives for one call)."""

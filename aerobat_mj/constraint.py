@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from .gait import FlappingGait, PerchingGait, PerchingOffset
 from .model import AerobatIndex
 
 __all__ = [
@@ -44,6 +45,8 @@ __all__ = [
     "pd_command",
     "ExactConstraint",
     "ClosedLoopTarget",
+    "GAIT_STATE_SIZE",
+    "gait_state",
     "lagrange_multiplier",
     "inert_actuators",
 ]
@@ -327,6 +330,45 @@ class ExactConstraint:
         qa[self.dof] = lam
         self.lam = lam
         self.theta_ddot_c = thdd
+
+
+GAIT_STATE_SIZE = 24
+"""Numbers in the ``aerobat.gait_constraint`` plugin's per-simulation state (see :func:`gait_state`)."""
+
+
+def gait_state(target) -> np.ndarray | None:
+    """The ``aerobat.gait_constraint`` plugin state that reproduces ``target``, or None.
+
+    ``target`` is a :class:`~aerobat_mj.gait.FlappingGait`, a :class:`~aerobat_mj.gait.PerchingGait`
+    or a :class:`ClosedLoopTarget` around either; anything else (an arbitrary callable) returns None:
+    the plugin cannot express it and the Python path must run it.  Layout (SI, radians):
+    [k1 (11), frequency Hz, perching 0/1, t0 s, T s, d (4), right-wing offset sign (−1 paper,
+    +1 mirror), closed loop 0/1, kp 1/s², kd 1/s, feedforward 0/1]; the C source documents the same.
+    """
+    s = np.zeros(GAIT_STATE_SIZE)
+    ref = target.reference if isinstance(target, ClosedLoopTarget) else target
+    if isinstance(ref, PerchingGait):
+        base, off = ref.base, ref.offset
+    elif isinstance(ref, FlappingGait):
+        base, off = ref, None
+    else:
+        return None
+    if type(base) is not FlappingGait or (off is not None and type(off) is not PerchingOffset):
+        return None
+    s[0:11] = base.k1
+    s[11] = base.frequency_hz
+    s[13], s[14] = 1.0724, 0.2
+    s[19] = -1.0
+    if off is not None:
+        s[12] = 1.0
+        s[13], s[14] = off.t0, off.T
+        s[15:19] = off.d
+        s[19] = off.sides[4]
+    s[21], s[22], s[23] = 120.0, 120.0, 1.0
+    if isinstance(target, ClosedLoopTarget):
+        s[20] = 1.0
+        s[21], s[22], s[23] = target.kp, target.kd, float(target.feedforward)
+    return s
 
 
 def inert_actuators(model: mujoco.MjModel) -> mujoco.MjModel:

@@ -31,6 +31,11 @@ __all__ = [
     "load_model",
     "aero_model_xml",
     "aero_scene_xml",
+    "GAIT_PLUGIN",
+    "flight_model_xml",
+    "flight_scene_xml",
+    "load_flight_model",
+    "gait_instance",
     "load_aero_model",
     "aero_instance",
     "AerobatIndex",
@@ -102,6 +107,10 @@ def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady"
     if text.count(anchor) != 1:
         raise ValueError("the plain model must have exactly one '  <worldbody>' line")
     text = text.replace(anchor, ext + anchor, 1)
+    if text.count("  </sensor>") != 1:
+        raise ValueError("the plain model must have exactly one '  </sensor>' line")
+    text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world frame, left then right -->\n"
+                        '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
     for side in ("left", "right"):
         start = text.find(f'<body name="wing_{side}"')
         if start < 0:
@@ -119,6 +128,112 @@ def aero_scene_xml() -> str:
         raise ValueError("scene.xml must include aerobat.xml exactly once")
     text = text.replace('<include file="aerobat.xml"/>', '<include file="aerobat_aero.xml"/>')
     return text.replace('<mujoco model="aerobat scene">', '<mujoco model="aerobat scene with air">', 1)
+
+
+GAIT_PLUGIN = "aerobat.gait_constraint"
+"""The native exact constraint (aerobat_mj/native/gait_constraint.c)."""
+
+_JOINTS = ("plunge", "mediolateral", "elbow", "feathering")
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.17g}" for v in values)
+
+
+def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool = False,
+                     t0: float = 1.0724, T: float = 0.2, d_deg=None, symmetry: str = "paper",
+                     target: str = "closed", kp: float = 120.0, kd: float = 120.0,
+                     feedforward: bool = True, air: bool = True, **aero) -> str:
+    """The MJCF text of ``aerobat_flight.xml``: the robot with air whose hinges follow a gait exactly.
+
+    ``aerobat_aero.xml`` with its position servos replaced by the ``aerobat.gait_constraint``
+    plugin's eight hinge actuators (paper order), and the hinges undamped (Table I).  The keyword
+    arguments are the plugin's config (the reset value of its per-simulation state): k1 in degrees
+    (default: the paper's), the perching offset (t0 s, T s, d degrees), the target ("open" or
+    "closed": the default, so that a file opened at any state converges onto the gait) and the
+    closed loop's kp (1/s²), kd (1/s) and feedforward; ``aero`` goes to :func:`aero_model_xml`, and
+    ``air=False`` leaves the aerodynamics out.  The committed ``models/aerobat_flight.xml`` is this on
+    defaults.  Integrator: RK4 at 0.2 ms (the converged reference of docs/REPRODUCTION.md).
+    """
+    from .params import PAPER_K1_DEG, PAPER_K2
+
+    k1 = PAPER_K1_DEG if k1_deg is None else k1_deg
+    d = PAPER_K2[1] if d_deg is None else d_deg
+    if air:
+        text = aero_model_xml(**aero)
+    else:
+        text = model_path().read_text().replace("  <worldbody>", "  <extension>\n  </extension>\n\n  <worldbody>", 1)
+    start, end = text.index("  <actuator>"), text.index("  </actuator>") + len("  </actuator>")
+    rows = "\n".join(f'    <plugin name="{j}_{s}" joint="{j}_{s}" instance="gait"/>'
+                      for s in ("left", "right") for j in _JOINTS)
+    actuators = ("  <actuator>\n"
+                 "    <!-- the exact constraint drives the eight hinges, paper order; its forces are λ, N·m.\n"
+                 "         These actuators take no control input (ctrl is ignored). -->\n"
+                 f"{rows}\n"
+                 "  </actuator>")
+    text = text[:start] + actuators + text[end:]
+    config = [("k1", _fmt(k1), "[θ̄p θ̄m θ̄e θ̄f Ap Am Ae Af φm φe φf], degrees (eq. optimized_parameters)"),
+              ("frequency", f"{frequency_hz:.17g}", "flapping frequency, Hz"),
+              ("perching", "on" if perching else "off", "add the perching offset (eq. offset_trajectory)"),
+              ("t0", f"{t0:.17g}", "offset start, s"), ("T", f"{T:.17g}", "offset ramp time, s"),
+              ("d", _fmt(d), "offset [dp dm de df], degrees"),
+              ("symmetry", symmetry, "paper: -d on the right wing; mirror: +d"),
+              ("target", target, "open: θ̈_c = θ̈_r; closed: eq. optimization_2_constraints"),
+              ("kp", f"{kp:.17g}", "closed-loop gain, 1/s^2"), ("kd", f"{kd:.17g}", "closed-loop gain, 1/s"),
+              ("feedforward", "true" if feedforward else "false", "add θ̈_r in the closed loop")]
+    rows = "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in config)
+    ext = ("    <!-- the paper's joint-acceleration constraint: exact λ at every integrator stage\n"
+           "         (aerobat_mj/native/gait_constraint.c); its config is the reset value of the\n"
+           "         per-simulation gait state (plugin_state) -->\n"
+           f'    <plugin plugin="{GAIT_PLUGIN}">\n'
+           '      <instance name="gait">\n'
+           f"{rows}\n"
+           "      </instance>\n"
+           "    </plugin>\n"
+           "  </extension>")
+    text = text.replace("  </extension>", ext, 1)
+    lam = "\n".join(f'    <actuatorfrc name="lambda_{j}_{s}" actuator="{j}_{s}"/>'
+                     for s in ("left", "right") for j in _JOINTS)
+    text = text.replace("  </sensor>", "    <!-- the constraint torques λ, N·m, paper order -->\n" + lam + "\n  </sensor>", 1)
+    text = text.replace('<option timestep="0.0002" integrator="implicitfast"', '<option timestep="0.0002" integrator="RK4"', 1)
+    # Table I's hinges are undamped: the plain file keeps its soft servos' damping on the joints
+    import re
+
+    text = re.sub(r'(<joint axis="[^"]*") damping="[^"]*"', r"\1", text)
+    text = re.sub(r'(<key name="[^"]*" qpos="[^"]*") ctrl="[^"]*"', r"\1", text)
+    return text.replace('<mujoco model="aerobat with air">', '<mujoco model="aerobat in flight">', 1)
+
+
+def flight_scene_xml() -> str:
+    """The MJCF text of ``scene_flight.xml``: ``scene.xml`` around ``aerobat_flight.xml``."""
+    return aero_scene_xml().replace('<include file="aerobat_aero.xml"/>', '<include file="aerobat_flight.xml"/>') \
+        .replace('<mujoco model="aerobat scene with air">', '<mujoco model="aerobat scene in flight">', 1)
+
+
+def gait_instance(model: mujoco.MjModel) -> int:
+    """The id of the model's ``aerobat.gait_constraint`` instance, or −1 if it has none."""
+    ids = {int(model.actuator_plugin[a]) for a in range(model.nu) if model.actuator_plugin[a] >= 0}
+    for i in ids:
+        if model.plugin_statenum[i] == 24:
+            return i
+    return -1
+
+
+def load_flight_model(**config) -> mujoco.MjModel:
+    """The robot with air and the native exact constraint (see :func:`flight_model_xml`).
+
+    Raises:
+        aerobat_mj.native.NativeUnavailableError: the plugins are not built.
+        ValueError: MuJoCo refused the configuration (one line naming the key and value).
+    """
+    native.require()
+    try:
+        model = mujoco.MjModel.from_xml_string(flight_model_xml(**config))
+    except ValueError as err:
+        lines = [ln for ln in str(err).splitlines() if "aerobat." in ln]
+        raise ValueError(lines[-1] if lines else f"could not compile the flight model: {err}") from None
+    AerobatIndex(model)
+    return model
 
 
 def aero_instance(model: mujoco.MjModel) -> int:

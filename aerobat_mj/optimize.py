@@ -40,10 +40,16 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
+from tqdm import tqdm
 
+from . import __version__
 from ._atomic import atomic_output, create_new, json_default, write_all
+from .constraint import ClosedLoopTarget
+from .gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from .params import PAPER_K1_DEG
+from .sim import SimulationDiverged, simulate
 
 __all__ = [
     "GAIT_BOUNDS_DEG",
@@ -128,14 +134,10 @@ class GaitProblem:
         return np.clip(PAPER_K1_DEG, self.lower, self.upper)
 
     def gait(self, k1_deg):
-        from .gait import FlappingGait
-
         return FlappingGait.from_k1(k1_deg)
 
     def cost(self, k1_deg) -> float:
         """The gait cost of k1 (degrees); :data:`DIVERGED_COST` if the run diverges."""
-        from .sim import SimulationDiverged, simulate
-
         try:
             tr = simulate(self.gait(k1_deg), self.duration, constraint=self.constraint, aero=self.aero,
                           wind=self.wind, timestep=self.timestep, initial=self.initial, n_strips=self.n_strips)
@@ -198,14 +200,9 @@ class PerchProblem:
         return np.clip([1.0724, -55.7, 0.0, 0.0, -16.6], self.lower, self.upper)
 
     def roll_target(self, t0: float):
-        from .gait import RollTarget
-
         return RollTarget(t0=float(t0), T=self.T, literal=self.literal_rate, sign=self.roll_sign)
 
     def gait(self, k2):
-        from .constraint import ClosedLoopTarget
-        from .gait import FlappingGait, PerchingGait, PerchingOffset
-
         k2 = np.asarray(k2, float)
         off = PerchingOffset(d=np.deg2rad(k2[1:]), t0=float(k2[0]), T=self.T, symmetry=self.symmetry)
         ref = PerchingGait(FlappingGait.from_k1(self.k1_deg), off)
@@ -221,8 +218,6 @@ class PerchProblem:
 
     def cost(self, k2) -> float:
         """Σ (ω_B,x − φ̇_r)² over [t0, t0 + 2T]; :data:`DIVERGED_COST` if the run diverges."""
-        from .sim import SimulationDiverged, simulate
-
         k2 = np.asarray(k2, float)
         try:
             tr = simulate(self.gait(k2), self.duration_for(k2), constraint="exact", aero=self.aero,
@@ -635,10 +630,7 @@ class OptimizationResult:
 
 
 def _versions() -> dict:
-    import mujoco
-    import scipy
-
-    from . import __version__
+    import scipy  # lazy: only its version string is needed here; pool workers never load it
 
     return {"aerobat_mj": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
             "scipy": scipy.__version__}
@@ -700,6 +692,9 @@ def optimize(problem, *, method: str = "cmaes", out: str | Path, resume: bool = 
         raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first")
     settings = {"problem": _problem_settings(problem), "method": method, "max_iter": max_iter,
                 "x0": start.tolist(), "sigma0": sigma0, "popsize": popsize, "seed": seed, "fd_step": fd_step}
+    described = getattr(evaluator, "describe", None)
+    if callable(described):  # an evaluator whose costs differ from the exact pool's (the batch)
+        settings["evaluator"] = described()
     log_file = evaluation_log_path(out)
     held: dict = {}  # what to release if the run fails: "log", and "pool" if we made one
     with _InterruptGuard() as guard:
@@ -741,8 +736,6 @@ def _run(problem, method, out, settings, held, evaluator, workers, start, lo, hi
     best = {"x": start.copy(), "cost": math.inf}
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(desc=f"{problem.kind} {method}", unit="eval")
     wall0 = time.perf_counter()
 
@@ -808,7 +801,7 @@ def _problem_settings(problem) -> dict:
 
 
 def _run_cmaes(evaluate, end_iteration, u0, n, sigma0, popsize, seed, max_iter) -> None:
-    import cma
+    import cma  # lazy: cma loads matplotlib and scipy; only a CMA-ES run needs it
 
     opts = {"bounds": [0.0, 1.0], "seed": seed, "verbose": -9, "maxiter": max_iter}
     if popsize:
@@ -821,7 +814,7 @@ def _run_cmaes(evaluate, end_iteration, u0, n, sigma0, popsize, seed, max_iter) 
 
 
 def _run_trust_constr(evaluate, end_iteration, u0, n, fd_step, max_iter) -> None:
-    from scipy.optimize import BFGS, Bounds, minimize
+    from scipy.optimize import BFGS, Bounds, minimize  # lazy: slow to load; only trust-constr needs it
 
     cache: dict = {}
 

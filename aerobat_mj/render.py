@@ -35,7 +35,9 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import math  # noqa: E402
+import re  # noqa: E402
 import shutil  # noqa: E402
+import subprocess  # noqa: E402
 import warnings  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -43,8 +45,10 @@ from typing import Any  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from ._atomic import atomic_output, check_output_path  # noqa: E402
+from .model import load_model  # noqa: E402
 from .params import PAPER  # noqa: E402
 from .trajectory import Trajectory  # noqa: E402
 
@@ -147,6 +151,7 @@ def frame_indices(times: np.ndarray, fps: float = 30.0, speed: float = 1.0) -> n
 def _gl_context_class() -> tuple[str, type]:
     """The GLContext class for the MUJOCO_GL backend (resolved now, not at mujoco import)."""
     backend = os.environ.get("MUJOCO_GL", "egl").strip().lower() or "egl"
+    # lazy: importing a backend module opens its GL library; only the chosen one may be loaded
     if backend == "egl":
         from mujoco.egl import GLContext
     elif backend == "osmesa":
@@ -335,8 +340,6 @@ def render_frames(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjMode
         RenderUnavailableError: (a RuntimeError) no offscreen OpenGL context.
     """
     if model is None:
-        from .model import load_model
-
         model = load_model(scene=True)
     width, height = _check_resolution(model, width, height)
     qpos, t = _as_qpos(traj_or_qpos, model, times)
@@ -369,8 +372,6 @@ def render_frames(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjMode
     root = max(root, 0)
     # quarter-chord, mid-span point of the plate in the wing frame (aero.strip_points' line)
     point_w = np.array([0.25 * PAPER.wing_chord, 0.0, 0.5 * PAPER.wing_span])
-
-    from tqdm.auto import tqdm
 
     data = mujoco.MjData(model)
     frames = np.empty((idx.size, height, width, 3), dtype=np.uint8)
@@ -409,7 +410,7 @@ def _check_frames(frames: np.ndarray) -> np.ndarray:
 
 def _ensure_ffmpeg() -> None:
     """Point mediapy at imageio-ffmpeg's bundled binary when no ffmpeg is on PATH."""
-    import mediapy
+    import mediapy  # lazy: mediapy loads matplotlib.pyplot; only writing a file needs it
 
     if shutil.which("ffmpeg") is None:
         mediapy.set_ffmpeg(_ffmpeg_exe())
@@ -435,7 +436,7 @@ def write_video(frames: np.ndarray, path: str | os.PathLike, fps: float = 30) ->
     p = check_output_path(path, _VIDEO_SUFFIXES)
     fps = _positive("fps", fps, "use e.g. fps=30")
     f = _check_frames(frames)
-    import mediapy
+    import mediapy  # lazy: loads matplotlib.pyplot (see _ensure_ffmpeg)
 
     _ensure_ffmpeg()
     codec = "gif" if p.suffix.lower() == ".gif" else "h264"
@@ -447,7 +448,7 @@ def write_video(frames: np.ndarray, path: str | os.PathLike, fps: float = 30) ->
 def _ffmpeg_exe() -> str:
     exe = shutil.which("ffmpeg")
     if exe is None:
-        import imageio_ffmpeg
+        import imageio_ffmpeg  # lazy: the fallback binary, needed only without an ffmpeg on PATH
 
         exe = imageio_ffmpeg.get_ffmpeg_exe()
     return exe
@@ -463,9 +464,6 @@ def read_video(path: str | os.PathLike) -> np.ndarray:
         FileNotFoundError: no such file.
         RuntimeError: ffmpeg could not decode it (the message carries ffmpeg's).
     """
-    import re
-    import subprocess
-
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"video file not found: {p}")
@@ -498,7 +496,7 @@ def write_filmstrip(frames: np.ndarray, path: str | os.PathLike, n: int = 8) -> 
     k = min(int(n), f.shape[0])
     pick = np.round(np.linspace(0, f.shape[0] - 1, k)).astype(int)
     strip = np.concatenate(list(f[pick]), axis=1)
-    import mediapy
+    import mediapy  # lazy: loads matplotlib.pyplot (see _ensure_ffmpeg)
 
     with atomic_output(p) as tmp:
         mediapy.write_image(tmp, strip, fmt="png")

@@ -18,27 +18,38 @@ import contextlib
 import copy
 import functools
 import math
+import sys
 import time as _time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
+import mujoco.rollout
 import numpy as np
 
 from . import aero as _aero
 from . import native
 from .constraint import (
     DEFAULT_BANDWIDTH_HZ,
+    GAIT_STATE_SIZE,
     ClosedLoopTarget,
     ExactConstraint,
+    gait_state,
     inert_actuators,
     pd_command,
     pd_gains,
     set_pd_gains,
 )
-from .gait import FlappingGait, PerchingGait
-from .model import AerobatIndex, aero_instance, load_aero_model, load_model
+from .gait import JOINT_ORDER, FlappingGait, PerchingGait
+from .model import (
+    AerobatIndex,
+    aero_instance,
+    flight_model_xml,
+    gait_instance,
+    load_aero_model,
+    load_model,
+)
 from .momentum import momentum_matrices
 from .params import PAPER
 from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
@@ -58,7 +69,9 @@ __all__ = [
     "GUARD_INTERVAL",
     "SimConfig",
     "AERO_BACKENDS",
+    "BACKENDS",
     "resolve_aero_backend",
+    "native_exact_model",
     "simulate",
     "initial_state",
     "prepare_model",
@@ -363,6 +376,169 @@ def resolve_aero_backend(requested: str | None, cfg: SimConfig, model: mujoco.Mj
     return "python"
 
 
+BACKENDS = ("native", "python")
+"""How a run is computed: ``"native"`` (the default wherever the plugins are built): the physics
+inside MuJoCo (aerodynamics plugin; for the exact constraint with a gait the plugin can express,
+the constraint plugin too, stepped by ``mujoco.rollout`` with no Python in the loop), or
+``"python"``: the readable references through MuJoCo's control callback."""
+
+_NOTED: set[str] = set()
+
+
+def _note_once(key: str, message: str) -> None:
+    if key not in _NOTED:
+        _NOTED.add(key)
+        print(f"aerobat_mj: {message}", file=sys.stderr)
+
+
+@functools.lru_cache(maxsize=16)
+def native_exact_model(aero_model: str | None, n_strips: int) -> mujoco.MjModel:
+    """The robot whose hinges the native constraint drives (``aerobat_flight.xml``), with the
+    aerodynamics configured so (``aero_model=None``: no air); compiled once, callers copy it."""
+    native.require()
+    xml = flight_model_xml(air=False) if aero_model is None else \
+        flight_model_xml(aero_model=aero_model, n_strips=n_strips)
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _simulate_native(gait, cfg: SimConfig, initial, progress, hint: str) -> Trajectory:
+    """One exact-constraint run with the physics inside MuJoCo: a rollout of the flight model."""
+    wall0 = _time.perf_counter()
+    base = native_exact_model(cfg.aero, cfg.n_strips)
+    m = copy.copy(base)
+    m.opt.timestep = cfg.timestep
+    m.opt.integrator = _INTEGRATORS[cfg.integrator]
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    ix = AerobatIndex(m)
+    d = mujoco.MjData(m)
+    gi = gait_instance(m)
+    d.plugin_state[m.plugin_stateadr[gi]:m.plugin_stateadr[gi] + GAIT_STATE_SIZE] = gait_state(gait)
+    if cfg.aero is not None:
+        adr = m.plugin_stateadr[aero_instance(m)]
+        d.plugin_state[adr:adr + 3] = cfg.wind
+    qpos0, qvel0 = initial_state(m, gait, initial)
+    d.qpos[:], d.qvel[:] = qpos0, qvel0
+    n_steps = int(round(cfg.duration / cfg.timestep))
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(m, spec)
+    state = np.empty((n_steps + 1, nstate))
+    sens = np.empty((n_steps + 1, m.nsensordata))
+    mujoco.mj_getState(m, d, state[0], spec)
+    # rollout in chunks, so progress can be reported; sensordata row k describes the state before
+    # step k (the first forward of each step), i.e. state row k of ours
+    chunk = n_steps if progress is None else max(1, n_steps // 50)
+    done = 0
+    roll = mujoco.rollout.Rollout(nthread=0)
+    try:
+        while done < n_steps:
+            k = min(chunk, n_steps - done)
+            st, sd = roll.rollout(m, d, state[done][None], nstep=k)
+            state[done + 1:done + 1 + k] = st[0]
+            sens[done:done + k] = sd[0]
+            done += k
+            if not np.isfinite(st[0, -1]).all():
+                break
+            if progress is not None:
+                progress(float(state[done, 0]))
+    finally:
+        roll.close()
+    bad = ~np.isfinite(state[:done + 1]).all(axis=1)
+    n_ok = int(np.argmax(bad)) if bad.any() else done + 1
+    # sensors of the last state
+    mujoco.mj_setState(m, d, state[n_ok - 1], spec)
+    mujoco.mj_forward(m, d)
+    sens[n_ok - 1] = d.sensordata
+    time = state[:n_ok, 0].copy()
+    qpos = state[:n_ok, 1:1 + m.nq].copy()
+    qvel = state[:n_ok, 1 + m.nq:1 + m.nq + m.nv].copy()
+
+    def sensor(name: str) -> np.ndarray:
+        sid = m.sensor(name).id
+        adr, dim = m.sensor_adr[sid], m.sensor_dim[sid]
+        return sens[:n_ok, adr:adr + dim]
+
+    angmom, com, comv = sensor("angular_momentum"), sensor("com_pos"), sensor("com_vel")
+    guard = DivergenceGuard(gait, com[0], comv[0], cfg.wind, float(np.linalg.norm(m.opt.gravity)),
+                            t0=float(time[0]), hint=hint)
+    lin = ix.free_dof.start
+    every = max(1, int(round(GUARD_INTERVAL / cfg.timestep)))
+    for i in list(range(0, n_ok, every)) + [n_ok - 1]:
+        guard.check(float(time[i]), qvel[i, lin:lin + 3], comv[i][None], com[i], comv[i])
+    if n_ok < n_steps + 1:
+        t_bad = float(state[n_ok, 0]) if np.isfinite(state[n_ok, 0]) else float(time[-1] + cfg.timestep)
+        raise SimulationDiverged(f"simulation diverged at t = {t_bad:.6f} s (NaN/inf state); {hint}", t_bad)
+    if cfg.aero is not None:
+        wrench = sensor("wing_wrench").reshape(n_ok, 2, 6)
+        af, at = wrench[:, :, 0:3].copy(), wrench[:, :, 3:6].copy()
+    else:
+        af = at = np.zeros((n_ok, 2, 3))
+    torque = np.column_stack([sensor(f"lambda_{n}")[:, 0] for n in JOINT_ORDER])
+    R = quat_to_mat(qpos[:, 3:7])
+    meta = _meta(gait, cfg, initial, wall0)
+    meta.update({"backend": "native", "aero_backend": "plugin" if cfg.aero else "none",
+                 "constraint_backend": "plugin",
+                 "divergence_guard": {"speed_limit_m_s": guard.speed_limit, "peak_ratios": dict(guard.peaks)}})
+    return Trajectory(
+        time=time, qpos=qpos, qvel=qvel, joints=ix.joints(qpos), joint_rates=ix.joint_rates(qvel),
+        target=np.asarray(gait(time)[0]), omega_body=qvel[:, ix.free_dof][:, 3:6].copy(),
+        euler=euler_zyx_continuous(R), angular_momentum=angmom.copy(), com_pos=com.copy(),
+        com_vel=comv.copy(), torque=torque, aero_force=af, aero_torque=at, meta=meta)
+
+
+def _meta(gait, cfg: SimConfig, initial, wall0: float) -> dict:
+    return {
+        "gait": describe_gait(gait),
+        "duration": cfg.duration,
+        "constraint": cfg.constraint,
+        "aero": cfg.aero,
+        "wind": list(cfg.wind),
+        "timestep": cfg.timestep,
+        "integrator": cfg.integrator,
+        "n_strips": cfg.n_strips,
+        "aero_update": cfg.aero_update,
+        "initial": initial if isinstance(initial, str) or initial is None else "given",
+        "wall_time_s": _time.perf_counter() - wall0,
+        "mujoco": mujoco.__version__,
+        "timestep_validated": cfg.timestep_validated,
+    }
+
+
+def _divergence_hint(cfg: SimConfig) -> str:
+    limit = max_validated_timestep(cfg.constraint, cfg.integrator)
+    if limit is not None:
+        return f"try a smaller timestep (largest validated for {cfg.integrator}: {limit:g} s)"
+    ok = [f"{i!r} (≤ {v:g} s)" for (c, i), v in MAX_VALIDATED_TIMESTEP.items() if c == cfg.constraint]
+    return f"try integrator {' or '.join(ok)}, or a smaller timestep"
+
+
+def _native_exact_possible(backend: str | None, aero_backend: str | None, cfg: SimConfig, gait,
+                           model) -> bool:
+    """Whether this run goes to the native constraint (else the Python λ), noting why not once."""
+    if backend not in (None, *BACKENDS):
+        raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
+    if aero_backend not in (None, *AERO_BACKENDS):
+        raise ValueError(f"aero_backend must be one of {AERO_BACKENDS} or None, got {aero_backend!r}")
+    if backend == "python" or cfg.constraint != "exact":
+        return False
+    if aero_backend == "python" or model is not None or cfg.aero_update != "stage":
+        if backend == "native":
+            raise ValueError("backend='native' runs the bundled model with its aero plugin: drop model=, "
+                             "aero_backend='python' and aero_update='step', or pass backend='python'")
+        return False
+    if not native.available():
+        if backend == "native":
+            native.require()
+        return False
+    if gait_state(gait) is None:
+        if backend == "native":
+            raise ValueError(f"backend='native': the constraint plugin cannot express a "
+                             f"{type(gait).__name__} (only FlappingGait, PerchingGait and ClosedLoopTarget)")
+        _note_once(f"gait:{type(gait).__name__}", f"a {type(gait).__name__} gait is not expressible by the "
+                   "native constraint plugin; this run uses the Python constraint")
+        return False
+    return True
+
+
 @functools.lru_cache(maxsize=8)
 def _aero_base_model(aero_model: str, n_strips: int) -> mujoco.MjModel:
     """The bundled robot with the plugin configured so (compiled once; callers copy it)."""
@@ -453,7 +629,8 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
              initial=None, n_strips: int | None = None, aero_update: str = "stage",
              bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, model: mujoco.MjModel | None = None,
              progress: Callable[[float], None] | None = None,
-             allow_unvalidated_timestep: bool = False, aero_backend: str | None = None) -> Trajectory:
+             allow_unvalidated_timestep: bool = False, aero_backend: str | None = None,
+             backend: str | None = None) -> Trajectory:
     """Simulate Aerobat following ``gait`` and return its :class:`Trajectory`.
 
     Args:
@@ -487,6 +664,11 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
             it is built and usable (see :func:`resolve_aero_backend`).  Both
             compute the same strip integral; tests/test_plugin.py holds them to
             round-off.  The recorded wing wrenches are the same in both.
+        backend: ``"native"``, ``"python"`` or None (native wherever built): see
+            :data:`BACKENDS`.  An exact run of an expressible gait then has no
+            Python in its loop (``traj.meta["constraint_backend"] == "plugin"``);
+            an arbitrary callable gait falls back to the Python constraint with a
+            one-line note.
 
     Returns:
         A :class:`Trajectory` sampled at t = 0 and after every step.
@@ -504,6 +686,11 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     cfg = SimConfig.make(duration, constraint, aero, wind, timestep, integrator, n_strips, aero_update,
                          bandwidth_hz, allow_unvalidated_timestep)
     _aero.ensure_callback_free()  # before load_model: MuJoCo runs the callback while compiling
+    if _native_exact_possible(backend, aero_backend, cfg, gait, model):
+        return _simulate_native(gait, cfg, initial, progress, hint=_divergence_hint(cfg))
+    if backend == "python" and aero_backend is None and cfg.aero is not None:
+        aero_backend = "python"
+    requested_backend = backend
     backend = resolve_aero_backend(aero_backend, cfg, model)
     base = model
     if backend == "plugin" and model is None:
@@ -550,12 +737,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     }[cfg.integrator]
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
     wall0 = _time.perf_counter()
-    limit = max_validated_timestep(cfg.constraint, cfg.integrator)
-    if limit is not None:
-        hint = f"try a smaller timestep (largest validated for {cfg.integrator}: {limit:g} s)"
-    else:
-        ok = [f"{i!r} (≤ {v:g} s)" for (c, i), v in MAX_VALIDATED_TIMESTEP.items() if c == cfg.constraint]
-        hint = f"try integrator {' or '.join(ok)}, or a smaller timestep"
+    hint = _divergence_hint(cfg)
     guard: DivergenceGuard | None = None
     lin = slice(ix.free_dof.start, ix.free_dof.start + 3)  # the free joint's linear velocity
     guard_every = max(1, int(GUARD_INTERVAL / dt + 1e-9))
@@ -616,6 +798,8 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
         "n_strips": cfg.n_strips,
         "aero_update": cfg.aero_update,
         "aero_backend": backend,
+        "backend": "python" if requested_backend == "python" or backend == "python" else "native",
+        "constraint_backend": "python" if cfg.constraint == "exact" else "servos",
         "initial": initial if isinstance(initial, str) or initial is None else "given",
         "wall_time_s": _time.perf_counter() - wall0,
         "mujoco": mujoco.__version__,

@@ -45,11 +45,11 @@ from aerobat_mj.control import (
     JointPID,
     PerchingAttitudeController,
     PhaseShiftedGait,
-    _gait_phase,
     perching_outcome,
     relative_attitude,
     simulate_controlled,
 )
+from aerobat_mj.control.controllers import _gait_phase
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from aerobat_mj.model import BODY_NAMES, load_model
 from aerobat_mj.params import PAPER_K2
@@ -176,7 +176,7 @@ def calibrate(phases=None, target: float = -163.0) -> tuple:
 
 def render_videos(out_dir: Path | None = None, speed: float = 0.25, fps: float = 30.0) -> list[Path]:
     """Videos of the nominal case, t0 − 0.1 … t0 + 1.4 s at ``speed`` (0.25: 4× slow motion), 480×360."""
-    from aerobat_mj import render
+    from aerobat_mj import render  # lazy: EGL and mediapy load only when videos are made
 
     out_dir = out_dir or Path(__file__).resolve().parent.parent / "renders"
     if not out_dir.exists():

@@ -14,14 +14,21 @@ import os
 import re
 import subprocess
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from aerobat_mj import cli, cli_commands
+from aerobat_mj import cli
+from aerobat_mj.cli import args as cli_args
+from aerobat_mj.cli import commands as cli_commands
+from aerobat_mj.gait import FlappingGait
 from aerobat_mj.gaitfile import load_gait, load_k1_deg, load_perching
+from aerobat_mj.optimize import GaitProblem, SerialEvaluator, optimize
 from aerobat_mj.params import PAPER, PAPER_K1_DEG, PAPER_K2
+from aerobat_mj.sim import MAX_VALIDATED_TIMESTEP, simulate
+from aerobat_mj.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
@@ -158,12 +165,12 @@ def test_missing_unreadable_and_log_files(tmp_path):
 @pytest.mark.parametrize("text", ["-1", "0", "inf", "-inf", "nan", "x", ""])
 def test_positive_float_refuses(text):
     with pytest.raises(argparse.ArgumentTypeError, match="positive finite"):
-        cli_commands.positive_float(text)
+        cli_args.positive_float(text)
 
 
 def test_wind_forms():
     p = cli.Parser(prog="t")
-    cli_commands.add_wind_arg(p)
+    cli_args.add_wind_arg(p)
     assert p.parse_args([]).wind == (-2.0, 0.0, 0.0)
     assert p.parse_args(["--wind", "-1", "0", "0.5"]).wind == (-1.0, 0.0, 0.5)
     assert p.parse_args(["--wind=-1,0,0.5"]).wind == (-1.0, 0.0, 0.5)
@@ -180,7 +187,7 @@ def test_bad_wind_is_one_line(argv, capsys):
 
 
 def test_output_suffix_is_refused_not_appended(tmp_path):
-    check = cli_commands.output_file((".npz",), "a trajectory")
+    check = cli_args.output_file((".npz",), "a trajectory")
     assert check(str(tmp_path / "a.npz")) == tmp_path / "a.npz"
     with pytest.raises(argparse.ArgumentTypeError, match=r"\.npz.*a\.txt.*a\.npz"):
         check(str(tmp_path / "a.txt"))
@@ -223,6 +230,38 @@ def test_keyboard_interrupt_is_130(monkeypatch, capsys):
 
 
 # ----------------------------------------------------------------------------
+# the package: entry points and start-up
+# ----------------------------------------------------------------------------
+
+ENGINE_SIDE = ("mujoco", "matplotlib", "mediapy", "scipy", "cma", "aerobat_mj.native", "aerobat_mj.model",
+               "aerobat_mj.sim", "aerobat_mj.batch", "aerobat_mj.control", "aerobat_mj.optimize",
+               "aerobat_mj.validate", "aerobat_mj.render", "aerobat_mj.plots")
+"""What the CLI's import rule (aerobat_mj.cli docstring) keeps out of start-up."""
+
+
+def test_start_up_and_parsing_load_no_engine_study_or_output():
+    """Building the parser and parsing every subcommand's arguments loads none of ENGINE_SIDE
+    (a fresh interpreter: the test process has them all loaded)."""
+    argvs = [["info"], ["simulate", "--duration", "0.1"], ["demo"], ["render", "x.npz"], ["plot", "x.npz"],
+             ["validate"], ["optimize", "gait"], ["control", "attitude"]]
+    code = ("import sys\n"
+            "from aerobat_mj.cli import build_parser\n"
+            f"for argv in {argvs!r}:\n"
+            "    build_parser().parse_args(argv)\n"
+            f"print([m for m in {ENGINE_SIDE!r} if m in sys.modules])\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
+def test_console_script_is_cli_main():
+    """pyproject's `aerobat` entry point resolves to aerobat_mj.cli.main (the installed metadata)."""
+    (ep,) = entry_points(group="console_scripts", name="aerobat")
+    assert ep.value == "aerobat_mj.cli:main"
+    assert ep.load() is cli.main
+
+
+# ----------------------------------------------------------------------------
 # end to end, as subprocesses
 # ----------------------------------------------------------------------------
 
@@ -245,10 +284,6 @@ def test_e2e_info_is_a_model_card():
 
 def test_e2e_simulate_an_optimisation_result(tmp_path):
     """`--gait results/gait_cmaes_exact.json` runs the recorded optimum, bit for bit as in-process."""
-    from aerobat_mj.gait import FlappingGait
-    from aerobat_mj.sim import simulate
-    from aerobat_mj.trajectory import Trajectory
-
     res = RESULTS / "gait_cmaes_exact.json"
     out = tmp_path / "run.npz"
     r = run("simulate", "--gait", res, "--duration", "0.01", "--quiet", "--out", out)
@@ -269,8 +304,6 @@ def test_e2e_gait_cost_is_normalised_to_the_reference_step(tmp_path):
     of f, measured on the finer run); RK4's O(dt⁴) difference between the two
     runs' states is far below it.  An unnormalised print would differ by 2×.
     """
-    from aerobat_mj.trajectory import Trajectory
-
     printed, f = {}, {}
     for dt in (2e-4, 1e-4):
         out = tmp_path / f"r{dt:g}.npz"
@@ -326,8 +359,6 @@ def test_e2e_bad_input_files(tmp_path):
 
 
 def test_e2e_demo(tmp_path):
-    from aerobat_mj.trajectory import Trajectory
-
     out = tmp_path / "demo"
     r = run("demo", "--duration", "0.01", "--out", out, "--quiet", "--width", "64", "--height", "48")
     if r.returncode == 2 and re.search(r"EGL|OpenGL|render", r.stderr):
@@ -340,8 +371,6 @@ def test_e2e_demo(tmp_path):
 
 def test_e2e_control_with_a_small_perching_file(tmp_path):
     """A perching JSON with an early t0 flows through to the judged trajectory; no 'nan' is printed."""
-    from aerobat_mj.trajectory import Trajectory
-
     k2 = tmp_path / "k2.json"
     k2.write_text(json.dumps({"t0": 0.02, "d_deg": [-55.7, 0.0, 0.0, -16.6]}))
     out = tmp_path / "c.npz"
@@ -372,8 +401,6 @@ def test_e2e_validate_exits_1_when_a_limit_is_exceeded(tmp_path):
 def test_e2e_optimize_resume_equals_an_uninterrupted_run(tmp_path):
     """Stop after 1 CMA-ES generation, resume to 2: the same optimum as an uninterrupted 2-generation
     run made in-process (serial evaluator), with none of the first generation's simulations redone."""
-    from aerobat_mj.optimize import GaitProblem, SerialEvaluator, optimize
-
     common = ["optimize", "gait", "--duration", "0.004", "--popsize", "3", "--workers", "1", "--quiet"]
     part = tmp_path / "part.json"
     r1 = run(*common, "--max-iter", "1", "--out", part)
@@ -394,9 +421,6 @@ def test_e2e_optimize_resume_equals_an_uninterrupted_run(tmp_path):
 def test_e2e_unvalidated_timestep_needs_the_flag(tmp_path):
     """A step beyond sim.MAX_VALIDATED_TIMESTEP is refused on one line naming the opt-in flag; with the
     flag it runs, is marked unvalidated, and equals the same run made in-process bit for bit (deterministic)."""
-    from aerobat_mj.sim import MAX_VALIDATED_TIMESTEP, simulate
-    from aerobat_mj.trajectory import Trajectory
-
     limit = MAX_VALIDATED_TIMESTEP[("exact", "RK4")]
     ts = 2.0 * limit  # refused by the table; 3 steps of it stay far from diverging (the paper's step is 0.2 ms)
     assert ts <= 0.01  # within the hard bound of SimConfig, so only the table refuses it

@@ -7,15 +7,20 @@ import argparse
 import numpy as np
 import pytest
 
-from aerobat_mj.cli_control import CONTROLLERS, make_controller
+from aerobat_mj import control
+from aerobat_mj.cli.control import CONTROLLERS, make_controller
+from aerobat_mj.constraint import pd_gains
 from aerobat_mj.control import (
     PID_PAPER_GAINS,
     AttitudeParams,
     JointPID,
     PerchingAttitudeController,
     PhaseShiftedGait,
+    controllers,
+    criterion,
     perching_outcome,
     relative_attitude,
+    runs,
     simulate_controlled,
 )
 from aerobat_mj.gait import FlappingGait, PerchingGait, RollTarget
@@ -23,6 +28,25 @@ from aerobat_mj.trajectory import Trajectory, euler_zyx_continuous
 
 T0 = 1.0724
 DURATION = T0 + 1.45
+
+
+# --------------------------------------------------------------------------
+# the package: one home per name
+# --------------------------------------------------------------------------
+
+def test_aerobat_mj_control_re_exports_exactly_its_modules_public_names():
+    """``aerobat_mj.control`` is the union of controllers, criterion and runs (no name defined twice,
+    none missing), each the very object its module defines."""
+    parts = (controllers, criterion, runs)
+    names = [n for mod in parts for n in mod.__all__]
+    assert len(names) == len(set(names)), names
+    assert sorted(control.__all__) == sorted(names)
+    for mod in parts:
+        for n in mod.__all__:
+            obj = getattr(mod, n)
+            assert getattr(control, n) is obj, n
+            if isinstance(obj, type) or callable(obj):  # defined there, not imported from elsewhere
+                assert obj.__module__ == mod.__name__, (n, obj.__module__)
 
 
 # --------------------------------------------------------------------------
@@ -223,8 +247,6 @@ def test_per_joint_gains_state_hook_and_t_start(model):
     class Probe(_BadGains):
         def observe(self, t, qpos, qvel):
             seen.append((t, qpos.shape, qvel.shape))
-
-    from aerobat_mj.constraint import pd_gains
 
     kp, kv, _ = pd_gains(model)
     tr = simulate_controlled(Probe(kp, kv), 0.002, aero=None, t_start=0.5, model=model)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import warnings
 from pathlib import Path
 
@@ -11,7 +13,7 @@ import pytest
 from _states import random_state
 
 from aerobat_mj import params
-from aerobat_mj.gait import JOINT_ORDER
+from aerobat_mj.gait import JOINT_ORDER, FlappingGait
 from aerobat_mj.model import BODY_NAMES, load_model, model_path
 
 P = params.PAPER
@@ -298,8 +300,6 @@ def test_servo_damping_must_be_joint_damping_for_euler(model, index):
 
 
 def _load_script(name: str):
-    import importlib.util
-
     path = MODEL_DIR.parent / "scripts" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
@@ -329,8 +329,6 @@ def test_model_file_gains_follow_the_documented_rule(model, index):
 def test_ctrlrange_covers_every_committed_gait_with_margin(model, index):
     """ctrlrange holds the paper's gait and perching offsets and the committed optimised k1/k2
     (θ̄ ± A, plus |d| for the perching offset on the paper gait) with at least 20° to spare."""
-    import json
-
     results = MODEL_DIR.parent / "results"
     k1s = [np.asarray(params.PAPER_K1_DEG)]
     k1s += [np.asarray(json.loads((results / f"{n}.json").read_text())["params"]["k1_deg"])
@@ -373,8 +371,6 @@ def test_home_keyframe_is_the_upright_pose(model, index):
 def test_paper_gait_keyframe_is_the_gait_at_t0(model, index):
     """paper_gait: the hinges at FlappingGait.paper()(0) (qpos in tree order, ctrl in paper
     order).  The file prints 6 decimals: |error| ≤ 5e-7 rad."""
-    from aerobat_mj.gait import FlappingGait
-
     key = model.key("paper_gait")
     theta0 = FlappingGait.paper()(0.0)[0]
     np.testing.assert_array_equal(key.qpos[:7], model.qpos0[:7])

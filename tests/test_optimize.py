@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,13 +173,6 @@ optimize(p, method="cmaes", out={out!r}, max_iter=8, evaluator=Slow(p), progress
 
 def test_resume_after_sigkill(tmp_path):
     """A run killed with SIGKILL mid-generation resumes to the uninterrupted result."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-    from pathlib import Path
-
     tests = str(Path(__file__).parent)
     p = Bowl()
     full = optimize(p, method="cmaes", out=tmp_path / "full.json", max_iter=8, evaluator=SerialEvaluator(p),

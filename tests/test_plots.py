@@ -8,9 +8,11 @@ import os
 import numpy as np
 import pytest
 from _states import roundoff
+from matplotlib.figure import Figure
 from matplotlib.image import imread
 
 from aerobat_mj import plots
+from aerobat_mj.cli import render as cli_render
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from aerobat_mj.model import AerobatIndex, load_model
 from aerobat_mj.trajectory import Trajectory
@@ -108,8 +110,6 @@ def test_errors(traj, tmp_path):
 
 
 def test_failed_save_leaves_nothing(traj, tmp_path, monkeypatch):
-    from matplotlib.figure import Figure
-
     target = tmp_path / "g.png"
     target.write_bytes(b"old")
 
@@ -125,8 +125,6 @@ def test_failed_save_leaves_nothing(traj, tmp_path, monkeypatch):
 
 
 def test_cli_plot(traj, tmp_path, capsys):
-    from aerobat_mj import cli_render
-
     src = traj.save(tmp_path / "run.npz")
     parser = argparse.ArgumentParser()
     cli_render.register(parser.add_subparsers(dest="command", required=True))

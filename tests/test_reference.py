@@ -7,6 +7,8 @@ package itself never imports it (checked statically below).
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import mujoco
@@ -17,6 +19,7 @@ from _states import roundoff
 from aerobat_mj import aero as mj_aero
 from aerobat_mj import reference as ref
 from aerobat_mj.gait import FlappingGait
+from aerobat_mj.model import load_model
 from aerobat_mj.params import PAPER
 from aerobat_mj.trajectory import quat_to_mat
 
@@ -103,8 +106,6 @@ def test_mass_matrix_and_bias_match_mujoco(model, index, rng):
 
 
 def test_bias_without_gravity_matches_mujoco(index, rng):
-    from aerobat_mj.model import load_model
-
     m0 = load_model()
     m0.opt.gravity[:] = 0.0
     d = mujoco.MjData(m0)
@@ -557,9 +558,6 @@ def test_reference_package_shares_no_dynamics_code():
 
 def test_reference_does_not_load_mujoco():
     """The reference path is MuJoCo-free: importing it in a fresh interpreter loads no mujoco."""
-    import subprocess
-    import sys
-
     code = "import sys, aerobat_mj.reference; print('mujoco' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

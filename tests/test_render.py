@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from aerobat_mj import render  # noqa: E402
+from aerobat_mj.cli import render as cli_render  # noqa: E402
 from aerobat_mj.gait import FlappingGait  # noqa: E402
 from aerobat_mj.model import AerobatIndex, load_model  # noqa: E402
 from aerobat_mj.trajectory import Trajectory  # noqa: E402
@@ -198,8 +199,6 @@ def test_egl_unavailable_is_explained(traj, scene, monkeypatch):
 
 
 def test_cli_render(traj, tmp_path, capsys):
-    from aerobat_mj import cli_render
-
     src = traj.save(tmp_path / "run.npz")
     parser = argparse.ArgumentParser()
     cli_render.register(parser.add_subparsers(dest="command", required=True))

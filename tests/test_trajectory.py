@@ -12,6 +12,8 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
+from aerobat_mj.gait import FlappingGait
+from aerobat_mj.sim import simulate
 from aerobat_mj.trajectory import _FIELD_SHAPES, Trajectory
 
 N = 7
@@ -55,9 +57,6 @@ def test_round_trip_is_exact(tmp_path, rng):
 
 def test_a_simulated_run_passes_the_checks(tmp_path):
     """The shapes the validator demands are the ones simulate() produces."""
-    from aerobat_mj.gait import FlappingGait
-    from aerobat_mj.sim import simulate
-
     tr = simulate(FlappingGait.paper(), 0.002)
     back = Trajectory.load(tr.save(tmp_path / "sim.npz"))
     np.testing.assert_array_equal(back.qpos, tr.qpos)  # bit-identical: binary float64 round trip

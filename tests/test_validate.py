@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import aerobat_mj.validate as v
 from aerobat_mj.cli import main
 from aerobat_mj.gait import FlappingGait
 from aerobat_mj.validate import COST_REL_TOLERANCE, TOLERANCES, ValidationReport, cost_tolerance, validate
@@ -21,8 +22,6 @@ def test_agreement_with_the_literal_aero_reading():
 
 def test_report_detects_a_real_difference():
     """A different wind in one simulator only must fail the comparison (the check can fail)."""
-    import aerobat_mj.validate as v
-
     orig = v.ref.simulate_reference
 
     def wrong_wind(*a, **k):
@@ -61,8 +60,6 @@ def test_cost_difference_has_a_tolerance_and_can_fail():
 def test_short_cost_comparison_passes_and_a_wrong_wind_fails_it():
     rep = validate(duration=0.05, n_states=2, cost_duration=0.1)
     assert rep.cost_tolerance == COST_REL_TOLERANCE and rep.ok, str(rep)
-    import aerobat_mj.validate as v
-
     orig = v.ref.simulate_reference
 
     def wrong_wind(*a, **k):

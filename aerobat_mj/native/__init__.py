@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 LIBRARY_PATH = Path(os.environ.get("AEROBAT_MJ_NATIVE_LIB") or HERE / "libaerobat_mj_plugins.so")
 """The compiled plugins: where the build puts them, or ``$AEROBAT_MJ_NATIVE_LIB`` (for example the
 sanitizer build of ``scripts/sanitize.sh``); ``build_info.json`` sits beside it."""
-PLUGIN_NAMES = ("aerobat.strip_aero",)
+PLUGIN_NAMES = ("aerobat.strip_aero", "aerobat.gait_constraint")
 """The MuJoCo plugins the library registers."""
 _BUILD_INFO = LIBRARY_PATH.parent / "build_info.json"
 

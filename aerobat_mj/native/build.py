@@ -28,7 +28,7 @@ from pathlib import Path
 __all__ = ["SOURCES", "LIBRARY_NAME", "BUILD_INFO_NAME", "mujoco_dist", "build", "main"]
 
 HERE = Path(__file__).resolve().parent
-SOURCES = ("strip_aero.c",)
+SOURCES = ("strip_aero.c", "gait_constraint.c")
 """The plugin sources, one file per plugin, in this folder."""
 LIBRARY_NAME = "libaerobat_mj_plugins.so"
 BUILD_INFO_NAME = "build_info.json"

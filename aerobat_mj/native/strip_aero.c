@@ -19,7 +19,12 @@
 //
 // Forces.  At every call (every integrator stage: 4 per RK4 step) each wing's force and torque about
 // its root are added to qfrc_passive through mj_applyFT.  Nothing is overwritten and xfrc_applied is
-// left to the user.  Disabling both springs and dampers (mjDSBL_SPRING | mjDSBL_DAMPER) makes MuJoCo
+// left to the user.
+//
+// Sensor.  The instance is also a sensor plugin (<sensor><plugin instance="..."/></sensor>) whose
+// 6 * nwing values are each wing's [force (N), torque about its root (N*m)], world frame, in the
+// order of the wing bodies' ids, evaluated at the velocity stage: the wrenches of the state the
+// sensors describe, for recording.  Disabling both springs and dampers (mjDSBL_SPRING | mjDSBL_DAMPER) makes MuJoCo
 // skip passive plugins, and with them the air.
 //
 // The plugin keeps no global state: its configuration lives in plugin_data, one copy per mjData.
@@ -380,6 +385,13 @@ static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[
 // ---------------------------------------------------------------------------------------------
 // Plugin callbacks.
 
+static int aero_nsensordata(const mjModel* m, int instance, int sensor_id) {
+  (void)sensor_id;
+  int n = 0;
+  for (int b = 0; b < m->nbody; b++) n += m->body_plugin[b] == instance;
+  return 6 * n;
+}
+
 static int aero_nstate(const mjModel* m, int instance) {
   (void)m;
   (void)instance;
@@ -412,9 +424,19 @@ static void aero_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data
 }
 
 static void aero_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
-  if (!(capability_bit & mjPLUGIN_PASSIVE)) return;
   const AeroConfig* cfg = (const AeroConfig*)d->plugin_data[instance];
   if (!cfg) return;
+  mjtNum* sensor = NULL;
+  if (capability_bit & mjPLUGIN_SENSOR) {
+    for (int i = 0; i < m->nsensor && !sensor; i++) {
+      if (m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == instance) {
+        sensor = d->sensordata + m->sensor_adr[i];
+      }
+    }
+    if (!sensor) return;
+  } else if (!(capability_bit & mjPLUGIN_PASSIVE)) {
+    return;
+  }
   const mjtNum* wind = d->plugin_state + m->plugin_stateadr[instance];
   for (int k = 0; k < cfg->nwing; k++) {
     int b = cfg->body[k];
@@ -427,7 +449,12 @@ static void aero_compute(const mjModel* m, mjData* d, int instance, int capabili
     mju_add3(v0, cvel + 3, wxd);  // velocity of the wing origin
     mjtNum force[3], torque[3];
     wing_wrench(cfg, d->xmat + 9 * b, v0, cvel, cfg->sign[k], wind, force, torque);
-    mj_applyFT(m, d, force, torque, origin, b, d->qfrc_passive);
+    if (sensor) {
+      mju_copy3(sensor + 6 * k, force);
+      mju_copy3(sensor + 6 * k + 3, torque);
+    } else {
+      mj_applyFT(m, d, force, torque, origin, b, d->qfrc_passive);
+    }
   }
 }
 
@@ -435,10 +462,12 @@ mjPLUGIN_LIB_INIT(aerobat_strip_aero) {
   mjpPlugin plugin;
   mjp_defaultPlugin(&plugin);
   plugin.name = kName;
-  plugin.capabilityflags |= mjPLUGIN_PASSIVE;
+  plugin.capabilityflags |= mjPLUGIN_PASSIVE | mjPLUGIN_SENSOR;
+  plugin.needstage = mjSTAGE_VEL;
   plugin.nattribute = NATTRIBUTE;
   plugin.attributes = kAttributes;
   plugin.nstate = aero_nstate;
+  plugin.nsensordata = aero_nsensordata;
   plugin.init = aero_init;
   plugin.destroy = aero_destroy;
   plugin.copy = aero_copy;

@@ -1,156 +1,30 @@
-"""Subcommands of ``aerobat``: simulate, demo (argument parsing and printing only).
-
-Also the argument types shared by every subcommand (:func:`positive_float`,
-:func:`positive_int`, :class:`Vector3Action`, :func:`output_file`): they
-reject a bad value while parsing, before anything slow starts, with one line
-that names the option and the fix.
-"""
+"""``aerobat simulate`` and ``aerobat demo`` (argument parsing and printing only)."""
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import warnings
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from .gaitfile import load_gait
+from ..gaitfile import load_gait
+from .args import (
+    DefaultsHelpFormatter,
+    add_wind_arg,
+    alternatives,
+    output_file,
+    positive_float,
+    positive_int,
+)
 
-__all__ = ["register", "load_gait", "summary", "positive_float", "nonnegative_float", "finite_float", "positive_int",
-           "Vector3Action", "add_wind_arg", "output_file", "DefaultsHelpFormatter", "REFERENCE_STEP"]
+__all__ = ["register", "summary", "REFERENCE_STEP"]
 
 REFERENCE_STEP = 2e-4
 """The step (s) the printed gait cost is normalised to: the paper's 0.2 ms."""
 
-
-
-class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows "(default: …)" after each option's help, except where there is nothing to show
-    (no default, a flag that is off) or the help already states it."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        d = action.default
-        if "default" in text or d is None or d is False or d is argparse.SUPPRESS or not action.option_strings:
-            return text
-        return super()._get_help_string(action) or text
-
-    def _format_args(self, action: argparse.Action, default_metavar: str) -> str:
-        if isinstance(action, Vector3Action):
-            return "VX VY VZ"
-        return super()._format_args(action, default_metavar)
-
-
-_HELP_FMT = DefaultsHelpFormatter
-
-
-# ----------------------------------------------------------------------------
-# argument types
-# ----------------------------------------------------------------------------
-
-def _float(text: str, what: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-    return v
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0 (durations in s, steps, speeds)."""
-    v = _float(text, "a positive finite number")
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return v
-
-
-def nonnegative_float(text: str) -> float:
-    """argparse type: a finite number ≥ 0."""
-    v = _float(text, "a finite number ≥ 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number ≥ 0, got {text!r}")
-    return v
-
-
-def finite_float(text: str) -> float:
-    """argparse type: any finite number."""
-    return _float(text, "a finite number")
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer ≥ 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-class Vector3Action(argparse.Action):
-    """``--wind -2 0 0`` or ``--wind=-2,0,0``: three finite numbers, stored as a tuple of floats."""
-
-    def __init__(self, option_strings, dest, unit: str = "m/s", **kw) -> None:
-        self.unit = unit
-        super().__init__(option_strings, dest, nargs="+", **kw)
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        text = " ".join(values)
-        parts = [s for s in text.replace(",", " ").split() if s]
-        try:
-            v = tuple(float(s) for s in parts)
-        except ValueError:
-            v = ()
-        if len(v) != 3 or not all(math.isfinite(x) for x in v):
-            raise argparse.ArgumentError(
-                self, f"expected three numbers 'x,y,z' in {self.unit} (or x y z), got {text!r}")
-        setattr(namespace, self.dest, v)
-
-
-def add_wind_arg(s: argparse.ArgumentParser) -> None:
-    """The ``--wind`` option (air velocity, world frame, m/s), default the paper's (−2, 0, 0)."""
-    s.add_argument("--wind", action=Vector3Action, default=(-2.0, 0.0, 0.0),
-                   help="air velocity, world frame, m/s (three numbers, as -2 0 0 or =-2,0,0)")
-
-
-def _alternatives(items: tuple[str, ...]) -> str:
-    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} or {items[-1]}"
-
-
-def output_file(suffixes: tuple[str, ...], what: str) -> Callable[[str], Path]:
-    """argparse type: a path ending in one of ``suffixes`` whose directory exists.
-
-    A wrong suffix is refused (never silently replaced or appended to), with the
-    name the user probably meant.
-    """
-
-    def check(text: str) -> Path:
-        p = Path(text)
-        if p.suffix.lower() not in suffixes:
-            stem = p.with_suffix("") if p.suffix else p
-            raise argparse.ArgumentTypeError(
-                f"{what} is written as {_alternatives(suffixes)}, got {text!r}; use e.g. '{stem}{suffixes[0]}'")
-        parent = p.parent if str(p.parent) else Path(".")
-        if not parent.is_dir():
-            raise argparse.ArgumentTypeError(
-                f"output directory {parent} does not exist; create it first (mkdir -p {parent})")
-        if p.is_dir():
-            raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a file name ending in {suffixes[0]}")
-        return p
-
-    check.__name__ = f"{what} file"
-    return check
-
-
-# ----------------------------------------------------------------------------
-# simulate, demo
-# ----------------------------------------------------------------------------
 
 def summary(traj) -> str:
     """The run summary printed by ``aerobat simulate``."""
@@ -180,8 +54,6 @@ class _Progress:
 
     def __call__(self, t: float) -> None:
         if self.bar is None:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=round(self.total, 6), unit="sim-s",
                             bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim-s [{elapsed}<{remaining}]")
         if t - self.last >= 0.01 or t >= self.total - 1e-12:
@@ -197,8 +69,8 @@ def _check_timestep(args: argparse.Namespace) -> bool:
     """Whether ``--timestep`` (s, with its ``--constraint`` and ``--integrator``) is within
     :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP`; a step beyond it raises ValueError naming
     ``--allow-unvalidated-timestep`` unless that flag was given.  Runs before anything slow."""
-    from .constraint import DEFAULT_BANDWIDTH_HZ
-    from .sim import MAX_VALIDATED_TIMESTEP, SimConfig, max_validated_timestep
+    from ..constraint import DEFAULT_BANDWIDTH_HZ  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
+    from ..sim import MAX_VALIDATED_TIMESTEP, SimConfig, max_validated_timestep
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # the step is judged below, with the CLI's words
@@ -212,7 +84,7 @@ def _check_timestep(args: argparse.Namespace) -> bool:
     if limit is None:
         known = tuple(f"{i} (--timestep <= {v:g})" for (c, i), v in MAX_VALIDATED_TIMESTEP.items()
                       if c == cfg.constraint)
-        fix = f"use --integrator {_alternatives(known)}, or pass" if known else "pass"
+        fix = f"use --integrator {alternatives(known)}, or pass" if known else "pass"
         raise ValueError(f"--integrator {cfg.integrator} has no validated timestep with --constraint "
                          f"{cfg.constraint}; {fix} --allow-unvalidated-timestep to run it anyway")
     raise ValueError(f"--timestep {cfg.timestep:g} s is beyond the {limit:g} s the convergence study validated "
@@ -221,7 +93,7 @@ def _check_timestep(args: argparse.Namespace) -> bool:
 
 
 def _run_sim(args: argparse.Namespace):
-    from .sim import simulate
+    from ..sim import simulate  # lazy: imports MuJoCo (see aerobat_mj.cli)
 
     validated = _check_timestep(args)
     gait = load_gait(args.gait)
@@ -255,7 +127,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _check_pixels(width: int, height: int) -> None:
     """The demo video's size against the scene's offscreen buffer, before the simulation starts."""
-    from .model import load_model
+    from ..model import load_model  # lazy: imports MuJoCo (see aerobat_mj.cli)
 
     g = load_model(scene=True).vis.global_
     if width > g.offwidth or height > g.offheight:
@@ -277,7 +149,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     p = traj.save(out / "demo.npz")
     print(summary(traj))
     print(f"saved {p}")
-    from . import render
+    from .. import render  # lazy: EGL and mediapy/matplotlib load only when a video is made
 
     video = render.render_trajectory(traj, out / "demo.mp4", fps=30, speed=args.speed,
                                      width=args.width, height=args.height, progress=not args.quiet)
@@ -291,7 +163,7 @@ def _add_sim_args(s: argparse.ArgumentParser, duration: float) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    s = sub.add_parser("simulate", help="simulate a gait and save the trajectory (.npz)", formatter_class=_HELP_FMT)
+    s = sub.add_parser("simulate", help="simulate a gait and save the trajectory (.npz)", formatter_class=DefaultsHelpFormatter)
     s.add_argument("--gait", default="paper",
                    help="'paper', a JSON with k1_deg, or an `aerobat optimize gait` result/checkpoint")
     _add_sim_args(s, 2.0)
@@ -315,7 +187,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="write the trajectory here (.npz)")
     s.set_defaults(func=_cmd_simulate)
 
-    s = sub.add_parser("demo", help="the main job: a short simulation + render on defaults", formatter_class=_HELP_FMT)
+    s = sub.add_parser("demo", help="the main job: a short simulation + render on defaults", formatter_class=DefaultsHelpFormatter)
     _add_sim_args(s, 0.5)
     s.add_argument("--out", default="out", help="output folder (demo.npz, demo.mp4)")
     s.add_argument("--speed", type=positive_float, default=0.25, help="playback speed (0.25 = 4× slow motion)")

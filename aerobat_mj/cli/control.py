@@ -6,7 +6,9 @@ import argparse
 
 import numpy as np
 
-from .cli_commands import (
+from ..gait import PerchingGait, PerchingOffset, RollTarget
+from ..gaitfile import load_gait, load_perching
+from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
     finite_float,
@@ -14,7 +16,6 @@ from .cli_commands import (
     output_file,
     positive_float,
 )
-from .gaitfile import load_gait, load_perching
 
 __all__ = ["register", "CONTROLLERS", "make_controller"]
 
@@ -23,7 +24,7 @@ CONTROLLERS: dict = {}
 
 
 def _base_gait(args):
-    from .control import PhaseShiftedGait
+    from ..control import PhaseShiftedGait  # lazy: the control package imports MuJoCo (see aerobat_mj.cli)
 
     base = load_gait(getattr(args, "gait", None) or "paper")
     phase = getattr(args, "phase", 0.0) or 0.0
@@ -33,26 +34,22 @@ def _base_gait(args):
 
 
 def _offset(args):
-    from .gait import PerchingOffset
-
     t0, d_deg = load_perching(getattr(args, "perch", None) or "paper")
     return PerchingOffset(d=np.deg2rad(d_deg), t0=t0)
 
 
 def _reference(args):
-    from .gait import PerchingGait
-
     return PerchingGait(_base_gait(args), _offset(args))
 
 
 def _pid_factory(args):
-    from .control import JointPID
+    from ..control import JointPID  # lazy: imports MuJoCo
 
     return JointPID(_reference(args), kp=args.kp, kd=args.kd, ki=args.ki)
 
 
 def _attitude_factory(args):
-    from .control import AttitudeParams, PerchingAttitudeController
+    from ..control import AttitudeParams, PerchingAttitudeController  # lazy: imports MuJoCo
 
     for name in ("noise_attitude", "noise_rate"):
         v = getattr(args, name)
@@ -86,8 +83,7 @@ def _manoeuvre_start(ctrl) -> float:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from .control import perching_outcome, relative_attitude, simulate_controlled
-    from .gait import RollTarget
+    from ..control import perching_outcome, relative_attitude, simulate_controlled  # lazy: imports MuJoCo
 
     ctrl = make_controller(args.name, args)
     t0 = _manoeuvre_start(ctrl)

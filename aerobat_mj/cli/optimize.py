@@ -9,14 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_commands import DefaultsHelpFormatter
+from ..gaitfile import load_k1_deg
+from .args import DefaultsHelpFormatter
 
 __all__ = ["register"]
 
 
 def _evaluator(args, problem):
     if args.evaluator == "batch":
-        from .batch import BatchEvaluator
+        from ..batch import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
 
         return BatchEvaluator(problem, nthread=args.workers)
     return None  # process pool over the exact simulator
@@ -26,8 +27,6 @@ def _k1_from(path: str | None):
     """k1 (degrees) of ``--gait`` through the one gait loader (:mod:`aerobat_mj.gaitfile`), or None."""
     if path is None:
         return None
-    from .gaitfile import load_k1_deg
-
     return tuple(float(v) for v in load_k1_deg(path))
 
 
@@ -37,7 +36,7 @@ DEFAULT_OUT_DIR = Path("out")
 
 def _out_path(args: argparse.Namespace) -> Path:
     """The result JSON, checked against --resume before any work (one-line errors)."""
-    from .optimize import evaluation_log_path
+    from ..optimize import evaluation_log_path  # lazy: the optimisers import the engine and MuJoCo
 
     if args.out is None:
         out = DEFAULT_OUT_DIR / f"{args.problem}_{args.method}.json"
@@ -67,7 +66,7 @@ def _check_start(spec: str, k1, problem) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from .optimize import GaitProblem, OptimizationInterrupted, PerchProblem, optimize
+    from ..optimize import GaitProblem, OptimizationInterrupted, PerchProblem, optimize  # lazy: MuJoCo
 
     aero = None if args.aero == "none" else args.aero
     x0 = None

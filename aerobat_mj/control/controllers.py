@@ -1,4 +1,4 @@
-"""Closed-loop control of the perching manoeuvre (paper Section V).
+"""The perching controllers (paper Section V and docs/CONTROL.md).
 
 :class:`JointPID` is the paper's "simple PID controller to track these target
 trajectories", with kp = kd = 0.0012 and ki = 0.006.  The paper does not say
@@ -15,41 +15,38 @@ what it measures or actuates; this reading is the one its equations leave:
 The PID is realised through the model's own position servos, with servo
 gains (kp, kd) and the command θ_r + (kd/kp)·θ̇_r + (ki/kp)·∫e, which gives
 exactly the PID torque; the servo damping is then integrated implicitly
-(``implicitfast``).  An explicit PID is numerically unstable in this model: a
-hinge's inertia can drop to ~4e-9 kg·m², so kd/I reaches ~3e5 s⁻¹.  The
-integral advances once per step.  Units: s, rad, N·m.
+(``implicitfast``, :func:`aerobat_mj.control.runs.simulate_controlled`).  An
+explicit PID is numerically unstable in this model: a hinge's inertia can drop
+to ~4e-9 kg·m², so kd/I reaches ~3e5 s⁻¹.  The integral advances once per step.
+Units: s, rad, N·m.
 
 :class:`PerchingAttitudeController` is the controller that lands the
 manoeuvre: it stops the flapping at t0, sweeps the wings into a parachute pose
 whose aerodynamic trim is the rolled-over torso, aims the flip with a
 wingbeat-phase feed-forward and holds the attitude with a 1 kHz feedback law
 through inertial (gimbal) and aerodynamic joint combinations (docs/CONTROL.md).
-:func:`perching_outcome` judges a run against the success criterion.
+
+The controller protocol :func:`~aerobat_mj.control.runs.simulate_controlled`
+drives: ``reference`` (a gait), ``kp``/``kd`` (servo gains, scalars or (8,)),
+``reset()``, ``command(t, θ)`` (servo command, rad) and ``advance(t, θ, dt)``;
+optionally ``observe(t, qpos, qvel)``, ``target(t)`` and ``ki``.
 """
 
 from __future__ import annotations
 
-import contextlib
-import copy
 import time
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from . import aero as _aero
-from .model import AerobatIndex, load_model
-from .params import PAPER
-from .sim import SimConfig, SimulationDiverged, _check_finite, initial_state
-from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
+from ..constraint import pd_command, pd_gains
+from ..model import AerobatIndex, load_model
+from ..momentum import momentum_matrices
 
 __all__ = [
     "JointPID",
     "PID_PAPER_GAINS",
-    "simulate_controlled",
-    "perching_outcome",
-    "relative_attitude",
-    "PerchingOutcome",
     "PerchingAttitudeController",
     "AttitudeParams",
     "PHASE_TABLE",
@@ -104,215 +101,6 @@ class JointPID:
         self.integral += (self.reference(t)[0] - theta) * dt
 
 
-def _gain_vector(value, name: str) -> np.ndarray:
-    """A servo gain as an (8,) array: a scalar broadcasts; it must be finite and non-negative."""
-    try:
-        g = np.broadcast_to(np.asarray(value, dtype=float), (8,)).copy()
-    except (TypeError, ValueError):
-        raise ValueError(f"controller.{name} must be a number or 8 numbers (paper joint order), "
-                         f"got {value!r}") from None
-    if not np.all(np.isfinite(g)) or np.any(g < 0):
-        raise ValueError(f"controller.{name} must be finite and non-negative, got {g.tolist()}")
-    return g
-
-
-def simulate_controlled(controller, duration: float, *, aero: str | None = "quasi-steady",
-                        wind=tuple(PAPER.wind), timestep: float | None = None, initial=None,
-                        n_strips: int | None = None, model: mujoco.MjModel | None = None,
-                        stop_on_divergence: bool = True, t_start: float = 0.0) -> Trajectory:
-    """Simulate Aerobat with its hinges driven by ``controller``'s servo law.
-
-    The controller acts through the model's own position servos (gains
-    ``controller.kp``, ``controller.kd``; command ``controller.command(t, θ, dt)``
-    held over each step), integrated with ``implicitfast`` so that the servo
-    damping is implicit: with weak servos a hinge's inertia can drop to
-    ~4e-9 kg·m², and an explicit kd/I ≈ 3e5 s⁻¹ diverges at any practical step.
-    The aero callback runs at every stage.  With ``stop_on_divergence=False`` a
-    diverging run is cut at the divergence and returned (``meta["diverged_at"]``
-    holds the time), since "unstable after the manoeuvre" is itself a result.
-
-    ``controller.kp`` and ``controller.kd`` may be scalars (one gain for all
-    hinges, as the paper's PID) or (8,) per-joint arrays in paper order (e.g.
-    :func:`aerobat_mj.constraint.pd_gains`).  A controller that also defines
-    ``observe(t, qpos, qvel)`` is given the full MuJoCo state (time s, qpos
-    (15,), qvel (14,); read-only copies) before each ``command`` — that is how a
-    state-feedback controller measures the torso attitude and rate; a
-    controller with a ``target(t)`` method has its own joint targets recorded
-    as ``traj.target`` (otherwise ``reference(t)``).  ``t_start``
-    (s) is the simulated time of the initial state (default 0), so a run can
-    resume from a recorded state; the initial state is ``initial`` as in
-    :func:`aerobat_mj.sim.initial_state` (evaluated at ``t_start``).
-    """
-    if not (isinstance(t_start, (int, float)) and np.isfinite(t_start)):
-        raise ValueError(f"t_start must be a finite number of seconds, got {t_start!r}")
-    kp = _gain_vector(controller.kp, "kp")
-    kd = _gain_vector(controller.kd, "kd")
-    from .constraint import set_pd_gains
-
-    cfg = SimConfig.make(duration, "pd", aero, wind, timestep, "implicitfast", n_strips, "stage", 1.0)
-    m = copy.copy(model if model is not None else load_model())
-    m.opt.timestep = cfg.timestep
-    m.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET) | int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
-    set_pd_gains(m, kp, kd)
-    ix = AerobatIndex(m)
-    d = mujoco.MjData(m)
-    ref = controller.reference
-    d.qpos[:], d.qvel[:] = initial_state(m, ref, initial, t0=float(t_start))
-    d.time = float(t_start)
-    observe = getattr(controller, "observe", None)
-    target_of = getattr(controller, "target", None)
-    if not callable(target_of):
-        target_of = ref
-    n = int(round(cfg.duration / cfg.timestep))
-    rows = {k: [] for k in ("time", "qpos", "qvel", "target", "torque", "angmom", "com", "comv", "af", "at")}
-    hook = _aero.AeroForce(m, wind=np.array(cfg.wind), aero_model=cfg.aero, n_strips=cfg.n_strips) \
-        if cfg.aero else None
-    torso = ix.body["torso"]
-    act = ix.actuator_id
-    warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
-    diverged_at = None
-    controller.reset()
-    ctx = _aero.control_callback(hook, model=m, data=d) if hook is not None else contextlib.nullcontext()
-    dt = cfg.timestep
-    with ctx:
-        for i in range(n + 1):
-            if observe is not None:
-                observe(d.time, d.qpos.copy(), d.qvel.copy())
-            d.ctrl[act] = controller.command(d.time + 0.5 * dt, ix.joints(d.qpos))
-            mujoco.mj_forward(m, d)
-            mujoco.mj_subtreeVel(m, d)
-            for k, v in (("time", d.time), ("qpos", d.qpos.copy()), ("qvel", d.qvel.copy()),
-                         ("target", np.array(target_of(d.time)[0])), ("torque", d.actuator_force[act].copy()),
-                         ("angmom", d.subtree_angmom[torso].copy()), ("com", d.subtree_com[torso].copy()),
-                         ("comv", d.subtree_linvel[torso].copy()),
-                         ("af", hook.force.copy() if hook else np.zeros((2, 3))),
-                         ("at", hook.torque.copy() if hook else np.zeros((2, 3)))):
-                rows[k].append(v)
-            if i == n:
-                break
-            controller.advance(d.time, ix.joints(d.qpos), dt)
-            mujoco.mj_implicit(m, d)
-            try:
-                _check_finite(d, warn0, full=(i % 50 == 0))
-                if np.abs(d.qvel).max() > 1e4:
-                    raise SimulationDiverged(f"simulation diverged at t = {d.time:.6f} s (|qvel| > 1e4)",
-                                             float(d.time))
-            except SimulationDiverged:
-                if stop_on_divergence:
-                    raise
-                diverged_at = float(d.time)
-                break
-    A = {k: np.array(v) for k, v in rows.items()}
-    R = quat_to_mat(A["qpos"][:, 3:7])
-    meta = {"controller": type(controller).__name__, "duration": cfg.duration, "aero": cfg.aero,
-            "wind": list(cfg.wind), "timestep": cfg.timestep, "integrator": "implicitfast",
-            "constraint": "none (servo torques)", "diverged_at": diverged_at,
-            "gains": {"kp": _jsonable(controller.kp), "kd": _jsonable(controller.kd),
-                      "ki": _jsonable(getattr(controller, "ki", 0.0))}}
-    return Trajectory(time=A["time"], qpos=A["qpos"], qvel=A["qvel"], joints=ix.joints(A["qpos"]),
-                      joint_rates=ix.joint_rates(A["qvel"]), target=A["target"],
-                      omega_body=A["qvel"][:, 3:6].copy(), euler=euler_zyx_continuous(R),
-                      angular_momentum=A["angmom"], com_pos=A["com"], com_vel=A["comv"], torque=A["torque"],
-                      aero_force=A["af"], aero_torque=A["at"], meta=meta)
-
-
-def _jsonable(v):
-    a = np.asarray(v, dtype=float)
-    return float(a) if a.ndim == 0 else a.tolist()
-
-
-@dataclass(frozen=True)
-class PerchingOutcome:
-    """The success criterion of the controller issue, evaluated on a trajectory.
-
-    Attributes:
-        reached: within 0.4 s of t0 the torso's attitude relative to t0 became a
-            roll of 180° ± 10° (|roll| ≥ 170° with |pitch| ≤ 10°, see :func:`perching_outcome`).
-        t_reached: the first such sample, s (nan if never).
-        held: after reaching, |ω_B| < 2 rad/s and the attitude within 15° of
-            inverted for the following 1 s.
-        max_rate_after, max_tilt_after: the worst rate (rad/s) and tilt from
-            inverted (deg) over that second.
-        tracking_rms: RMS of ω_B,x − φ̇_r over [t0, t0 + 2T], rad/s.
-    """
-
-    reached: bool
-    t_reached: float
-    held: bool
-    max_rate_after: float
-    max_tilt_after: float
-    tracking_rms: float
-
-    @property
-    def success(self) -> bool:
-        return self.reached and self.held
-
-
-def relative_attitude(traj: Trajectory, t0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Roll, pitch and tilt of the torso relative to its attitude at t0.
-
-    The relative rotation R_rel(t) = R_B(t0)ᵀ·R_B(t) is split in the ZYX order
-    of :func:`aerobat_mj.trajectory.euler_zyx` (yaw about the t0 body z, then
-    pitch, then roll): roll = atan2(R_rel[2, 1], R_rel[2, 2]) ∈ (−π, π] is the
-    rotation about the t0 body x axis and pitch = −asin(R_rel[2, 0]).  The tilt
-    is the angle between the body z axis and −z_B(t0) ("inverted relative to
-    t0"), deg.
-
-    Returns:
-        (roll (N,) rad, pitch (N,) rad, tilt (N,) deg, i0) with i0 the first sample at or after t0.
-    """
-    t = traj.time
-    if not (np.isfinite(t0) and t[0] <= t0 <= t[-1]):
-        raise ValueError(f"t0 = {t0!r} s is outside the trajectory's time span [{t[0]}, {t[-1]}] s")
-    i0 = int(np.searchsorted(t, t0))
-    R = traj.rotation
-    rel = np.einsum("ji,njk->nik", R[i0], R)
-    roll = np.arctan2(rel[:, 2, 1], rel[:, 2, 2])
-    pitch = -np.arcsin(np.clip(rel[:, 2, 0], -1.0, 1.0))
-    tilt = np.rad2deg(np.arccos(np.clip(-rel[:, 2, 2], -1.0, 1.0)))
-    return roll, pitch, tilt, i0
-
-
-def perching_outcome(traj: Trajectory, roll_target, *, hold: float = 1.0) -> PerchingOutcome:
-    """Judge a perching run against the success criterion (see :class:`PerchingOutcome`).
-
-    "Reached" is the first sample in [t0, t0 + 0.4 s] at which the torso's
-    attitude relative to t0 (:func:`relative_attitude`) is a roll of 180° ± 10°:
-    |roll| ≥ 170° with |pitch| ≤ 10° (so that the roll angle is meaningful;
-    either direction of roll counts, extra full turns are not distinguished).
-    The hold is then judged over the following ``hold`` s: |ω_B| < 2 rad/s and
-    a tilt from inverted ≤ 15° at every sample, and the run must cover it
-    without diverging.
-
-    The roll is measured relative to the t0 attitude, not as a difference of
-    world-frame Euler angles: in this model the torso pitches by ~100° within
-    every wingbeat, through ±90° where the world ZYX roll jumps by 180°, which
-    the earlier difference-of-Euler-angles test scored as a completed flip.
-    """
-    if not (np.isfinite(hold) and hold > 0):
-        raise ValueError(f"hold must be a positive number of seconds, got {hold!r}")
-    t = traj.time
-    t0 = roll_target.t0
-    roll, pitch, tilt, i0 = relative_attitude(traj, t0)
-    win = (t >= t0) & (t <= t0 + 0.4)
-    ok = (np.abs(roll) >= np.deg2rad(170.0)) & (np.abs(pitch) <= np.deg2rad(10.0))
-    hit = np.flatnonzero(win & ok)
-    reached = hit.size > 0
-    t_reached = float(t[hit[0]]) if reached else float("nan")
-    w = roll_target.window(t)
-    rms = float(np.sqrt(np.mean((traj.omega_body[w, 0] - roll_target.rate(t[w])) ** 2))) if w.any() else float("nan")
-    if not reached:
-        return PerchingOutcome(False, t_reached, False, float("nan"), float("nan"), rms)
-    after = (t > t_reached) & (t <= t_reached + hold)
-    covered = t[-1] >= t_reached + hold - 1e-9 and (traj.meta.get("diverged_at") is None)
-    rate = np.linalg.norm(traj.omega_body[after], axis=1)
-    max_rate = float(rate.max()) if rate.size else float("inf")
-    max_tilt = float(tilt[after].max()) if rate.size else float("inf")
-    held = bool(covered and max_rate < 2.0 and max_tilt <= 15.0)
-    return PerchingOutcome(True, t_reached, held, max_rate, max_tilt, rms)
-
-
 # --------------------------------------------------------------------------
 # The attitude controller: stop flapping, flip, catch and hold
 # --------------------------------------------------------------------------
@@ -325,9 +113,6 @@ def _smoothstep(u: float) -> tuple[float, float, float]:
         return 1.0, 0.0, 0.0
     u2 = u * u
     return u2 * u * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) ** 2, 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
-
-
-_SIDES = np.array([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
 
 
 def sym(v4) -> np.ndarray:
@@ -530,8 +315,6 @@ class PerchingAttitudeController:
     def __init__(self, reference, t0: float = 1.0724, params: AttitudeParams | None = None, *,
                  model: mujoco.MjModel | None = None, noise_attitude: float = 0.0, noise_rate: float = 0.0,
                  seed: int = 0, update_every: int = 5) -> None:
-        from .constraint import pd_gains
-
         if not callable(reference):
             raise ValueError("reference must be a gait: reference(t) -> (θ, θ̇, θ̈)")
         if not (isinstance(t0, (int, float)) and np.isfinite(t0) and t0 >= 0):
@@ -663,8 +446,6 @@ class PerchingAttitudeController:
 
     def command(self, t: float, theta: np.ndarray) -> np.ndarray:
         """Servo command (8,), rad: the target with velocity and acceleration feed-forward."""
-        from .constraint import pd_command
-
         tic = time.perf_counter()
         th, thd, thdd = self.target(t)
         out = pd_command(th, thd, thdd, self.kp, self.kd, self.inertia)
@@ -717,8 +498,6 @@ def _connection(model: mujoco.MjModel, theta: np.ndarray) -> np.ndarray:
     evaluated at pose θ (rad, paper order).  Column j is the torso rotation per
     radian of hinge j when the heavy wings are free to react.
     """
-    from .momentum import momentum_matrices
-
     ix = AerobatIndex(model)
     d = mujoco.MjData(model)
     d.qpos[:] = model.qpos0

@@ -1,7 +1,4 @@
-"""``aerobat render`` and ``aerobat plot``: argument parsing and printing only.
-
-Wire in with ``cli_render.register(sub)`` next to ``cli_commands.register(sub)``.
-"""
+"""``aerobat render`` and ``aerobat plot`` (argument parsing and printing only)."""
 
 from __future__ import annotations
 
@@ -10,7 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from .cli_commands import DefaultsHelpFormatter, output_file, positive_float, positive_int
+from ..trajectory import Trajectory
+from .args import DefaultsHelpFormatter, output_file, positive_float, positive_int
 
 __all__ = ["register"]
 
@@ -26,8 +24,7 @@ def _default_out(src: str, suffix: str) -> Path:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from .render import render_trajectory
-    from .trajectory import Trajectory
+    from ..render import render_trajectory  # lazy: EGL, MuJoCo and mediapy load only when rendering
 
     out = args.out if args.out else _VIDEO_OUT(str(_default_out(args.input, ".mp4")))
     traj = Trajectory.load(args.input)
@@ -42,8 +39,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from . import plots
-    from .trajectory import Trajectory
+    from .. import plots  # lazy: matplotlib loads only when plotting
 
     out = args.out if args.out else _PLOT_OUT(str(_default_out(args.input, f"_{args.kind}.png")))
     traj = Trajectory.load(args.input)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from .cli_commands import (
+from .._atomic import atomic_output, json_default
+from ..gaitfile import load_gait
+from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
     nonnegative_float,
@@ -13,14 +15,12 @@ from .cli_commands import (
     positive_float,
     positive_int,
 )
-from .gaitfile import load_gait
 
 __all__ = ["register"]
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ._atomic import atomic_output, json_default
-    from .validate import TOLERANCES, validate
+    from ..validate import TOLERANCES, validate  # lazy: the engine and the reference import MuJoCo
 
     gait = load_gait(args.gait)
     rep = validate(gait, duration=args.duration, aero=None if args.aero == "none" else args.aero,

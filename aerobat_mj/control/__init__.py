@@ -1,0 +1,44 @@
+"""Closed-loop control of the perching manoeuvre (paper Section V, docs/CONTROL.md).
+
+One package, three concerns:
+
+* :mod:`.controllers`: :class:`JointPID` (the paper's PID, through the servos),
+  :class:`PerchingAttitudeController` (stop, flip and hold) with
+  :class:`AttitudeParams`, :data:`PHASE_TABLE`, and :class:`PhaseShiftedGait`;
+* :mod:`.criterion`: the flip-and-hold success criterion,
+  :func:`perching_outcome` / :class:`PerchingOutcome`, :func:`relative_attitude`
+  (numpy on a trajectory, no simulator);
+* :mod:`.runs`: :func:`simulate_controlled`, a closed-loop run on MuJoCo.
+
+Every public name is importable from ``aerobat_mj.control`` as before the split.
+"""
+
+from __future__ import annotations
+
+from .controllers import (
+    PHASE_TABLE,
+    PID_PAPER_GAINS,
+    AttitudeParams,
+    JointPID,
+    PerchingAttitudeController,
+    PhaseShiftedGait,
+    anti,
+    sym,
+)
+from .criterion import PerchingOutcome, perching_outcome, relative_attitude
+from .runs import simulate_controlled
+
+__all__ = [
+    "JointPID",
+    "PID_PAPER_GAINS",
+    "simulate_controlled",
+    "perching_outcome",
+    "relative_attitude",
+    "PerchingOutcome",
+    "PerchingAttitudeController",
+    "AttitudeParams",
+    "PHASE_TABLE",
+    "PhaseShiftedGait",
+    "sym",
+    "anti",
+]

@@ -1,0 +1,107 @@
+"""The native engine against bare MuJoCo stepping of the same model, in one run.
+
+    .venv/bin/python benchmarks/engine.py            # about 2 minutes
+    .venv/bin/python benchmarks/engine.py --repeats 5
+
+Every figure is a ratio of medians measured in this run, interleaved (these 2-core machines are
+noisy: read them as ±20 %).
+
+* ``simulate(paper gait, 2 s)``, exact constraint, RK4 0.2 ms, the whole call (set-up, recording,
+  Trajectory assembly) against a bare Python loop of ``mj_step`` on the same model (the flight
+  model: both plugins) and step; and against the plain model (no air, no constraint).
+  Target: ≤ 1.5× (it was 9.4× with the Python callbacks, shown as ``backend="python"``).
+* ``simulate_batch``, 16 members × 0.5 s, the whole call, against a bare ``Batch.step`` loop of the
+  same model: exact (RK4 0.2 ms, target ≤ 1.5×) and PD (implicitfast 0.1 ms, target ≤ 1.2×).
+* thread scaling of the exact batch: nthread = 1 over nthread = 2 (target ≥ 1.7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from functools import partial
+
+import mujoco
+import mujoco.batch
+
+from aerobat_mj.batch import simulate_batch
+from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
+from aerobat_mj.gait import FlappingGait
+from aerobat_mj.sim import SimConfig, _aero_base_model, native_exact_model, prepare_model, simulate
+
+G = FlappingGait.paper()
+
+
+def _bare_loop(m: mujoco.MjModel, nstep: int) -> float:
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("paper_gait").id)
+    t = time.perf_counter()
+    for _ in range(nstep):
+        mujoco.mj_step(m, d)
+    return time.perf_counter() - t
+
+
+def _bare_batch(m: mujoco.MjModel, nsim: int, nstep: int, nthread: int) -> float:
+    b = mujoco.batch.Batch(m, nsim=nsim, nthread=nthread)
+    b.reset(keyframe=m.key("paper_gait").id)
+    t = time.perf_counter()
+    b.step(nstep=nstep)
+    return time.perf_counter() - t
+
+
+def _timed(f) -> float:
+    t = time.perf_counter()
+    f()
+    return time.perf_counter() - t
+
+
+def _ratio(fa, fb, repeats: int) -> tuple[float, float, float]:
+    a, b, r = [], [], []
+    for _ in range(repeats):
+        ta, tb = fa(), fb()
+        a.append(ta)
+        b.append(tb)
+        r.append(ta / tb)
+    return statistics.median(a), statistics.median(b), statistics.median(r)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=3, help="interleaved repeats per figure (median)")
+    args = p.parse_args(argv)
+    rows = []
+    flight = native_exact_model("quasi-steady", 16)
+    simulate(G, 0.01)  # warm caches (model compile, numba) outside the timings
+    n2 = 10000
+    rows.append(("simulate exact 2 s, native", "bare mj_step loop, same model",
+                 *_ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, flight, n2), args.repeats)))
+    plain = prepare_model(None, SimConfig.make(2.0, "exact", None, (0, 0, 0), None, None, None, "stage",
+                                               DEFAULT_BANDWIDTH_HZ))[0]
+    rows.append(("simulate exact 2 s, native", "bare mj_step loop, plain model",
+                 *_ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, plain, n2), args.repeats)))
+    rows.append(("simulate exact 2 s, backend=python", "bare mj_step loop, same model",
+                 *_ratio(partial(_timed, partial(simulate, G, 2.0, backend="python")),
+                         partial(_bare_loop, flight, n2), 1)))
+    nsim, dur = 16, 0.5
+    for nth in (2, 1):
+        rows.append((f"simulate_batch exact 16 × 0.5 s, nthread {nth}", "bare Batch.step, same model",
+                     *_ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="exact",
+                                                     nthread=nth, returns="costs")),
+                             partial(_bare_batch, flight, nsim, int(dur / 2e-4), nth), args.repeats)))
+    scale = rows[-1][2] / rows[-2][2]
+    pd_cfg = SimConfig.make(dur, "pd", "quasi-steady", (-2, 0, 0), None, None, None, "step", DEFAULT_BANDWIDTH_HZ)
+    pd_model = prepare_model(_aero_base_model("quasi-steady", 16), pd_cfg)[0]
+    rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, PD model with air",
+                 *_ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs")),
+                         partial(_bare_batch, pd_model, nsim, int(dur / 1e-4), 2), args.repeats)))
+    print(f"{'what':<44} {'baseline':<32} {'s':>7} {'base s':>7} {'ratio':>6}")
+    for what, base, ta, tb, r in rows:
+        print(f"{what:<44} {base:<32} {ta:>7.3f} {tb:>7.3f} {r:>5.2f}×")
+    print(f"exact batch thread scaling (nthread 1 / nthread 2 wall time): {scale:.2f}×")
+    print("targets: simulate exact ≤ 1.5×; simulate_batch exact ≤ 1.5×, pd ≤ 1.2×; scaling ≥ 1.7×")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
