@@ -29,6 +29,8 @@ __all__ = [
     "PerchingOffset",
     "PerchingGait",
     "RollTarget",
+    "GaitPopulation",
+    "RollTargets",
     "JOINT_ORDER",
 ]
 
@@ -58,6 +60,36 @@ def _finite_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
+
+
+def _flapping(omega, phase8, amp8, mean8, amp8w, amp8ww, t):
+    """θ = A·cos(ωt + φ) + θ̄, θ̇ = −Aω·sin(ωt + φ), θ̈ = −Aω²·cos(ωt + φ), all eight joints.
+
+    The one evaluation of eq. ``desired_trajectory``: ω (rad/s) and t (s) broadcast against the
+    (…, 8) parameters (rad; ``amp8w`` = A·ω, ``amp8ww`` = A·ω²), for one gait or a population."""
+    arg = omega * t + phase8
+    c = np.cos(arg)
+    s = np.sin(arg)
+    return amp8 * c + mean8, -amp8w * s, -amp8ww * c
+
+
+def _triangle(t, t0, T):
+    """Unit triangle s(t) ∈ [0, 1] of eq. ``offset_trajectory`` and its rate ṡ (1/s); t, t0, T in s,
+    broadcast (one offset or a population)."""
+    u = (t - t0) / T
+    s = np.clip(np.where(u < 1.0, u, 2.0 - u), 0.0, 1.0)
+    sd = np.where((u >= 0) & (u < 1), 1.0, np.where((u >= 1) & (u < 2), -1.0, 0.0)) / T
+    return s, sd
+
+
+def _roll_eta(t, t0, T):
+    """η = (6/(2T))·(t − t0) − 3 of eq. ``target_angular_velocity`` (t, t0, T in s, broadcast)."""
+    return (6.0 / (2.0 * T)) * (t - t0) - 3.0
+
+
+def _roll_rate(t, t0, T, k, sign):
+    """φ̇_r = sign·(π/2)·k·(1 − tanh²η), rad/s, with k = 3/T (or the paper's printed 3/(2T))."""
+    return sign * (np.pi / 2.0) * k * (1.0 - np.tanh(_roll_eta(t, t0, T)) ** 2)
 
 
 def _time(t) -> np.ndarray:
@@ -143,11 +175,7 @@ class FlappingGait:
     # -- evaluation -------------------------------------------------------
     def _scalar(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fast path for one float time (the simulators call this every stage)."""
-        w = self.omega
-        arg = w * t + self._phase8
-        c = np.cos(arg)
-        s = np.sin(arg)
-        return self._amp8 * c + self._mean8, -self._amp8w * s, -self._amp8ww * c
+        return _flapping(self.omega, self._phase8, self._amp8, self._mean8, self._amp8w, self._amp8ww, t)
 
     def left(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Left-wing (θ, θ̇, θ̈), each of shape t.shape + (4,), rad, rad/s, rad/s²."""
@@ -221,16 +249,17 @@ class PerchingOffset:
 
     def shape(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unit triangle s(t) ∈ [0, 1] and its rate ṡ (1/s), shape t.shape."""
-        tt = _time(t)
-        u = (tt - self.t0) / self.T
-        s = np.clip(np.where(u < 1.0, u, 2.0 - u), 0.0, 1.0)
-        sd = np.where((u >= 0) & (u < 1), 1.0, np.where((u >= 1) & (u < 2), -1.0, 0.0)) / self.T
-        return s, sd
+        return _triangle(_time(t), self.t0, self.T)
+
+    @property
+    def d8(self) -> np.ndarray:
+        """(8,) the offset's amplitude on each joint in paper order, rad: d on both wings, times :attr:`sides`."""
+        return np.concatenate([self.d, self.d]) * self.sides
 
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Offset (θ, θ̇, θ̈) in paper order, each t.shape + (8,)."""
         s, sd = self.shape(t)
-        dd = np.concatenate([self.d, self.d]) * self.sides
+        dd = self.d8
         th = s[..., None] * dd
         thd = sd[..., None] * dd
         return th, thd, np.zeros_like(th)
@@ -282,7 +311,8 @@ class RollTarget:
             raise ValueError(f"sign must be +1 or -1, got {self.sign!r}")
 
     def eta(self, t: float | np.ndarray) -> np.ndarray:
-        return (6.0 / (2.0 * self.T)) * (_time(t) - self.t0) - 3.0
+        """η(t), dimensionless."""
+        return _roll_eta(_time(t), self.t0, self.T)
 
     def angle(self, t: float | np.ndarray) -> np.ndarray:
         """φ_r(t), rad."""
@@ -290,8 +320,12 @@ class RollTarget:
 
     def rate(self, t: float | np.ndarray) -> np.ndarray:
         """φ̇_r(t), rad/s (the consistent derivative unless ``literal``)."""
-        k = 3.0 / (2.0 * self.T) if self.literal else 3.0 / self.T
-        return self.sign * (np.pi / 2.0) * k * (1.0 - np.tanh(self.eta(t)) ** 2)
+        return _roll_rate(_time(t), self.t0, self.T, self.k, self.sign)
+
+    @property
+    def k(self) -> float:
+        """The rate's factor: 3/T, or the paper's printed 3/(2T) if ``literal``, 1/s."""
+        return 3.0 / (2.0 * self.T) if self.literal else 3.0 / self.T
 
     def window(self, t: np.ndarray) -> np.ndarray:
         """Mask of the samples inside [t0, t0 + 2T] (the cost window of eq. ``optimizer_2``)."""
@@ -299,3 +333,79 @@ class RollTarget:
         return (tt >= self.t0) & (tt <= self.t0 + 2.0 * self.T)
 
 
+class GaitPopulation:
+    """n :class:`FlappingGait` / :class:`PerchingGait` evaluated together, each at its own time.
+
+    ``population(t)`` with t (n,) s gives (θ, θ̇, θ̈), each (n, 8), paper order, computed by the same
+    functions and operations as each gait's own ``gait(float(t))`` (so bit-identical to it), on the
+    gaits' stacked parameters.  Plain flapping members of a population with perching members carry a
+    zero offset.
+
+    Args:
+        gaits: FlappingGait or PerchingGait instances (anything else raises ValueError).
+    """
+
+    def __init__(self, gaits) -> None:
+        gl = list(gaits)
+        bad = [k for k, g in enumerate(gl) if not isinstance(g, (FlappingGait, PerchingGait))]
+        if not gl or bad:
+            raise ValueError(f"GaitPopulation needs FlappingGait or PerchingGait members; members {bad[:5]} "
+                             "are not (evaluate other gaits one by one)")
+        self.n = len(gl)
+        base = [g.base if isinstance(g, PerchingGait) else g for g in gl]
+        self.omega = np.array([[b.omega] for b in base])
+        self._phase8 = np.array([b._phase8 for b in base])
+        self._amp8 = np.array([b._amp8 for b in base])
+        self._mean8 = np.array([b._mean8 for b in base])
+        self._amp8w = np.array([b._amp8w for b in base])
+        self._amp8ww = np.array([b._amp8ww for b in base])
+        offs = [g.offset if isinstance(g, PerchingGait) else None for g in gl]
+        self.perching = any(o is not None for o in offs)
+        if self.perching:
+            self._t0 = np.array([[o.t0 if o is not None else 0.0] for o in offs])
+            self._T = np.array([[o.T if o is not None else 1.0] for o in offs])
+            self._d8 = np.array([o.d8 if o is not None else np.zeros(8) for o in offs])
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(θ, θ̇, θ̈) at per-member times t ((n,) or a scalar, s), each (n, 8): rad, rad/s, rad/s²."""
+        tc = np.broadcast_to(np.asarray(t, dtype=float), (self.n,))[:, None]
+        th, thd, thdd = _flapping(self.omega, self._phase8, self._amp8, self._mean8, self._amp8w, self._amp8ww, tc)
+        if self.perching:
+            s, sd = _triangle(tc, self._t0, self._T)
+            th = th + s * self._d8
+            thd = thd + sd * self._d8
+            thdd = thdd + np.zeros_like(thdd)
+        return th, thd, thdd
+
+
+class RollTargets:
+    """n :class:`RollTarget` evaluated together, one per member, with the same functions and
+    operations as each target's own :meth:`RollTarget.rate` and :meth:`RollTarget.window`.
+
+    Args:
+        targets: a non-empty sequence of RollTarget.
+    """
+
+    def __init__(self, targets) -> None:
+        tl = list(targets)
+        if not tl or not all(isinstance(t, RollTarget) for t in tl):
+            raise ValueError("target must be a RollTarget or a non-empty list of RollTargets (one per member)")
+        self.n = len(tl)
+        self.t0 = np.array([t.t0 for t in tl], dtype=float)
+        self.T = np.array([t.T for t in tl], dtype=float)
+        self.k = np.array([t.k for t in tl])
+        self.sign = np.array([float(t.sign) for t in tl])
+
+    def __len__(self) -> int:
+        return self.n
+
+    def rate(self, t: np.ndarray) -> np.ndarray:
+        """(n,) φ̇_r of each member at its own time t (n,) s, rad/s."""
+        return _roll_rate(t, self.t0, self.T, self.k, self.sign)
+
+    def window(self, t: np.ndarray) -> np.ndarray:
+        """(n,) whether each member's time t (s) is inside its [t0, t0 + 2T]."""
+        return (t >= self.t0) & (t <= self.t0 + 2.0 * self.T)

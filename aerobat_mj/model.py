@@ -107,10 +107,6 @@ def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady"
     if text.count(anchor) != 1:
         raise ValueError("the plain model must have exactly one '  <worldbody>' line")
     text = text.replace(anchor, ext + anchor, 1)
-    if text.count("  </sensor>") != 1:
-        raise ValueError("the plain model must have exactly one '  </sensor>' line")
-    text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world frame, left then right -->\n"
-                        '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
     for side in ("left", "right"):
         start = text.find(f'<body name="wing_{side}"')
         if start < 0:
@@ -192,6 +188,10 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
            "    </plugin>\n"
            "  </extension>")
     text = text.replace("  </extension>", ext, 1)
+    if air:  # the wrenches, for recording (a sensor costs one more strip integral per step)
+        text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world "
+                            "frame, left then right -->\n"
+                            '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
     lam = "\n".join(f'    <actuatorfrc name="lambda_{j}_{s}" actuator="{j}_{s}"/>'
                      for s in ("left", "right") for j in _JOINTS)
     text = text.replace("  </sensor>", "    <!-- the constraint torques λ, N·m, paper order -->\n" + lam + "\n  </sensor>", 1)

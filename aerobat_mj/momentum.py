@@ -20,6 +20,8 @@ __all__ = [
     "angular_momentum",
     "subtree_angular_momentum",
     "momentum_matrices",
+    "INERT_MAP",
+    "spatial_momentum",
 ]
 
 
@@ -85,3 +87,35 @@ def momentum_matrices(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.nd
     am = np.zeros((3, model.nv))
     mujoco.mj_angmomMat(model, data, am, torso)
     return jc, am
+
+
+def _inert_map() -> np.ndarray:
+    """(10·6, 6) map from cinert ⊗ cvel to the spatial momentum (mju_mulInertVec), per body."""
+    T = np.zeros((10, 6, 6))
+    # (cinert index, velocity index, output row, sign), from mju_mulInertVec
+    terms = [
+        (0, 0, 0, 1), (3, 1, 0, 1), (4, 2, 0, 1), (8, 4, 0, -1), (7, 5, 0, 1),
+        (3, 0, 1, 1), (1, 1, 1, 1), (5, 2, 1, 1), (8, 3, 1, 1), (6, 5, 1, -1),
+        (4, 0, 2, 1), (5, 1, 2, 1), (2, 2, 2, 1), (7, 3, 2, -1), (6, 4, 2, 1),
+        (8, 1, 3, 1), (7, 2, 3, -1), (9, 3, 3, 1),
+        (6, 2, 4, 1), (8, 0, 4, -1), (9, 4, 4, 1),
+        (7, 0, 5, 1), (6, 1, 5, -1), (9, 5, 5, 1),
+    ]
+    for p, k, j, s in terms:
+        T[p, k, j] = s
+    return T.reshape(60, 6)
+
+
+INERT_MAP = _inert_map()
+"""(60, 6) map from the per-body products cinert_p·cvel_k to the spatial momentum [Π; p] (mju_mulInertVec)."""
+
+
+def spatial_momentum(cinert: np.ndarray, cvel: np.ndarray, tree) -> np.ndarray:
+    """Spatial momentum of the bodies ``tree`` about the subtree CoM, world frame: (nsim, 6) = [Π; p].
+
+    Π in kg·m²/s, p in kg·m/s: Σ_b cinert_b·cvel_b (MuJoCo's com-based inertias and velocities).
+    """
+    C = cinert[:, tree]
+    V = cvel[:, tree]
+    M = np.matmul(C.transpose(0, 2, 1), V)  # (nsim, 10, 6): Σ_b cinert_b,p · cvel_b,k
+    return M.reshape(M.shape[0], 60) @ INERT_MAP

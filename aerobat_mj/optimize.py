@@ -44,12 +44,13 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from . import __version__
+from . import __version__, native
 from ._atomic import atomic_output, create_new, json_default, write_all
+from .batch import AERO_KERNELS, OPTIM_TIMESTEP, BatchResult, roll_rate_cost, simulate_batch
 from .constraint import ClosedLoopTarget
 from .gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from .params import PAPER_K1_DEG
-from .sim import SimulationDiverged, simulate
+from .sim import DEFAULT_TIMESTEP, SimulationDiverged, simulate
 
 __all__ = [
     "GAIT_BOUNDS_DEG",
@@ -59,6 +60,7 @@ __all__ = [
     "EvaluationLog",
     "SerialEvaluator",
     "ProcessEvaluator",
+    "BatchEvaluator",
     "OptimizationInterrupted",
     "OptimizationResult",
     "evaluation_log_path",
@@ -338,7 +340,7 @@ def _critical():
 
 
 # --------------------------------------------------------------------------
-# evaluation: serial, process pool; the batched evaluator lives in batch.py
+# evaluation: serial, process pool, one batch per call
 # --------------------------------------------------------------------------
 
 def _cost_worker(args):
@@ -457,6 +459,90 @@ class ProcessEvaluator:
                 proc.join(max(0.0, deadline - time.monotonic()))
         if manager is not None and manager.is_alive():
             manager.join(self.KILL_WAIT_S)
+
+
+class BatchEvaluator:
+    """Costs of many parameter vectors of an :mod:`aerobat_mj.optimize` problem, one batch per call.
+
+    ``evaluator(xs) -> (len(xs),)`` costs, as :class:`aerobat_mj.optimize.SerialEvaluator`,
+    but every simulation is a PD-mode member of one :func:`simulate_batch`:
+
+    * ``GaitProblem``: the gait cost of ``problem.gait(x)`` over
+      ``problem.duration`` with weights ``problem.Q``;
+    * ``PerchProblem``: Σ (ω_B,x − φ̇_r)² over each member's own window
+      [t0, t0 + 2T] (:func:`roll_rate_cost`), each member simulated for its own
+      ``problem.duration_for(x)``.  PD mode commands the closed-loop target's
+      reference θ_r (as ``simulate(constraint="pd")`` does); the servos, not the
+      kp = kd = 120 constraint, then smooth the offset's kinks.
+
+    With ``constraint="exact"`` (the default when the problem's constraint is
+    exact and the native plugins are built) every member is instead the exact
+    constraint with RK4 at the problem's step, natively (no approximation
+    between the optimiser and the model), and equals the serial exact
+    evaluator's simulation bit for bit.  In PD mode both costs are sums over
+    samples, so they are rescaled by dt / dt_problem (dt_problem =
+    ``problem.timestep`` or 0.2 ms, the step the exact evaluator samples at) to
+    keep the exact evaluator's scale.  Failed members cost
+    :data:`aerobat_mj.optimize.DIVERGED_COST`.
+
+    Args:
+        problem: a ``GaitProblem`` or ``PerchProblem`` (``kind`` "gait" or "perch").
+        nthread: batch threads (default: CPUs).
+        timestep: s; default ``problem.timestep`` if set, else :data:`OPTIM_TIMESTEP` (PD) or
+            :data:`aerobat_mj.sim.DEFAULT_TIMESTEP` (exact).
+        aero_kernel: "numba" (default: faster, and bit-identical to ``simulate``) or "numpy" (PD only).
+        constraint: "exact", "pd", or None (exact if the problem's is and the plugins are built).
+    """
+
+    def __init__(self, problem, *, nthread: int | None = None, timestep: float | None = None,
+                 aero_kernel: str = "numba", constraint: str | None = None) -> None:
+        kind = getattr(problem, "kind", None)
+        if kind not in ("gait", "perch"):
+            raise ValueError(f"BatchEvaluator needs a GaitProblem or PerchProblem (kind 'gait'/'perch'), "
+                             f"got {type(problem).__name__}")
+        if aero_kernel not in AERO_KERNELS:
+            raise ValueError(f"aero_kernel must be one of {AERO_KERNELS}, got {aero_kernel!r}")
+        self.problem = problem
+        self.nthread = nthread
+        if constraint is None:
+            constraint = "exact" if getattr(problem, "constraint", "exact") == "exact" and native.available() else "pd"
+        if constraint not in ("exact", "pd"):
+            raise ValueError(f"constraint must be 'exact' or 'pd', got {constraint!r}")
+        self.constraint = constraint
+        ts = timestep if timestep is not None else getattr(problem, "timestep", None)
+        dflt = DEFAULT_TIMESTEP if constraint == "exact" else OPTIM_TIMESTEP
+        self.timestep = float(ts) if ts is not None else dflt
+        self.aero_kernel = aero_kernel
+        self.last_result: BatchResult | None = None
+
+    def __call__(self, xs: Sequence) -> np.ndarray:
+        pts = [np.asarray(x, dtype=float) for x in xs]
+        if not pts:
+            return np.zeros(0)
+        p = self.problem
+        gaits = [p.gait(x) for x in pts]
+        common = {"aero": p.aero, "wind": p.wind, "timestep": self.timestep, "initial": p.initial,
+                  "n_strips": p.n_strips, "nthread": self.nthread, "returns": "costs",
+                  "aero_kernel": self.aero_kernel, "constraint": self.constraint}
+        if p.kind == "gait":
+            res = simulate_batch(gaits, p.duration, cost_weights=p.Q, **common)
+            costs = res.costs.copy()
+        else:
+            targets = [p.roll_target(x[0]) for x in pts]
+            res = simulate_batch(gaits, [p.duration_for(x) for x in pts], cost_fn=roll_rate_cost(targets),
+                                 **common)
+            costs = res.user_costs.copy()
+        costs *= self.timestep / (p.timestep if p.timestep is not None else DEFAULT_TIMESTEP)
+        costs[~res.ok] = DIVERGED_COST
+        self.last_result = res
+        return costs
+
+    def describe(self) -> dict:
+        """What this evaluator computes (part of an optimisation's settings, so a resumed log matches)."""
+        return {"type": "batch", "constraint": self.constraint, "timestep": self.timestep}
+
+    def close(self) -> None:
+        """Nothing to release (the batch lives for one call)."""
 
 
 def evaluation_log_path(out: str | Path) -> Path:

@@ -18,12 +18,12 @@ noisy: read them as ±20 %).
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from functools import partial
 
 import mujoco
 import mujoco.batch
+from _common import ratio
 
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
@@ -56,16 +56,6 @@ def _timed(f) -> float:
     return time.perf_counter() - t
 
 
-def _ratio(fa, fb, repeats: int) -> tuple[float, float, float]:
-    a, b, r = [], [], []
-    for _ in range(repeats):
-        ta, tb = fa(), fb()
-        a.append(ta)
-        b.append(tb)
-        r.append(ta / tb)
-    return statistics.median(a), statistics.median(b), statistics.median(r)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3, help="interleaved repeats per figure (median)")
@@ -75,25 +65,25 @@ def main(argv: list[str] | None = None) -> int:
     simulate(G, 0.01)  # warm caches (model compile, numba) outside the timings
     n2 = 10000
     rows.append(("simulate exact 2 s, native", "bare mj_step loop, same model",
-                 *_ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, flight, n2), args.repeats)))
+                 *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, flight, n2), args.repeats)))
     plain = prepare_model(None, SimConfig.make(2.0, "exact", None, (0, 0, 0), None, None, None, "stage",
                                                DEFAULT_BANDWIDTH_HZ))[0]
     rows.append(("simulate exact 2 s, native", "bare mj_step loop, plain model",
-                 *_ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, plain, n2), args.repeats)))
+                 *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, plain, n2), args.repeats)))
     rows.append(("simulate exact 2 s, backend=python", "bare mj_step loop, same model",
-                 *_ratio(partial(_timed, partial(simulate, G, 2.0, backend="python")),
+                 *ratio(partial(_timed, partial(simulate, G, 2.0, backend="python")),
                          partial(_bare_loop, flight, n2), 1)))
     nsim, dur = 16, 0.5
     for nth in (2, 1):
         rows.append((f"simulate_batch exact 16 × 0.5 s, nthread {nth}", "bare Batch.step, same model",
-                     *_ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="exact",
+                     *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="exact",
                                                      nthread=nth, returns="costs")),
                              partial(_bare_batch, flight, nsim, int(dur / 2e-4), nth), args.repeats)))
     scale = rows[-1][2] / rows[-2][2]
     pd_cfg = SimConfig.make(dur, "pd", "quasi-steady", (-2, 0, 0), None, None, None, "step", DEFAULT_BANDWIDTH_HZ)
     pd_model = prepare_model(_aero_base_model("quasi-steady", 16), pd_cfg)[0]
     rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, PD model with air",
-                 *_ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs")),
+                 *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs")),
                          partial(_bare_batch, pd_model, nsim, int(dur / 1e-4), 2), args.repeats)))
     print(f"{'what':<44} {'baseline':<32} {'s':>7} {'base s':>7} {'ratio':>6}")
     for what, base, ta, tb, r in rows:

@@ -17,12 +17,12 @@ load affects both sides alike (these 2-core machines are noisy: read them as ±2
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from functools import partial
 
 import mujoco
 import mujoco.batch
+from _common import ratio
 
 from aerobat_mj import aero
 from aerobat_mj.model import load_aero_model, load_model
@@ -72,17 +72,6 @@ def _batch(m: mujoco.MjModel, nsim: int, nstep: int, nthread: int) -> float:
     return (time.perf_counter() - t) / (nstep * nsim)
 
 
-def _ratio(fa, fb, repeats: int) -> tuple[float, float, float]:
-    """(median a, median b, median of per-repeat ratios a/b), interleaved."""
-    a, b, r = [], [], []
-    for _ in range(repeats):
-        ta, tb = fa(), fb()
-        a.append(ta)
-        b.append(tb)
-        r.append(ta / tb)
-    return statistics.median(a), statistics.median(b), statistics.median(r)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5, help="interleaved repeats per figure (median)")
@@ -95,13 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         name = "RK4 0.2 ms, servos off" if integ == "RK4" else \
             f"{mujoco.mjtIntegrator(plain.opt.integrator).name[7:].lower()} {plain.opt.timestep * 1e3:g} ms, servos on"
         n1 = 4000
-        ta, tb, r = _ratio(partial(_single, withair, n1), partial(_single, plain, n1), args.repeats)
+        ta, tb, r = ratio(partial(_single, withair, n1), partial(_single, plain, n1), args.repeats)
         rows.append((name, "single MjData, native plugin", ta, tb, r))
-        ta, tb, r = _ratio(partial(_callback, plain, n1), partial(_single, plain, n1), args.repeats)
+        ta, tb, r = ratio(partial(_callback, plain, n1), partial(_single, plain, n1), args.repeats)
         rows.append((name, "single MjData, Python callback", ta, tb, r))
         for nsim in (16, 128):
             nb = max(20, 8000 // nsim)
-            ta, tb, r = _ratio(partial(_batch, withair, nsim, nb, args.nthread),
+            ta, tb, r = ratio(partial(_batch, withair, nsim, nb, args.nthread),
                                partial(_batch, plain, nsim, nb, args.nthread), args.repeats)
             rows.append((name, f"mujoco.batch {nsim} members, native plugin", ta, tb, r))
     print(f"{'integrator':<28} {'what':<42} {'with air µs':>11} {'plain µs':>9} {'ratio':>6}")

@@ -201,8 +201,6 @@
     <framequat name="torso_quat" objtype="body" objname="torso"/>
     <!-- body angular velocity ω_B^B, rad/s -->
     <gyro name="torso_gyro" site="imu"/>
-    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world frame, left then right -->
-    <plugin name="wing_wrench" instance="aero"/>
   </sensor>
 
   <keyframe>

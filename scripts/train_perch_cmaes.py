@@ -3,15 +3,15 @@
     .venv/bin/python scripts/train_perch_cmaes.py --generations 30 --popsize 16 --out out/perch_linear.json
     .venv/bin/python scripts/train_perch_cmaes.py --evaluate out/perch_linear.json
 
-The policy is :class:`aerobat_mj.envs.policies.LinearPolicy` (72 weights: four
-time bumps after t0 and five attitude-error/rate features per joint).  One
+The policy is :class:`aerobat_mj.envs.policies.LinearPolicy` (48 weights: four
+time bumps after t0 and the two attitude-error features, per joint).  One
 generation is one episode of ``gymnasium.make_vec("aerobat_mj/Perch-v0",
 num_envs=popsize)`` with candidate k in member k; its fitness is minus the
 episode return.  ``--randomize`` trains on the control study's distribution
 (every member draws its own case), otherwise on the nominal case.  The result
 (weights, fitness history, the evaluation) is written atomically to ``--out``
 after every generation.  Evaluation reports the success rate and mean return of
-the policy, the hand-designed attitude controller (at 500 Hz, the rate it needs)
+the policy, the hand-designed attitude controller (through the env, 200 Hz)
 and the zero-offset policy on ``--eval-episodes`` episodes.
 """
 
@@ -118,8 +118,8 @@ def main() -> None:
         res["evaluation"] = {
             "linear_cmaes": evaluate(lambda e: LinearPolicy(best_w, e.unwrapped.config.action_bound),
                                      args.eval_episodes, args.randomize),
-            "attitude_controller_500hz": evaluate(lambda e: AttitudeControllerPolicy(e.unwrapped.config),
-                                                  args.eval_episodes, args.randomize, control_hz=500.0),
+            "attitude_controller": evaluate(lambda e: AttitudeControllerPolicy(e.unwrapped.config),
+                                            args.eval_episodes, args.randomize),
             "zero_offset": evaluate(lambda e: zero_policy, args.eval_episodes, args.randomize),
         }
         print(json.dumps(res["evaluation"], indent=1))

@@ -123,12 +123,8 @@ def test_env_episode_equals_simulate_controlled_with_the_same_law():
 
 
 def test_attitude_controller_succeeds_and_zero_policy_fails_on_the_nominal_case():
-    """The package's controller through the env's observations and actions lands the flip and holds it.
-
-    It needs control_hz >= 500 (its gimbal loops are designed for 1 kHz; at the
-    default 200 Hz it reaches the band late and loses the hold, docs/LEARNING.md).
-    """
-    env = gym.make(ENV_ID, randomize=False, control_hz=500)
+    """The package's controller through the env's observations and actions (200 Hz) lands the flip and holds it."""
+    env = gym.make(ENV_ID, randomize=False)
     pol = AttitudeControllerPolicy(env.unwrapped.config)
     obs, _ = env.reset(seed=0)
     ret = 0.0
@@ -140,6 +136,8 @@ def test_attitude_controller_succeeds_and_zero_policy_fails_on_the_nominal_case(
     assert te and not tr and info["success"]
     out = info["outcome"]                     # perching_outcome on the recorded episode, as a dict
     assert out["success"] and out["held"] and out["t_reached"] == info["t_reached"]
+    # docs/CONTROL.md, the controller's own 1-kHz run: reached at t0 + 0.231 s, max rate 1.23 rad/s, tilt 10.3°;
+    # here it is a 200-Hz loop on observations, so the same criterion, not the same numbers
     assert 0.1 < out["t_reached"] - env.unwrapped.config.t0 < 0.4
     assert ret > env.unwrapped.config.reward.success
     env.close()
@@ -216,7 +214,7 @@ def test_linear_policy_features_vanish_before_t0_and_batch():
     obs = np.zeros((2, 31), np.float32)
     obs[:, 0:9] = np.eye(3).ravel()
     obs[0, 30], obs[1, 30] = -0.01, 0.05
-    pol = LinearPolicy(np.ones(72))
+    pol = LinearPolicy(np.ones(48))
     a = pol(obs)
     assert a.shape == (2, 8) and np.all(a[0] == 0) and np.all(a[1] > 0)
     assert np.array_equal(pol(obs[1]), a[1])

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _problems import Bowl
 
 from aerobat_mj.optimize import (
     EvaluationLog,
@@ -215,29 +216,6 @@ def test_guard_defers_a_signal_to_the_end_of_a_critical_section():
     assert reached
 
 
-@dataclass(frozen=True)
-class _Bowl:
-    """A cheap quadratic with the optimiser's problem interface."""
-
-    lower: tuple = (-1.0, -2.0, 0.0)
-    upper: tuple = (1.0, 2.0, 3.0)
-    kind: str = "bowl"
-
-    @property
-    def names(self):
-        return ["a", "b", "c"]
-
-    @property
-    def x0(self):
-        return np.array([0.9, -1.5, 2.5])
-
-    def cost(self, x):
-        return float(np.sum((np.asarray(x) - [0.2, 0.5, 1.0]) ** 2 * [1.0, 3.0, 0.5]))
-
-    def to_result(self, x):
-        return {"x": list(map(float, x))}
-
-
 class _SignalsItself(SerialEvaluator):
     """Sends this process ``sig`` before its ``after``-th evaluation (as `kill` would)."""
 
@@ -255,7 +233,7 @@ class _SignalsItself(SerialEvaluator):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_serial_run_interrupted_by_a_signal_resumes_exactly(tmp_path, sig):
-    p = _Bowl()
+    p = Bowl()
     kw = dict(method="cmaes", max_iter=5, popsize=6, progress=False, log=None)
     full = optimize(p, out=tmp_path / "full.json", evaluator=SerialEvaluator(p), **kw)
     with pytest.raises(OptimizationInterrupted) as info:
@@ -293,7 +271,7 @@ def test_terminate_kills_busy_workers_without_waiting():
 
 
 def test_torn_last_line_is_cut_before_appending(tmp_path):
-    p = _Bowl()
+    p = Bowl()
     path = tmp_path / "r.evals.jsonl"
     log = EvaluationLog(path, {"a": 1}, resume=False)
     log.evaluate([np.array([0.0, 0.0, 0.0])], SerialEvaluator(p))

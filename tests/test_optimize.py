@@ -8,13 +8,15 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _problems import Bowl
 from _states import roundoff
 
+from aerobat_mj import native
+from aerobat_mj.batch import BatchEvaluator
 from aerobat_mj.optimize import (
     EvaluationLog,
     GaitProblem,
@@ -22,29 +24,6 @@ from aerobat_mj.optimize import (
     SerialEvaluator,
     optimize,
 )
-
-
-@dataclass(frozen=True)
-class Bowl:
-    """A cheap stand-in problem with the optimiser interface: a shifted quadratic."""
-
-    lower: tuple = (-1.0, -2.0, 0.0)
-    upper: tuple = (1.0, 2.0, 3.0)
-    kind: str = "bowl"
-
-    @property
-    def names(self):
-        return ["a", "b", "c"]
-
-    @property
-    def x0(self):
-        return np.array([0.9, -1.5, 2.5])
-
-    def cost(self, x):
-        return float(np.sum((np.asarray(x) - [0.2, 0.5, 1.0]) ** 2 * [1.0, 3.0, 0.5]))
-
-    def to_result(self, x):
-        return {"x": list(map(float, x))}
 
 
 class Interrupting:
@@ -121,19 +100,23 @@ def test_gait_run_descends_within_bounds(tmp_path):
     assert ck["iteration"] == res.n_iterations and ck["best_cost"] == res.cost
 
 
-def test_perching_optimum_beats_no_offset(tmp_path):
-    # an early manoeuvre keeps this test short; the paper's window is t0 ∈ [1.0, 1.1] s
-    # NOTE (issue #14 §7, open): this starts at the paper's k2 and so does not show that the optimiser
-    # improves on its start: one CMA-ES generation of 4 from d = 0 or from half the paper's d does not
-    # (measured), and more generations cost minutes.  What it does check can fail: the recorded start
-    # cost, the reported point's cost, and the paper's k2 beating no offset.
+def test_perching_optimiser_improves_on_no_offset(tmp_path):
+    """From d = 0 (no offset: no roll, so the cost is the whole Σ φ̇_r²) a few CMA-ES generations must
+    find offsets that roll the robot towards the target: at least 10 % lower cost (measured: 20 % after
+    4 generations of 6).  A broken optimiser, cost or constraint leaves the start as the best point.
+    The native exact batch evaluates each population at once (the serial exact evaluator where the
+    plugins are not built); an early manoeuvre keeps it short (the paper's window is t0 ≈ 1.07 s)."""
     p = PerchProblem(lower=(0.2, -90, -45, -60, -60), upper=(0.25, 90, 45, 60, 60))
-    x0 = [0.22, -55.7, 0.0, 0.0, -16.6]
-    res = optimize(p, method="cmaes", out=tmp_path / "p.json", max_iter=1, popsize=4,
-                   x0=x0, evaluator=SerialEvaluator(p), progress=False, log=None)
-    assert res.cost0 == p.cost(x0)              # bit identity: the same deterministic simulation
-    assert p.cost(res.x) == res.cost            # the reported cost is that of the reported point
-    assert res.cost < p.cost([res.x[0], 0.0, 0.0, 0.0, 0.0])
+    x0 = [0.22, 0.0, 0.0, 0.0, 0.0]
+    ev = BatchEvaluator(p, nthread=2) if native.available() else SerialEvaluator(p)
+    res = optimize(p, method="cmaes", out=tmp_path / "p.json", max_iter=4, popsize=6,
+                   x0=x0, evaluator=ev, progress=False, log=None)
+    assert res.cost < 0.9 * res.cost0
+    # the batch and the serial evaluator run the same simulation (bit-identical states); their sums of
+    # ~2000 squares differ only in order: ≤ 2000 · eps relative
+    rel = 2000 * np.finfo(float).eps
+    assert res.cost0 == pytest.approx(p.cost(x0), rel=rel, abs=0)
+    assert p.cost(res.x) == pytest.approx(res.cost, rel=rel, abs=0)
 
 
 def test_bad_bounds_and_parameters_are_clear(tmp_path):

@@ -28,13 +28,13 @@ import os
 import sys
 import traceback
 
-from . import commands, control, info, optimize, render, validate
+from . import commands, control, info, optimize, render, study, validate
 from .args import EXIT_INTERNAL_ERROR, EXIT_USER_ERROR, CLIError, Parser, one_line
 from .info import model_card
 
 __all__ = ["main", "build_parser", "model_card", "CLIError", "Parser", "USER_ERRORS"]
 
-SUBCOMMAND_MODULES = (info, commands, render, validate, optimize, control)
+SUBCOMMAND_MODULES = (info, commands, render, validate, optimize, control, study)
 """The modules whose ``register(sub)`` adds the subcommands, in ``aerobat --help`` order."""
 
 USER_ERRORS: tuple[type[BaseException], ...] = (CLIError, ValueError, OSError, RuntimeError, MemoryError,

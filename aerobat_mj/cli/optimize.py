@@ -17,7 +17,7 @@ __all__ = ["register"]
 
 def _evaluator(args, problem):
     if args.evaluator == "batch":
-        from ..batch import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
+        from ..optimize import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
 
         return BatchEvaluator(problem, nthread=args.workers)
     return None  # process pool over the exact simulator
@@ -122,7 +122,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="optimiser iterations: CMA-ES generations or trust-constr iterations")
     s.add_argument("--workers", type=int, default=None, help="processes / threads (default: all cores)")
     s.add_argument("--evaluator", choices=["exact", "batch"], default="exact",
-                   help="exact: Lagrange-multiplier simulations in a process pool; batch: PD servos on mujoco.batch")
+                   help="exact: one simulation per evaluation in a process pool; batch: each population at "
+                        "once on MuJoCo's native engine (the exact constraint with RK4 where the native "
+                        "plugins are built, else PD servos on mujoco.batch)")
     s.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
     s.add_argument("--sigma", type=float, default=0.1, help="CMA-ES initial step, fraction of the bounds")
     s.add_argument("--seed", type=int, default=1, help="CMA-ES random seed (the run is deterministic given it)")

@@ -1,24 +1,37 @@
 """Closed-loop runs: the model's hinges driven by a controller's servo law.
 
-:func:`simulate_controlled` steps one MuJoCo model with ``implicitfast`` (the
-servo damping implicit), the aero callback at every stage, and records a
-:class:`~aerobat_mj.trajectory.Trajectory`.  Units: s, rad, N·m.
+:func:`simulate_controlled` runs on the engine (:mod:`aerobat_mj.engine`): the model prepared
+with ``implicitfast`` (the servo damping implicit), the air in the native plugin inside MuJoCo
+(or, with ``backend="python"`` or a plain user model, the Python reference through MuJoCo's
+control callback), the controller called in Python only at its control rate between engine
+steps, and one :class:`~aerobat_mj.trajectory.Trajectory` assembly.  Units: s, rad, N·m.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import time as _time
 
 import mujoco
 import numpy as np
 
 from .. import aero as _aero
+from .. import native
 from ..constraint import set_pd_gains
-from ..model import AerobatIndex, load_model
+from ..engine import (
+    INTEGRATORS,
+    SimConfig,
+    SimulationDiverged,
+    aero_base_model,
+    check_finite,
+    initial_state,
+    meta_record,
+    run_python,
+)
+from ..model import AerobatIndex, aero_instance, load_model
 from ..params import PAPER
-from ..sim import SimConfig, SimulationDiverged, _check_finite, initial_state
-from ..trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
+from ..trajectory import Trajectory
 
 __all__ = ["simulate_controlled"]
 
@@ -35,18 +48,53 @@ def _gain_vector(value, name: str) -> np.ndarray:
     return g
 
 
+QVEL_LIMIT = 1e4
+"""|qvel| beyond which a controlled run has diverged (rad/s, m/s): far beyond any flapping."""
+
+
+def _air(cfg: SimConfig, model: mujoco.MjModel | None, backend: str | None) -> str:
+    """Where a controlled run's air is computed: "plugin" (the native plugin, at ``cfg.wind``),
+    "model" (the user model's own plugin at its configured wind, ``aero=None``), "python" or "none"."""
+    if backend not in (None, "native", "python"):
+        raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
+    carries = model is not None and aero_instance(model) >= 0
+    if cfg.aero is None:
+        return "model" if carries else "none"
+    if carries:
+        if backend == "python":
+            raise ValueError("the model carries the aerobat.strip_aero plugin, so backend='python' would apply "
+                             "the air twice: pass the plain model (models/aerobat.xml), or backend='native'")
+        return "plugin"
+    if backend == "python" or model is not None:
+        if backend == "native":
+            raise ValueError("backend='native' needs the bundled model (model=None) or a model carrying the "
+                             "aero plugin (models/aerobat_aero.xml)")
+        return "python"
+    if native.available():
+        return "plugin"
+    if backend == "native":
+        native.require()
+    native.notice_once()
+    return "python"
+
+
 def simulate_controlled(controller, duration: float, *, aero: str | None = "quasi-steady",
                         wind=tuple(PAPER.wind), timestep: float | None = None, initial=None,
                         n_strips: int | None = None, model: mujoco.MjModel | None = None,
-                        stop_on_divergence: bool = True, t_start: float = 0.0) -> Trajectory:
+                        stop_on_divergence: bool = True, t_start: float = 0.0,
+                        control_rate_hz: float | None = None, backend: str | None = None) -> Trajectory:
     """Simulate Aerobat with its hinges driven by ``controller``'s servo law.
 
     The controller acts through the model's own position servos (gains
     ``controller.kp``, ``controller.kd``; command ``controller.command(t, θ)``
-    held over each step), integrated with ``implicitfast`` so that the servo
+    held until the controller's next call), integrated with ``implicitfast`` so that the servo
     damping is implicit: with weak servos a hinge's inertia can drop to
     ~4e-9 kg·m², and an explicit kd/I ≈ 3e5 s⁻¹ diverges at any practical step.
-    The aero callback runs at every stage.  With ``stop_on_divergence=False`` a
+    The air acts at every stage: in the native plugin ``aerobat.strip_aero`` (``backend="native"``,
+    the default wherever it is built, with the bundled model or a model carrying the plugin) or in
+    the Python reference through MuJoCo's control callback (``backend="python"``, or a plain
+    ``model``); ``traj.meta["aero_backend"]`` says which.  A model carrying the plugin run with
+    ``aero=None`` keeps its own configured air.  With ``stop_on_divergence=False`` a
     diverging run is cut at the divergence and returned (``meta["diverged_at"]``
     holds the time), since "unstable after the manoeuvre" is itself a result.
 
@@ -61,19 +109,40 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
     (s) is the simulated time of the initial state (default 0), so a run can
     resume from a recorded state; the initial state is ``initial`` as in
     :func:`aerobat_mj.sim.initial_state` (evaluated at ``t_start``).
+
+    ``control_rate_hz`` (Hz; default None: every step) is the rate at which the controller runs:
+    every round(1/(rate·timestep)) steps it observes, commands (evaluated at the middle of the
+    step it is called in) and advances by its period; the engine steps in between with the
+    command held.  At the step rate the results are those of a per-step controller.
     """
     if not (isinstance(t_start, (int, float)) and np.isfinite(t_start)):
         raise ValueError(f"t_start must be a finite number of seconds, got {t_start!r}")
     kp = _gain_vector(controller.kp, "kp")
     kd = _gain_vector(controller.kd, "kd")
     cfg = SimConfig.make(duration, "pd", aero, wind, timestep, "implicitfast", n_strips, "stage", 1.0)
-    m = copy.copy(model if model is not None else load_model())
-    m.opt.timestep = cfg.timestep
-    m.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    dt = cfg.timestep
+    if control_rate_hz is None:
+        every = 1
+    else:
+        if not (isinstance(control_rate_hz, (int, float)) and np.isfinite(control_rate_hz) and control_rate_hz > 0):
+            raise ValueError(f"control_rate_hz must be a positive number of Hz, got {control_rate_hz!r}")
+        every = int(round(1.0 / (control_rate_hz * dt)))
+        if every < 1 or abs(every * dt * control_rate_hz - 1.0) > 1e-6:
+            raise ValueError(f"control_rate_hz = {control_rate_hz:g} Hz is not the step rate {1 / dt:g} Hz divided "
+                             f"by a whole number: use e.g. {1 / (dt * max(1, every)):g} Hz")
+    air = _air(cfg, model, backend)
+    wall0 = _time.perf_counter()
+    base = aero_base_model(cfg.aero, cfg.n_strips) if (air == "plugin" and model is None) else model
+    m = copy.copy(base if base is not None else load_model())
+    m.opt.timestep = dt
+    m.opt.integrator = INTEGRATORS["implicitfast"]
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET) | int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
     set_pd_gains(m, kp, kd)
     ix = AerobatIndex(m)
     d = mujoco.MjData(m)
+    if air == "plugin":
+        adr = m.plugin_stateadr[aero_instance(m)]
+        d.plugin_state[adr:adr + 3] = cfg.wind  # the plugin's wind is its per-simulation state
     ref = controller.reference
     d.qpos[:], d.qvel[:] = initial_state(m, ref, initial, t0=float(t_start))
     d.time = float(t_start)
@@ -81,57 +150,47 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
     target_of = getattr(controller, "target", None)
     if not callable(target_of):
         target_of = ref
-    n = int(round(cfg.duration / cfg.timestep))
-    rows = {k: [] for k in ("time", "qpos", "qvel", "target", "torque", "angmom", "com", "comv", "af", "at")}
+    n = int(round(cfg.duration / dt))
     hook = _aero.AeroForce(m, wind=np.array(cfg.wind), aero_model=cfg.aero, n_strips=cfg.n_strips) \
-        if cfg.aero else None
-    torso = ix.body["torso"]
+        if air in ("python", "plugin") else None
     act = ix.actuator_id
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
-    diverged_at = None
     controller.reset()
-    ctx = _aero.control_callback(hook, model=m, data=d) if hook is not None else contextlib.nullcontext()
-    dt = cfg.timestep
-    with ctx:
-        for i in range(n + 1):
+
+    def tick(i: int) -> None:  # the controller's call: between engine steps, in Python, at its rate
+        if i % every == 0:
             if observe is not None:
                 observe(d.time, d.qpos.copy(), d.qvel.copy())
             d.ctrl[act] = controller.command(d.time + 0.5 * dt, ix.joints(d.qpos))
-            mujoco.mj_forward(m, d)
-            mujoco.mj_subtreeVel(m, d)
-            for k, v in (("time", d.time), ("qpos", d.qpos.copy()), ("qvel", d.qvel.copy()),
-                         ("target", np.array(target_of(d.time)[0])), ("torque", d.actuator_force[act].copy()),
-                         ("angmom", d.subtree_angmom[torso].copy()), ("com", d.subtree_com[torso].copy()),
-                         ("comv", d.subtree_linvel[torso].copy()),
-                         ("af", hook.force.copy() if hook else np.zeros((2, 3))),
-                         ("at", hook.torque.copy() if hook else np.zeros((2, 3)))):
-                rows[k].append(v)
-            if i == n:
-                break
-            controller.advance(d.time, ix.joints(d.qpos), dt)
-            mujoco.mj_implicit(m, d)
-            try:
-                _check_finite(d, warn0, full=(i % 50 == 0))
-                if np.abs(d.qvel).max() > 1e4:
-                    raise SimulationDiverged(f"simulation diverged at t = {d.time:.6f} s (|qvel| > 1e4)",
-                                             float(d.time))
-            except SimulationDiverged:
-                if stop_on_divergence:
-                    raise
-                diverged_at = float(d.time)
-                break
-    A = {k: np.array(v) for k, v in rows.items()}
-    R = quat_to_mat(A["qpos"][:, 3:7])
-    meta = {"controller": type(controller).__name__, "duration": cfg.duration, "aero": cfg.aero,
-            "wind": list(cfg.wind), "timestep": cfg.timestep, "integrator": "implicitfast",
-            "constraint": "none (servo torques)", "diverged_at": diverged_at,
-            "gains": {"kp": _jsonable(controller.kp), "kd": _jsonable(controller.kd),
-                      "ki": _jsonable(getattr(controller, "ki", 0.0))}}
-    return Trajectory(time=A["time"], qpos=A["qpos"], qvel=A["qvel"], joints=ix.joints(A["qpos"]),
-                      joint_rates=ix.joint_rates(A["qvel"]), target=A["target"],
-                      omega_body=A["qvel"][:, 3:6].copy(), euler=euler_zyx_continuous(R),
-                      angular_momentum=A["angmom"], com_pos=A["com"], com_vel=A["comv"], torque=A["torque"],
-                      aero_force=A["af"], aero_torque=A["at"], meta=meta)
+
+    def advance(i: int) -> None:
+        if i % every == 0:
+            controller.advance(d.time, ix.joints(d.qpos), dt * every)
+
+    def check(i: int) -> None:
+        check_finite(d, warn0, full=(i % 50 == 0))
+        if np.abs(d.qvel).max() > QVEL_LIMIT:
+            raise SimulationDiverged(f"simulation diverged at t = {d.time:.6f} s (|qvel| > {QVEL_LIMIT:g})",
+                                     float(d.time))
+
+    def wrench():
+        return hook.measure(m, d) if air == "plugin" else (hook.force, hook.torque)
+
+    ctx = _aero.control_callback(hook, model=m, data=d) if air == "python" else contextlib.nullcontext()
+    with ctx:
+        rec, n_rec, failure = run_python(
+            m, d, n, "implicitfast", inputs=tick, target=lambda t: np.array(target_of(t)[0]),
+            torque=lambda: d.actuator_force[act], wrench=wrench if hook is not None else None,
+            before_step=advance, check=check, stop_on_failure=stop_on_divergence)
+    meta = meta_record(ref, cfg, initial, wall0, controller=type(controller).__name__,
+                       constraint="none (servo torques)", aero_backend=air,
+                       diverged_at=None if failure is None else failure.time,
+                       control_rate_hz=1.0 / (dt * every),
+                       gains={"kp": _jsonable(controller.kp), "kd": _jsonable(controller.kd),
+                              "ki": _jsonable(getattr(controller, "ki", 0.0))})
+    if failure is not None:
+        meta["failed"] = {"time": failure.time, "message": failure.message}
+    return rec.trajectory(ix, n_rec, meta)
 
 
 def _jsonable(v):

@@ -18,14 +18,17 @@ paper's k2 start), pre_t0 = 0.05, horizon = 1.45 (the control study's), so an
 episode is 300 steps of 5 ms.
 
 Action (8,), rad, paper joint order [θp, θm, θe, θf] left then right: joint
-target offsets added to the *base* target θ_b(t), held over a control period
-(default 200 Hz: 50 physics steps) and tracked by the servos.  The base target
+target offsets added to the *base* target θ_b(t), one per control period
+(default 200 Hz: 50 physics steps), tracked by the servos.  The applied offset
+ramps linearly from the previous action to the new one over the period (a
+first-order hold, with the ramp's rate as velocity feed-forward): a step of
+the servo target makes the 320-Hz servos swing the light hinges at hundreds
+of rad/s, which the simulation does not survive.  The base target
 is the gait before t0; after t0 it is the gait (``after_t0="flap"``) or, by
 default (``after_t0="stop"``), the gait with its flapping amplitude ramped to
 zero over ``t_stop`` (C² smoothstep, 60 ms, as the package's attitude
 controller does) so that the wings can be held still for the 1-s hold.  The
-base target carries the servos' velocity and acceleration feed-forward; the
-offset does not (it is a step every control period).  The action space is
+base target carries the servos' velocity and acceleration feed-forward.  The action space is
 ``Box(−action_bound, action_bound)``; a finite action outside it is clipped
 (``info["action_clipped"]``), a NaN/inf or wrongly shaped one raises
 ValueError.
@@ -119,6 +122,7 @@ __all__ = [
     "check_action",
     "nominal_gains",
     "time_grid",
+    "ramp_command",
 ]
 
 OBS_DIM = 31
@@ -376,6 +380,17 @@ def prepared_model(timestep: float = DEFAULT_PD_TIMESTEP) -> mujoco.MjModel:
     return m
 
 
+def ramp_command(base_cmd: np.ndarray, prev: np.ndarray, new: np.ndarray, frac, kv_over_kp: np.ndarray,
+                 period: float) -> np.ndarray:
+    """Servo command of a physics step: base command + the offset ramp (first-order hold), rad.
+
+    offset = prev + (new − prev)·frac (frac = (j + ½)/nsub at step j of the
+    period), plus its rate (new − prev)/T as velocity feed-forward, ·kv/kp.
+    The one formula of the env and :class:`~aerobat_mj.envs.policies.EnvLawController`.
+    """
+    return base_cmd + (prev + (new - prev) * frac) + kv_over_kp * (new - prev) / period
+
+
 class PerchEngine:
     """n perching episodes on one :class:`mujoco.batch.Batch` (the physics of both envs).
 
@@ -411,6 +426,7 @@ class PerchEngine:
         self.qvel = np.zeros((self.n, self.model.nv))
         self.tracker = _Tracker(self.n, cfg)
         self.u_prev = np.zeros(self.n)
+        self.offset = np.zeros((self.n, 8))          # the action of the last control step, rad
 
     # -- reset -----------------------------------------------------------------
     def _perturbed(self, mass_scale: np.ndarray) -> mujoco.MjModel:
@@ -475,6 +491,7 @@ class PerchEngine:
         self._read_state(ids)
         self.tracker.reset(ids)
         self.u_prev[ids] = 0.0
+        self.offset[ids] = 0.0
 
     def _read_state(self, ids: np.ndarray) -> None:
         nq, nv = self.model.nq, self.model.nv
@@ -484,12 +501,19 @@ class PerchEngine:
 
     # -- step ------------------------------------------------------------------
     def commands(self, ids: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """Servo commands (len(ids), nsub, 8), rad, for the members' next control step."""
+        """Servo commands (len(ids), nsub, 8), rad, for the members' next control step.
+
+        The offset ramps linearly from the previous action to ``offsets`` over the
+        period (evaluated at each physics step's middle, with its rate as velocity
+        feed-forward): :func:`ramp_command`.
+        """
         cfg = self.cfg
         idx = self.k[ids][:, None] + np.arange(cfg.nsub)[None, :]
         tm = self.tgrid[idx] + 0.5 * cfg.timestep
         th, thd, thdd = base_target(self.gait, tm, self.shift[ids][:, None], cfg)
-        return pd_command(th, thd, thdd, self.kp, self.kv, self.inertia) + offsets[:, None, :]
+        frac = (np.arange(cfg.nsub) + 0.5) / cfg.nsub
+        return ramp_command(pd_command(th, thd, thdd, self.kp, self.kv, self.inertia), self.offset[ids][:, None, :],
+                            offsets[:, None, :], frac[None, :, None], self.kv / self.kp, cfg.control_period)
 
     def step(self, ids: np.ndarray, offsets: np.ndarray) -> dict:
         """Advance members ``ids`` by one control step with joint offsets (len(ids), 8), rad.
@@ -500,6 +524,7 @@ class PerchEngine:
         cfg = self.cfg
         ids = np.asarray(ids, dtype=int)
         ctrl = self.commands(ids, offsets)
+        self.offset[ids] = offsets
         diverged = np.zeros(len(ids), dtype=bool)
         warn0 = self.batch.warning[ids, :, 1].sum(axis=1)
         try:
@@ -536,7 +561,7 @@ class PerchEngine:
         reward = rw.progress * (u - self.u_prev[ids])
         self.u_prev[ids] = u
         hold = out["reached"] & ~diverged
-        w = np.linalg.norm(np.nan_to_num(self.qvel[ids, 3:6]), axis=1)
+        w = np.linalg.norm(_finite(self.qvel[ids, 3:6]), axis=1)
         tilt = np.rad2deg(np.arccos(np.clip(-rel22, -1.0, 1.0)))
         reward -= np.where(hold, cfg.control_period * (rw.rate * (w / _HOLD_RATE) ** 2
                                                         + rw.tilt * (tilt / _HOLD_TILT) ** 2), 0.0)
@@ -575,7 +600,7 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
     ``rngs`` one generator per row for the sensor noise of ``cfg.randomization``
     (None: no noise).
     """
-    qp, qv = np.nan_to_num(qpos), np.nan_to_num(qvel)
+    qp, qv = _finite(qpos), _finite(qvel)
     R = quat_to_mat(_safe_quat(qp[:, 3:7]))
     rel = np.where(has_R0[:, None, None], np.einsum("nji,njk->nik", R0, R), np.eye(3))
     w = qv[:, 3:6].copy()
@@ -593,8 +618,13 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
     return np.clip(obs, -3.0e38, 3.0e38).astype(np.float32)
 
 
+def _finite(x: np.ndarray) -> np.ndarray:
+    """x, with NaN/inf replaced by 0 only when there are any (np.nan_to_num costs ~20 µs even when not)."""
+    return x if np.isfinite(x).all() else np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def _safe_quat(q: np.ndarray) -> np.ndarray:
-    q = np.nan_to_num(q)
+    q = _finite(q)
     nrm = np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(nrm > 0, q, np.array([1.0, 0.0, 0.0, 0.0]))
 

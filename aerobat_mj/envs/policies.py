@@ -27,7 +27,7 @@ from ..constraint import pd_command
 from ..control import AttitudeParams, PerchingAttitudeController, PhaseShiftedGait
 from ..gait import FlappingGait
 from ..model import AerobatIndex
-from .perch import PerchConfig, _Shifted, base_target, check_action, nominal_gains, observation
+from .perch import PerchConfig, _Shifted, base_target, check_action, nominal_gains, observation, ramp_command
 
 __all__ = ["AttitudeControllerPolicy", "zero_policy", "LinearPolicy", "EnvLawController", "N_FEATURES"]
 
@@ -46,11 +46,11 @@ class AttitudeControllerPolicy:
     phase shift from the observed wingbeat phase; from t0 on, the controller's
     ``observe`` is given the observed attitude relative to t0 (as a quaternion;
     by the env's definition it is the identity at t0, so "inverted" is −z of the
-    t0 attitude, as the controller's own) and the observed body rate; the
-    action is the controller's joint target at the period's middle minus the
-    env's base target there; then ``advance`` integrates the controller's
-    offsets over T.  The feedback therefore runs at the control rate (200 Hz by
-    default, 1 kHz in the controller's own runs) and its offsets are held over T.
+    t0 attitude, as the controller's own) and the observed body rate; ``advance``
+    integrates the controller's offsets over T; the action is the controller's
+    joint target at the period's end minus the env's base target there (the
+    env ramps the offset to it over the period).  The feedback therefore runs at
+    the control rate (200 Hz by default, 1 kHz in the controller's own runs).
 
     Args:
         config: the env's :class:`~aerobat_mj.envs.perch.PerchConfig` (``env.unwrapped.config``).
@@ -99,15 +99,15 @@ class AttitudeControllerPolicy:
             qpos[3:7] = quat
             qvel[3:6] = obs[9:12]
             ctl.observe(t, qpos, qvel)
-        tm = t + 0.5 * T
-        target = ctl.target(tm)[0]
-        base = base_target(self.gait, np.array([tm]), self.shift, cfg)[0][0]
         ctl.advance(t, obs[12:20], T)
+        te = t + T                       # the env's offset ramp reaches the action at the period's end
+        target = ctl.target(te)[0]
+        base = base_target(self.gait, np.array([te]), self.shift, cfg)[0][0]
         return (target - base).astype(np.float32)
 
 
-N_FEATURES = 9
-"""Features of :class:`LinearPolicy`: four time bumps after t0, then e_x, e_y, ω_x, ω_y, ω_z."""
+N_FEATURES = 6
+"""Features of :class:`LinearPolicy`: four time bumps after t0, then the attitude error e_x, e_y."""
 
 
 class LinearPolicy:
@@ -115,12 +115,15 @@ class LinearPolicy:
 
     φ is zero before t0.  After it: four Gaussian bumps in τ = t − t0 centred at
     0.05, 0.15, 0.3, 0.6 s (widths 0.05, 0.05, 0.1, 0.2 s; the open-loop part),
-    then the attitude error to inverted in body axes (e_x, e_y) = (−R_rel[2, 1],
-    R_rel[2, 0])·(the sign that makes them the rotation needed) and the body rates
-    ω (rad/s).  W is (8, 9), rad per feature unit.
+    then the attitude error to inverted in body axes, (e_x, e_y) = (R_rel[2, 1],
+    −R_rel[2, 0]) (the x/y components of b × e_z with b = −R_relᵀ·e_z the
+    inverted direction in body axes, as the attitude controller's error).  W is
+    (8, 6), rad per feature unit.  There is no rate feedback: linear feedback of
+    the body rates (±230 rad/s while flapping) made almost every CMA-ES
+    candidate diverge within milliseconds.
 
     Args:
-        weights: (8, 9) or (72,) W.
+        weights: (8, 6) or (48,) W.
         bound: the env's action bound, rad.
     """
 
@@ -145,7 +148,7 @@ class LinearPolicy:
         # inverted target −e3 of the t0 frame, in body axes: b = −R_relᵀ e3 = −R_rel[2, :]
         b = -R[..., 2, :]
         e = np.stack([-b[..., 1], b[..., 0]], axis=-1)
-        return on * np.concatenate([bumps, e, obs[..., 9:12]], axis=-1)
+        return on * np.concatenate([bumps, e], axis=-1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         a = self.features(obs) @ self.W.T
@@ -157,9 +160,10 @@ class EnvLawController:
 
     Before t_start = t0 − pre_t0 the offset is zero (the warm-up); from then on,
     every ``config.nsub`` steps, the policy is given the env's observation of the
-    state (noise-free) and its clipped action is held; each step's servo command
-    is ``pd_command`` of :func:`~aerobat_mj.envs.perch.base_target` at the step's
-    middle plus the held offset.  Run it with
+    state (noise-free); each step's servo command is ``pd_command`` of
+    :func:`~aerobat_mj.envs.perch.base_target` at the step's middle plus the
+    offset ramp from the previous action to the new one
+    (:func:`~aerobat_mj.envs.perch.ramp_command`).  Run it with
     ``simulate_controlled(ctl, duration, aero=None, model=prepared aero model)``
     for the env's physics path (the native plugin), or with the defaults for the
     Python aerodynamics.
@@ -190,6 +194,8 @@ class EnvLawController:
         self._R0 = np.eye(3)[None]
         self._has = np.array([False])
         self.offset = np.zeros(8)
+        self.prev = np.zeros(8)
+        self._j = 0
         if hasattr(self.policy, "reset"):
             self.policy.reset()
 
@@ -202,19 +208,29 @@ class EnvLawController:
             self._has = np.array([True])
         i = self._i
         self._i += 1
-        if i < cfg.n_start or (i - cfg.n_start) % cfg.nsub:
+        if i < cfg.n_start:
+            return
+        self._j = (i - cfg.n_start) % cfg.nsub
+        if self._j:
             return
         obs = observation(qpos[None], qvel[None], self._R0, self._has, np.array([t]), np.array([self.shift]),
                           cfg, self.gait, self.ix, None)[0]
+        self.prev = self.offset
         self.offset = check_action(self.policy(obs), self._bound, (8,))[0]
+
+    def _frac(self) -> float:
+        return (self._j + 0.5) / self.config.nsub
 
     def target(self, t: float):
         th, thd, thdd = base_target(self.gait, np.array([t]), self.shift, self.config)
-        return th[0] + self.offset, thd[0], thdd[0]
+        return th[0] + self.prev + (self.offset - self.prev) * self._frac(), thd[0], thdd[0]
 
     def command(self, t: float, theta: np.ndarray) -> np.ndarray:
-        th, thd, thdd = base_target(self.gait, np.array([[t]]), self.shift, self.config)
-        return (pd_command(th, thd, thdd, self.kp, self.kd, self.inertia) + self.offset[None, None, :])[0, 0]
+        cfg = self.config
+        th, thd, thdd = base_target(self.gait, np.array([[t]]), self.shift, cfg)
+        frac = np.array([[[self._frac()]]])
+        return ramp_command(pd_command(th, thd, thdd, self.kp, self.kd, self.inertia), self.prev[None, None, :],
+                            self.offset[None, None, :], frac, self.kd / self.kp, cfg.control_period)[0, 0]
 
     def advance(self, t: float, theta: np.ndarray, dt: float) -> None:
         return None

@@ -75,7 +75,7 @@ def build(out_dir: str | Path = HERE, *, sanitize: bool = False, cc: str | None 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / LIBRARY_NAME
-    flags = ["-std=c11", "-fPIC", "-shared", "-O2", "-fno-fast-math", *_WARNINGS]
+    flags = ["-std=c11", "-fPIC", "-shared", "-O3", "-fno-math-errno", "-fno-fast-math", *_WARNINGS]
     if sanitize:
         flags += ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined",
                   "-fno-sanitize-recover=undefined"]

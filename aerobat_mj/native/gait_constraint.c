@@ -41,6 +41,8 @@
 
 #include <mujoco/mujoco.h>
 
+#include "config.h"
+
 static const char kName[] = "aerobat.gait_constraint";
 
 // ---------------------------------------------------------------------------------------------
@@ -89,41 +91,12 @@ typedef struct {
   int dof[NJOINT];       // hinge dof addresses
   int qadr[NJOINT];      // hinge qpos addresses
   mjtNum gear[NJOINT];   // transmission gears (force = lambda / gear)
+  mjtNum* scratch;       // (2 nv + 2 NJOINT nv,) work space of compute (plugin_data is per thread)
 } GaitConfig;
 
 // ---------------------------------------------------------------------------------------------
 // Config parsing.
 
-static int fail(int instance, const char* key, const char* value, const char* expected) {
-  mju_warning("%s (instance %d): config %s=\"%s\" is invalid: expected %s", kName, instance, key,
-              value, expected);
-  return -1;
-}
-
-static int is_blank(const char* s) {
-  for (; *s; s++) {
-    if (*s != ' ' && *s != '\t' && *s != '\n' && *s != '\r') return 0;
-  }
-  return 1;
-}
-
-static int parse_numbers(const char* s, mjtNum* out, int n) {
-  const char* p = s;
-  for (int i = 0; i < n; i++) {
-    char* end = NULL;
-    errno = 0;
-    double v = strtod(p, &end);
-    if (end == p || errno == ERANGE || !isfinite(v)) return -1;
-    out[i] = v;
-    p = end;
-  }
-  return is_blank(p) ? 0 : -1;
-}
-
-static const char* config_value(const mjModel* m, int instance, const char* key) {
-  const char* v = mj_getPluginConfig(m, instance, key);
-  return (v == NULL || v[0] == '\0') ? NULL : v;
-}
 
 static int read_vector(const mjModel* m, int instance, const char* key, int n, const double* dflt,
                        mjtNum* out, const char* expected) {
@@ -132,7 +105,7 @@ static int read_vector(const mjModel* m, int instance, const char* key, int n, c
     for (int i = 0; i < n; i++) out[i] = dflt[i];
     return 0;
   }
-  return parse_numbers(v, out, n) ? fail(instance, key, v, expected) : 0;
+  return config_numbers(v, out, n) ? config_fail(kName, instance, key, v, expected) : 0;
 }
 
 static int read_scalar(const mjModel* m, int instance, const char* key, double dflt, int positive,
@@ -142,8 +115,8 @@ static int read_scalar(const mjModel* m, int instance, const char* key, double d
     *out = dflt;
     return 0;
   }
-  if (parse_numbers(v, out, 1) || (positive > 0 && *out <= 0) || (positive == 0 && *out < 0)) {
-    return fail(instance, key, v, positive > 0 ? "one finite number > 0" :
+  if (config_numbers(v, out, 1) || (positive > 0 && *out <= 0) || (positive == 0 && *out < 0)) {
+    return config_fail(kName, instance, key, v, positive > 0 ? "one finite number > 0" :
                 positive == 0 ? "one finite number >= 0" : "one finite number");
   }
   return 0;
@@ -162,7 +135,7 @@ static int read_choice(const mjModel* m, int instance, const char* key, const ch
   }
   char expected[128];
   snprintf(expected, sizeof(expected), "\"%s\" or \"%s\"", first, second);
-  return fail(instance, key, v, expected);
+  return config_fail(kName, instance, key, v, expected);
 }
 
 // the state's reset value from the config; 0 on success
@@ -199,12 +172,20 @@ static int refuse(int instance, const char* why) {
   return -1;
 }
 
+static void free_gait(GaitConfig* cfg) {
+  if (!cfg) return;
+  free(cfg->scratch);
+  free(cfg);
+}
+
 static GaitConfig* make_config(const mjModel* m, int instance) {
   mjtNum state[NSTATE];
   if (config_state(m, instance, state)) return NULL;
 
   GaitConfig* cfg = calloc(1, sizeof(GaitConfig));
-  if (!cfg) {
+  if (cfg) cfg->scratch = malloc(sizeof(mjtNum) * (2 + 2 * NJOINT) * (m->nv > 0 ? m->nv : 1));
+  if (!cfg || !cfg->scratch) {
+    free(cfg);
     refuse(instance, "out of memory");
     return NULL;
   }
@@ -213,14 +194,14 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     if (m->actuator_plugin[a] != instance) continue;
     if (n == NJOINT) {
       refuse(instance, "drives more than 8 actuators; it needs exactly the 8 hinges in paper order");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
     int j = m->actuator_trnid[2 * a];
     if (m->actuator_trntype[a] != mjTRN_JOINT || j < 0 || m->jnt_type[j] != mjJNT_HINGE ||
         m->actuator_outnum[a] != 1) {
       refuse(instance, "each of its actuators must act on one hinge joint (joint transmission)");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
     cfg->actuator[n] = a;
@@ -230,7 +211,7 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     cfg->gear[n] = m->actuator_gear[6 * m->actuator_outadr[a]];
     if (cfg->gear[n] == 0) {
       refuse(instance, "an actuator has gear 0");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
     n++;
@@ -238,7 +219,7 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
   if (n != NJOINT) {
     refuse(instance, "needs exactly 8 actuators (the hinges in paper order: plunge, mediolateral, "
                      "elbow, feathering, left then right)");
-    free(cfg);
+    free_gait(cfg);
     return NULL;
   }
   // the robot: the tree holding the hinges
@@ -246,14 +227,14 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
   if (m->neq > 0) {
     refuse(instance, "the model has equality constraints, whose forces the exact lambda cannot "
                      "include; remove them, or use the PD servos (constraint='pd')");
-    free(cfg);
+    free_gait(cfg);
     return NULL;
   }
   for (int j = 0; j < m->njnt; j++) {
     if (m->jnt_limited[j] && m->body_rootid[m->jnt_bodyid[j]] == root) {
       refuse(instance, "a joint of the robot is limited; joint-limit forces would break the exact "
                        "lambda: make the robot's joints unlimited (limited=\"false\")");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
   }
@@ -261,7 +242,7 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     if (m->body_rootid[m->geom_bodyid[g]] == root && (m->geom_contype[g] || m->geom_conaffinity[g])) {
       refuse(instance, "a geom of the robot can collide; contact forces would break the exact "
                        "lambda: set contype=\"0\" conaffinity=\"0\" on the robot's geoms");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
   }
@@ -269,7 +250,7 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     int b1 = m->geom_bodyid[m->pair_geom1[p]], b2 = m->geom_bodyid[m->pair_geom2[p]];
     if (m->body_rootid[b1] == root || m->body_rootid[b2] == root) {
       refuse(instance, "a contact pair involves the robot; contact forces would break the exact lambda");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
   }
@@ -279,7 +260,7 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     if (j >= 0 && m->body_rootid[m->jnt_bodyid[j]] == root) {
       refuse(instance, "another actuator acts on the robot; the exact constraint must be the only "
                        "one (remove the servos, as models/aerobat_flight.xml does)");
-      free(cfg);
+      free_gait(cfg);
       return NULL;
     }
   }
@@ -346,13 +327,13 @@ static int gait_init(const mjModel* m, mjData* d, int instance) {
 }
 
 static void gait_destroy(mjData* d, int instance) {
-  free((GaitConfig*)d->plugin_data[instance]);
+  free_gait((GaitConfig*)d->plugin_data[instance]);
   d->plugin_data[instance] = 0;
 }
 
 static void gait_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
   (void)src;
-  free((GaitConfig*)dest->plugin_data[instance]);
+  free_gait((GaitConfig*)dest->plugin_data[instance]);
   dest->plugin_data[instance] = (uintptr_t)make_config(m, instance);
 }
 
@@ -368,9 +349,8 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
   const mjtNum* s = d->plugin_state + m->plugin_stateadr[instance];
   const int nv = m->nv;
 
-  mj_markStack(d);
   // f = tau - h: passive (air included) + applied + J^T xfrc - bias
-  mjtNum* f = mj_stackAllocNum(d, nv);
+  mjtNum* f = cfg->scratch;
   mju_sub(f, d->qfrc_passive, d->qfrc_bias, nv);
   mju_addTo(f, d->qfrc_applied, nv);
   for (int b = 1; b < m->nbody; b++) {
@@ -380,10 +360,10 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
     }
   }
   // x = M^-1 f, and the columns of M^-1 at the hinge dofs
-  mjtNum* x = mj_stackAllocNum(d, nv);
+  mjtNum* x = f + nv;
   mj_solveM(m, d, x, f, 1);
-  mjtNum* unit = mj_stackAllocNum(d, NJOINT * nv);
-  mjtNum* cols = mj_stackAllocNum(d, NJOINT * nv);
+  mjtNum* unit = x + nv;
+  mjtNum* cols = unit + NJOINT * nv;
   mju_zero(unit, NJOINT * nv);
   for (int k = 0; k < NJOINT; k++) unit[k * nv + cfg->dof[k]] = 1.0;
   mj_solveM(m, d, cols, unit, NJOINT);
@@ -394,7 +374,6 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
     rhs[k] -= x[cfg->dof[k]];
     for (int l = 0; l < NJOINT; l++) S[k * NJOINT + l] = cols[k * nv + cfg->dof[l]];
   }
-  mj_freeStack(d);
   if (mju_cholFactor(S, NJOINT, 0) < NJOINT) {
     mju_warning("%s: J M^-1 J^T is singular at t = %g; no constraint force applied", kName, d->time);
     for (int k = 0; k < NJOINT; k++) d->actuator_force[cfg->out[k]] = 0;

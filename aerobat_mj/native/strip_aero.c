@@ -18,8 +18,9 @@
 // every reset, so each simulation of a mujoco.batch.Batch or mujoco.rollout may have its own.
 //
 // Forces.  At every call (every integrator stage: 4 per RK4 step) each wing's force and torque about
-// its root are added to qfrc_passive through mj_applyFT.  Nothing is overwritten and xfrc_applied is
-// left to the user.
+// its root are added to qfrc_passive as the generalized force J^T [F; tau] (what mj_applyFT computes,
+// here from the dof motion axes cdof of the wing's chain, without forming J).  Nothing is overwritten
+// and xfrc_applied is left to the user.
 //
 // Sensor.  The instance is also a sensor plugin (<sensor><plugin instance="..."/></sensor>) whose
 // 6 * nwing values are each wing's [force (N), torque about its root (N*m)], world frame, in the
@@ -37,6 +38,8 @@
 
 #include <mujoco/mujoco.h>
 
+#include "config.h"
+
 // ---------------------------------------------------------------------------------------------
 // Configuration attributes (MJCF <config key=... value=...>), each checked once, in init.
 
@@ -51,8 +54,8 @@ static const char* const kAttributes[] = {
 #define NATTRIBUTE ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 #define MAX_STRIPS 4096
 #define NSTATE 3  // plugin_state: the wind, m/s
-#define NPIECE 8   // quasi-steady fits: pieces of tau = tan(alpha/2) in [0, 1]
-#define NCHEB 13   // Chebyshev coefficients per piece (degree 12)
+#define NPIECE 32  // quasi-steady fits: pieces of tau = tan(alpha/2) in [0, 1]
+#define NCHEB 8    // Chebyshev coefficients per piece (degree 7)
 
 static const char kName[] = "aerobat.strip_aero";
 
@@ -68,6 +71,7 @@ typedef struct {
   mjtNum cd[NPIECE][NCHEB];  // the same for C_D(tau)
   int nwing;         // bodies this instance is attached to
   int* body;         // (nwing,) body ids
+  int* chain;        // (nwing * nv,) each wing's dofs, from the body up to its root (-1 terminated)
   mjtNum* sign;      // (nwing,) +1 left, -1 right: e_n = -sign * y_W
   mjtNum* r;         // (n_strips,) strip radii, m
 } AeroConfig;
@@ -75,37 +79,6 @@ typedef struct {
 // ---------------------------------------------------------------------------------------------
 // Config parsing: every failure names the key and the value, through mju_warning, and fails init.
 
-static int fail(int instance, const char* key, const char* value, const char* expected) {
-  mju_warning("%s (instance %d): config %s=\"%s\" is invalid: expected %s", kName, instance, key,
-              value, expected);
-  return -1;
-}
-
-static int is_blank(const char* s) {
-  for (; *s; s++) {
-    if (*s != ' ' && *s != '\t' && *s != '\n' && *s != '\r') return 0;
-  }
-  return 1;
-}
-
-// parse exactly n finite numbers separated by white space; returns 0 on success
-static int parse_numbers(const char* s, mjtNum* out, int n) {
-  const char* p = s;
-  for (int i = 0; i < n; i++) {
-    char* end = NULL;
-    errno = 0;
-    double v = strtod(p, &end);
-    if (end == p || errno == ERANGE || !isfinite(v)) return -1;
-    out[i] = v;
-    p = end;
-  }
-  return is_blank(p) ? 0 : -1;
-}
-
-static const char* config_value(const mjModel* m, int instance, const char* key) {
-  const char* v = mj_getPluginConfig(m, instance, key);
-  return (v == NULL || v[0] == '\0') ? NULL : v;
-}
 
 static int read_positive(const mjModel* m, int instance, const char* key, mjtNum dflt,
                          int allow_zero, mjtNum* out) {
@@ -114,8 +87,8 @@ static int read_positive(const mjModel* m, int instance, const char* key, mjtNum
     *out = dflt;
     return 0;
   }
-  if (parse_numbers(v, out, 1) || *out < 0 || (!allow_zero && *out == 0)) {
-    return fail(instance, key, v, allow_zero ? "one finite number >= 0" : "one finite number > 0");
+  if (config_numbers(v, out, 1) || *out < 0 || (!allow_zero && *out == 0)) {
+    return config_fail(kName, instance, key, v, allow_zero ? "one finite number >= 0" : "one finite number > 0");
   }
   return 0;
 }
@@ -128,8 +101,8 @@ static int read_wind(const mjModel* m, int instance, mjtNum wind[3]) {
     wind[2] = 0;
     return 0;
   }
-  if (parse_numbers(v, wind, 3)) {
-    return fail(instance, "wind", v, "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"");
+  if (config_numbers(v, wind, 3)) {
+    return config_fail(kName, instance, "wind", v, "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"");
   }
   return 0;
 }
@@ -139,6 +112,7 @@ static void free_config(AeroConfig* cfg) {
   free(cfg->body);
   free(cfg->sign);
   free(cfg->r);
+  free(cfg->chain);
   free(cfg);
 }
 
@@ -244,7 +218,7 @@ static AeroConfig* make_config(const mjModel* m, int instance) {
   } else if (strcmp(v, "paper") == 0) {
     cfg->paper = 1;
   } else {
-    fail(instance, "model", v, "\"quasi-steady\" or \"paper\"");
+    config_fail(kName, instance, "model", v, "\"quasi-steady\" or \"paper\"");
     free_config(cfg);
     return NULL;
   }
@@ -255,8 +229,8 @@ static AeroConfig* make_config(const mjModel* m, int instance) {
     char* end = NULL;
     errno = 0;
     long n = strtol(v, &end, 10);
-    if (end == v || errno == ERANGE || !is_blank(end) || n < 1 || n > MAX_STRIPS) {
-      fail(instance, "n_strips", v, "an integer in [1, 4096]");
+    if (end == v || errno == ERANGE || !config_blank(end) || n < 1 || n > MAX_STRIPS) {
+      config_fail(kName, instance, "n_strips", v, "an integer in [1, 4096]");
       free_config(cfg);
       return NULL;
     }
@@ -285,7 +259,8 @@ static AeroConfig* make_config(const mjModel* m, int instance) {
   cfg->body = malloc(sizeof(int) * cfg->nwing);
   cfg->sign = malloc(sizeof(mjtNum) * cfg->nwing);
   cfg->r = malloc(sizeof(mjtNum) * cfg->n_strips);
-  if (!cfg->body || !cfg->sign || !cfg->r) {
+  cfg->chain = malloc(sizeof(int) * cfg->nwing * (m->nv + 1));
+  if (!cfg->body || !cfg->sign || !cfg->r || !cfg->chain) {
     mju_warning("%s: out of memory", kName);
     free_config(cfg);
     return NULL;
@@ -300,6 +275,17 @@ static AeroConfig* make_config(const mjModel* m, int instance) {
       free_config(cfg);
       return NULL;
     }
+    // the dofs that move this body: its own and its ancestors', nearest first
+    int* ch = cfg->chain + k * (m->nv + 1);
+    int n = 0;
+    for (int bb = b; bb > 0 && n == 0; bb = m->body_parentid[bb]) {
+      if (m->body_dofnum[bb] > 0) {
+        for (int j = m->body_dofadr[bb] + m->body_dofnum[bb] - 1; j >= 0; j = m->dof_parentid[j]) {
+          ch[n++] = j;
+        }
+      }
+    }
+    ch[n] = -1;
     cfg->body[k++] = b;
   }
 
@@ -453,7 +439,15 @@ static void aero_compute(const mjModel* m, mjData* d, int instance, int capabili
       mju_copy3(sensor + 6 * k, force);
       mju_copy3(sensor + 6 * k + 3, torque);
     } else {
-      mj_applyFT(m, d, force, torque, origin, b, d->qfrc_passive);
+      // qfrc_j += cdof_j . [tau_c; F], tau_c the moment about the c-frame origin (the root's
+      // subtree CoM, where cdof is expressed): tau_c = tau + (origin - com) x F
+      mjtNum tc[3];
+      mju_cross(tc, offset, force);
+      mju_addTo3(tc, torque);
+      for (const int* j = cfg->chain + k * (m->nv + 1); *j >= 0; j++) {
+        const mjtNum* cd = d->cdof + 6 * (*j);
+        d->qfrc_passive[*j] += mju_dot3(cd, tc) + mju_dot3(cd + 3, force);
+      }
     }
   }
 }

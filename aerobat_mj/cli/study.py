@@ -1,0 +1,121 @@
+"""``aerobat study control``: Monte-Carlo perching studies, local or on Ray (argument parsing and printing only)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import signal
+from pathlib import Path
+
+from .args import (
+    DefaultsHelpFormatter,
+    Vector3Action,
+    nonnegative_float,
+    output_file,
+    positive_float,
+    positive_int,
+)
+
+__all__ = ["register"]
+
+DEFAULT_OUT = Path("out") / "study_control.jsonl"
+
+
+def _nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}")
+    return v
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM stops the study as Ctrl-C does (workers killed, the results file left valid)."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from .. import studies  # lazy: the study imports MuJoCo (see aerobat_mj.cli)
+
+    studies.check_ray_address(args.ray_address)
+    if args.executor == "local" and args.ray_address is not None:
+        raise ValueError("--ray-address needs --executor ray")
+    studies.resolve_controller(args.controller)  # a spec that does not import: one line, exit 2
+    dist = studies.Distribution(seed=args.seed, mass_spread=args.mass_spread, wind=tuple(args.wind),
+                                wind_spread=args.wind_spread, phase_spread=args.phase_spread,
+                                noise_attitude_deg=args.noise_attitude, noise_rate=args.noise_rate,
+                                t0=args.t0, t0_spread=args.t0_spread)
+    out = args.out
+    if out == DEFAULT_OUT and not out.parent.is_dir():
+        out.parent.mkdir(parents=True)
+    with _sigterm_as_interrupt():
+        summary = studies.control_study(
+            args.cases, controller=args.controller, distribution=dist, horizon=args.horizon, hold=args.hold,
+            executor=args.executor, workers=args.workers, ray_address=args.ray_address,
+            chunk_size=args.chunk_size, max_retries=args.max_retries, out=out, resume=args.resume,
+            progress=not args.no_progress)
+    print(studies.format_summary(summary))
+    print(f"results in {out}")
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    if args.plot is not None:
+        _, rows = studies.read_results(out)
+        print(f"wrote {studies.plot_study(rows[:args.cases], args.plot, dist)}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("study", help="Monte-Carlo studies (control: the perching controllers under perturbations), "
+                                     "on this machine or a Ray cluster")
+    kinds = s.add_subparsers(dest="study", required=True, parser_class=type(s))
+    c = kinds.add_parser("control", help="N perturbed perching cases of a controller",
+                         formatter_class=DefaultsHelpFormatter,
+                         description="Distribution, file format and cluster use: docs/SCALING.md.")
+    c.add_argument("--cases", type=positive_int, default=100, help="cases including the nominal case 0")
+    c.add_argument("--controller", default="attitude",
+                   help="attitude, pid, or module:callable (a factory(case, model) returning a controller)")
+    c.add_argument("--seed", type=_nonnegative_int, default=2024, help="the distribution's seed")
+    c.add_argument("--mass-spread", type=nonnegative_float, default=0.1,
+                   help="each body's mass and inertia × U(1 − s, 1 + s)")
+    c.add_argument("--wind", action=Vector3Action, default=(-2.0, 0.0, 0.0), help="mean air velocity, m/s")
+    c.add_argument("--wind-spread", type=nonnegative_float, default=1.0, help="wind + U(−s, s)³ m/s")
+    c.add_argument("--phase-spread", type=nonnegative_float, default=1.0,
+                   help="gait shifted by U(0, s) wingbeats (the phase at t0)")
+    c.add_argument("--noise-attitude", type=nonnegative_float, default=1.0, help="attitude sensor noise σ, deg per axis")
+    c.add_argument("--noise-rate", type=nonnegative_float, default=0.1, help="rate sensor noise σ, rad/s per axis")
+    c.add_argument("--t0", type=positive_float, default=1.0724, help="manoeuvre start, s")
+    c.add_argument("--t0-spread", type=nonnegative_float, default=0.0, help="t0 + U(−s, s) s")
+    c.add_argument("--horizon", type=positive_float, default=1.45, help="s simulated after t0")
+    c.add_argument("--hold", type=positive_float, default=1.0, help="s the inverted hold is judged over")
+    c.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: processes on this machine; ray: a Ray instance or cluster")
+    c.add_argument("--workers", type=positive_int, default=None,
+                   help="local processes (1: this process) or local Ray CPUs (default: all cores)")
+    c.add_argument("--ray-address", default=None,
+                   help="with --executor ray: 'auto' or HOST:PORT joins that cluster (default: start a local Ray)")
+    c.add_argument("--chunk-size", type=positive_int, default=None, help="cases per task (default 2, docs/SCALING.md)")
+    c.add_argument("--max-retries", type=_nonnegative_int, default=3, help="ray: retries of a task whose node died")
+    c.add_argument("--out", type=output_file((".jsonl",), "the study results"), default=DEFAULT_OUT,
+                   help="results, one JSON line per case; never overwritten (use --resume)")
+    c.add_argument("--resume", action="store_true", help="continue --out: finished cases are skipped")
+    c.add_argument("--plot", type=output_file((".png", ".pdf", ".svg"), "the study figure"), default=None,
+                   help="write a figure of the outcome against each perturbation")
+    c.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd)

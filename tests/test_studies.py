@@ -1,0 +1,361 @@
+"""Monte-Carlo studies (aerobat_mj.studies): the distribution, the results file, the executors
+(local pool, local Ray, a two-node loopback Ray cluster with a node killed), resume after SIGKILL,
+Ctrl-C, the CLI's errors, and the Ray optimisation evaluator.
+
+The cases are short (t0 = 0.02 s, 0.06 s after it: ~0.3 s of wall time each) so that the whole file
+stays well under two minutes; their outcome is not the point here, the agreement between independent
+execution paths is.  Every row field except ``wall_s`` is a deterministic function of (settings, case):
+the same floating-point operations run whatever the process, so executors must agree *exactly*.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aerobat_mj import studies as st
+
+ROOT = Path(__file__).resolve().parent.parent
+VENV_BIN = Path(sys.executable).parent
+SHORT = {"horizon": 0.06, "hold": 0.02, "distribution": st.Distribution(t0=0.02)}
+HAVE_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="Ray is not installed (pip install 'ray>=2.50': test extras)")
+OBJECT_STORE = 80_000_000  # bytes: Ray's minimum is 75 MB; the rows are ~1 kB each
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in st.NONDETERMINISTIC_KEYS} for r in rows]
+
+
+def _rows(path):
+    return st.read_results(path)[1]
+
+
+def _raw_cases(path):
+    """The case index of every row line of a results file (duplicates kept)."""
+    lines = Path(path).read_text().splitlines()[1:]
+    return [json.loads(x)["case"] for x in lines]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Cases 0–7 in this process, one after another: the path every executor must reproduce."""
+    out = tmp_path_factory.mktemp("ref") / "ref.jsonl"
+    st.control_study(8, out=out, executor="local", workers=1, chunk_size=8, **SHORT)
+    return _strip(_rows(out))
+
+
+# --------------------------------------------------------------------------
+# distribution, interval, file
+# --------------------------------------------------------------------------
+
+def test_distribution_is_the_control_scripts_draw_case():
+    """The package's distribution against the script's own ``draw_case`` (an independent copy):
+    the same generator calls in the same order, so the draws are identical bit for bit."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import control_study as script
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    d = st.Distribution()
+    for k in range(6):
+        mine = d.draw(k)
+        assert mine.pop("t0") == d.t0
+        assert mine == script.draw_case(k, d.seed, d.noise_attitude_deg, d.noise_rate)
+
+
+def test_distribution_ranges_and_independence_of_order():
+    d = st.Distribution(seed=7, t0_spread=0.05)
+    rows = [d.draw(k) for k in range(1, 200)]
+    assert [d.draw(k) for k in (150, 3, 77)] == [rows[149], rows[2], rows[76]]  # (seed, k) only
+    for r in rows:
+        f = st.features(r)
+        for name, (lo, hi) in d.ranges().items():
+            assert lo <= f[name] <= hi, name
+    # every feature actually varies over its range (a draw stuck at one value is a defect)
+    for name, (lo, hi) in d.ranges().items():
+        vals = [st.features(r)[name] for r in rows]
+        assert max(vals) - min(vals) > 0.5 * (hi - lo), name
+    assert st.Distribution(seed=8).draw(1) != st.Distribution(seed=7).draw(1)
+    with pytest.raises(ValueError, match="mass_spread"):
+        st.Distribution(mass_spread=1.5)
+
+
+def test_wilson_interval_solves_its_defining_equation():
+    """The bounds p of the Wilson interval solve (p̂ − p)² = z² p (1 − p) / n; round-off of a few
+    operations on numbers ≤ 1: 1e-14 absolute."""
+    for k, n in ((94, 99), (0, 10), (10, 10), (3, 7)):
+        ph = k / n
+        lo, hi = st.wilson_interval(k, n)
+        assert 0 <= lo <= ph <= hi <= 1
+        for p in (lo, hi):
+            if 0 < p < 1:
+                assert (ph - p) ** 2 == pytest.approx(st.Z95**2 * p * (1 - p) / n, abs=1e-14)
+    assert st.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_results_file_drops_a_torn_line_and_never_writes_a_case_twice(tmp_path):
+    p = tmp_path / "r.jsonl"
+    settings = st.StudySpec(**SHORT).settings()
+    with st.ResultsFile(p, settings) as f:
+        assert f.append({"case": 0, "success": True})
+        assert f.append({"case": 1, "success": False})
+        assert not f.append({"case": 1, "success": True})  # a duplicate (e.g. a retried chunk)
+    good = p.read_bytes()
+    with open(p, "ab") as fh:
+        fh.write(b'{"case": 2, "succ')  # a kill in the middle of a line
+    with pytest.raises(FileExistsError, match="--resume"):
+        st.ResultsFile(p, settings)
+    with pytest.raises(ValueError, match="other settings"):
+        st.ResultsFile(p, {**settings, "horizon": 9.0}, resume=True)
+    with st.ResultsFile(p, settings, resume=True) as f:
+        assert sorted(f.rows) == [0, 1]
+        assert p.read_bytes() == good  # the torn tail is gone before anything is appended
+        assert f.append({"case": 2, "success": True})
+    assert _raw_cases(p) == [0, 1, 2]
+
+
+# --------------------------------------------------------------------------
+# executors
+# --------------------------------------------------------------------------
+
+def test_local_pool_equals_this_process_whatever_the_chunking(tmp_path, reference):
+    out = tmp_path / "pool.jsonl"
+    s = st.control_study(8, out=out, executor="local", workers=2, chunk_size=3, **SHORT)
+    assert _strip(_rows(out)) == reference
+    assert sorted(_raw_cases(out)) == list(range(8))
+    assert s["cases"] == 8 and s["perturbed_cases"] == 7
+
+
+def test_a_module_callable_controller_is_the_same_as_the_builtin(tmp_path, reference):
+    """``module:callable`` reaches the same factory as ``pid`` (the attitude reference differs: so the
+    outcome must differ from it and equal a direct pid run)."""
+    a = tmp_path / "a.jsonl"
+    b = tmp_path / "b.jsonl"
+    st.control_study(2, out=a, controller="pid", workers=1, **SHORT)
+    st.control_study(2, out=b, controller="aerobat_mj.studies:_pid", workers=1, **SHORT)
+    keys = ("tracking_rms", "reached", "success")
+    ra, rb = _rows(a), _rows(b)
+    assert [[r[k] for k in keys] for r in ra] == [[r[k] for k in keys] for r in rb]
+    assert [r["tracking_rms"] for r in ra] != [r["tracking_rms"] for r in reference[:2]]
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    if not HAVE_RAY:
+        pytest.skip("Ray is not installed (pip install 'ray>=2.50': test extras)")
+    import ray
+
+    os.environ.pop("RAY_ADDRESS", None)
+    ray.init(num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@needs_ray
+def test_local_ray_study_equals_the_local_executor(tmp_path, reference, local_ray):
+    out = tmp_path / "ray.jsonl"
+    st.control_study(8, out=out, executor="ray", chunk_size=2, **SHORT)
+    assert _strip(_rows(out)) == reference
+    assert sorted(_raw_cases(out)) == list(range(8))
+
+
+@needs_ray
+def test_ray_evaluator_gives_the_exact_and_batch_costs(local_ray):
+    """Through Ray: the batch inner path is one exact simulate_batch per chunk, whose members are
+    bit-identical to simulate(); the costs are sums over n = duration/dt samples in another order, so
+    they agree with the serial cost to n·eps relative.  The exact inner path is the problem's own cost:
+    the same operations, so identical."""
+    from aerobat_mj import native
+    from aerobat_mj.optimize import GaitProblem
+
+    p = GaitProblem(duration=0.1)
+    xs = [p.x0, p.x0 + 0.5, p.x0 - 0.3]
+    serial = np.array([p.cost(x) for x in xs])
+    ev = st.RayEvaluator(p, chunk_size=2, inner="exact")
+    try:
+        assert np.array_equal(ev(xs), serial)
+        assert sorted(i for i, _ in ev.imap_unordered(xs)) == [0, 1, 2]
+    finally:
+        ev.close()
+    if native.available():
+        ev = st.RayEvaluator(p, chunk_size=2)
+        try:
+            assert ev.inner == "batch"
+            n = round(p.duration / 2e-4)
+            assert np.allclose(ev(xs), serial, rtol=n * np.finfo(float).eps, atol=0)
+        finally:
+            ev.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ray_node(*args: str) -> subprocess.Popen:
+    """``ray start ... --block`` in its own session (so the test can kill exactly that node's processes)."""
+    env = {**os.environ, "RAY_health_check_period_ms": "500", "RAY_health_check_failure_threshold": "3",
+           "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_ADDRESS", None)
+    cmd = [str(VENV_BIN / "ray"), "start", "--node-ip-address=127.0.0.1", "--num-cpus=1",
+           f"--object-store-memory={OBJECT_STORE}", "--block", "--disable-usage-stats", *args]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+def _kill_node(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(5)
+
+
+@needs_ray
+def test_two_node_cluster_survives_a_killed_node(tmp_path, reference):
+    """A head and a worker node on the loopback address, one CPU each; the worker node is SIGKILLed
+    (all its processes) as soon as the first case is in: its tasks are retried on the head and the file
+    holds every case exactly once, equal to the in-process reference."""
+    import ray
+
+    if ray.is_initialized():
+        ray.shutdown()
+    port = _free_port()
+    head = _ray_node("--head", f"--port={port}", "--include-dashboard=false",
+                     f"--ray-client-server-port={_free_port()}")
+    worker = None
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # the head's GCS is up when a driver can join it
+            try:
+                ray.init(address=f"127.0.0.1:{port}", log_to_driver=False)
+                break
+            except (ConnectionError, RuntimeError):
+                if time.monotonic() > deadline or head.poll() is not None:
+                    pytest.fail("the Ray head did not start on 127.0.0.1 within 60 s")
+                time.sleep(1)
+        worker = _ray_node(f"--address=127.0.0.1:{port}")
+        while sum(n["Alive"] for n in ray.nodes()) < 2:
+            if time.monotonic() > deadline or worker.poll() is not None:
+                pytest.fail("the second Ray node did not join within 60 s")
+            time.sleep(0.5)
+        killed = []
+
+        def on_row(row, n_done, n_total):
+            if not killed:
+                _kill_node(worker, signal.SIGKILL)
+                killed.append(n_done)
+
+        out = tmp_path / "cluster.jsonl"
+        st.control_study(8, out=out, executor="ray", ray_address=f"127.0.0.1:{port}", chunk_size=1,
+                         max_retries=5, progress=on_row, **SHORT)
+        assert killed == [1]
+        assert sum(n["Alive"] for n in ray.nodes()) == 1  # the node really died during the study
+        assert sorted(_raw_cases(out)) == list(range(8))
+        assert _strip(_rows(out)) == reference
+    finally:
+        ray.shutdown()
+        if worker is not None:
+            _kill_node(worker, signal.SIGKILL)
+        _kill_node(head, signal.SIGTERM)
+
+
+# --------------------------------------------------------------------------
+# the driver killed or interrupted; the CLI
+# --------------------------------------------------------------------------
+
+SHORT_CLI = ["--t0", "0.02", "--horizon", "0.06", "--hold", "0.02", "--no-progress"]
+
+
+def _cli(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "aerobat_mj.cli", "study", "control", *args, *SHORT_CLI],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def _wait_rows(path: Path, n: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 60
+    while not (path.exists() and len(path.read_bytes().split(b"\n")) - 2 >= n):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no progress in 60 s"
+        time.sleep(0.05)
+
+
+def test_resume_after_sigkill_of_the_driver(tmp_path, reference):
+    out = tmp_path / "k.jsonl"
+    proc = _cli("--cases", "8", "--workers", "1", "--out", str(out))
+    _wait_rows(out, 2, proc)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    with open(out, "ab") as fh:
+        fh.write(b'{"case": 99, "tor')  # as if killed inside a write
+    first = _raw_cases(out)[:-1] if not out.read_bytes().endswith(b"\n") else _raw_cases(out)
+    assert 2 <= len(first) < 8
+    st.control_study(8, out=out, executor="local", workers=2, chunk_size=2, resume=True, **SHORT)
+    cases = _raw_cases(out)
+    assert cases[:len(first)] == first and sorted(cases) == list(range(8))
+    assert _strip(_rows(out)) == reference
+
+
+def test_ctrl_c_leaves_a_valid_file(tmp_path):
+    out = tmp_path / "c.jsonl"
+    proc = _cli("--cases", "40", "--workers", "2", "--chunk-size", "1", "--out", str(out))
+    _wait_rows(out, 1, proc)
+    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["aerobat study: interrupted"]
+    assert out.read_bytes().endswith(b"\n")
+    cases = _raw_cases(out)
+    assert len(cases) == len(set(cases)) < 40
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--executor", "dask"], "--executor"),
+    (["--executor", "ray", "--ray-address", "nohost"], "--ray-address 'nohost'"),
+    (["--ray-address", "auto"], "--executor ray"),
+    (["--controller", "no_such_module_xyz:f"], "no_such_module_xyz"),
+    (["--controller", "attitude_typo"], "attitude_typo"),
+    (["--out", "x.json"], ".jsonl"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, needle):
+    from aerobat_mj.cli import main
+
+    try:
+        code = main(["study", "control", "--out", str(tmp_path / "e.jsonl"), *args])
+    except SystemExit as exc:  # argparse's own refusals
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and needle in err
+    assert not (tmp_path / "e.jsonl").exists()
+
+
+def test_plot_and_summary(tmp_path, reference):
+    rows = reference
+    s = st.summarise(rows)
+    assert s["perturbed_cases"] == 7 and s["failures"] == [r["case"] for r in rows if not r["success"]]
+    for tab in s["failures_by_bin"].values():  # every perturbed case lands in exactly one bin
+        assert sum(b["cases"] for b in tab) == 7
+        assert sum(b["failures"] for b in tab) == sum(not r["success"] for r in rows[1:])
+    text = st.format_summary(s)
+    assert "95 % Wilson interval" in text
+    png = st.plot_study(rows, tmp_path / "s.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["s.png"]  # no temporary left behind
