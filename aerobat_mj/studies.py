@@ -491,10 +491,10 @@ def ray_session(address: str | None, num_cpus: int | None = None) -> Iterator:
     if not ray.is_initialized():
         kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": True,
               "logging_level": "error"}
-        if address is None:
+        if address is None:  # "local": a new instance even if this machine is part of a cluster
             kw.update(num_cpus=num_cpus, object_store_memory=RAY_OBJECT_STORE_BYTES)
         try:
-            ray.init(address=address, **kw)
+            ray.init(address=address or "local", **kw)
         except ConnectionError as exc:
             raise ConnectionError(f"cannot join the Ray cluster at {address!r} ({str(exc).splitlines()[0]}); "
                                   f"check `ray status` on the head and the address") from None

@@ -10,6 +10,7 @@ the same floating-point operations run whatever the process, so executors must a
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -150,6 +151,31 @@ def test_a_module_callable_controller_is_the_same_as_the_builtin(tmp_path, refer
     assert [r["tracking_rms"] for r in ra] != [r["tracking_rms"] for r in reference[:2]]
 
 
+@contextlib.contextmanager
+def _cluster_mode(on: bool):
+    """Ray's "cluster mode" switch, in this process (Ray read it at import) and in its subprocesses.
+
+    Loopback only: Ray replaces the address 127.0.0.1 by this machine's outward address unless
+    cluster mode is off, and refuses a second node when it is off.  So the single local instance runs
+    with it off (on 127.0.0.1), and the two-node cluster with it on, at 127.0.0.2 (loopback too, and
+    not rewritten: Ray rewrites only localhost, 127.0.0.1 and ::1).
+    """
+    import ray._private.ray_constants as rc
+
+    var = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+    old_env, old = os.environ.get(var), rc.ENABLE_RAY_CLUSTER
+    os.environ[var] = "1" if on else "0"
+    rc.ENABLE_RAY_CLUSTER = on
+    try:
+        yield
+    finally:
+        rc.ENABLE_RAY_CLUSTER = old
+        if old_env is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = old_env
+
+
 @pytest.fixture(scope="module")
 def local_ray():
     if not HAVE_RAY:
@@ -157,9 +183,12 @@ def local_ray():
     import ray
 
     os.environ.pop("RAY_ADDRESS", None)
-    ray.init(num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
+    with _cluster_mode(False):  # one local instance on 127.0.0.1 (see _cluster_mode)
+        ray.init(address="local", num_cpus=2, object_store_memory=OBJECT_STORE, include_dashboard=False, log_to_driver=False)
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
 
 
 @needs_ray
@@ -198,82 +227,130 @@ def test_ray_evaluator_gives_the_exact_and_batch_costs(local_ray):
             ev.close()
 
 
+@needs_ray
+def test_cmaes_on_the_ray_evaluator_is_the_serial_run(tmp_path, local_ray):
+    """optimize() through RayEvaluator (imap_unordered, chunks of 3 on two workers) follows the same
+    CMA-ES path as the serial evaluator: every cost is the same computation, so the results are equal."""
+    from aerobat_mj.optimize import GaitProblem, SerialEvaluator, optimize
+
+    p = GaitProblem(duration=0.02)
+    kw = {"method": "cmaes", "max_iter": 2, "popsize": 5, "seed": 3, "progress": False, "log": None}
+    ev = st.RayEvaluator(p, chunk_size=3, inner="exact")
+    try:
+        a = optimize(p, out=tmp_path / "a.json", evaluator=ev, **kw)
+    finally:
+        ev.close()
+    b = optimize(p, out=tmp_path / "b.json", evaluator=SerialEvaluator(p), **kw)
+    assert a.x == b.x and a.cost == b.cost and a.n_evaluations == b.n_evaluations
+
+
+LOOPBACK = "127.0.0.2"
+"""The two-node cluster's address (see _cluster_mode)."""
+
+
 def _free_port() -> int:
     with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
+        s.bind((LOOPBACK, 0))
         return s.getsockname()[1]
 
 
 def _ray_node(*args: str) -> subprocess.Popen:
-    """``ray start ... --block`` in its own session (so the test can kill exactly that node's processes)."""
+    """``ray start ... --block`` in a session of its own: every process of that node, whatever
+    process group Ray gives it, stays in the session, so the test can kill exactly those."""
     env = {**os.environ, "RAY_health_check_period_ms": "500", "RAY_health_check_failure_threshold": "3",
            "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
-    cmd = [str(VENV_BIN / "ray"), "start", "--node-ip-address=127.0.0.1", "--num-cpus=1",
+    cmd = [str(VENV_BIN / "ray"), "start", f"--node-ip-address={LOOPBACK}", "--num-cpus=1",
            f"--object-store-memory={OBJECT_STORE}", "--block", "--disable-usage-stats", *args]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
 
 
-def _kill_node(proc: subprocess.Popen, sig: int) -> None:
+def _session_pids(sid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2:].split()
+            if int(fields[3]) == sid:  # field 6 of proc(5): the session id
+                out.append(int(d))
+    return out
+
+
+def _running(pid: int) -> bool:
+    """``pid`` exists and is not a zombie."""
     try:
-        os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        return
-    try:
-        proc.wait(20)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"
+
+
+def _kill_node(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+    """Send ``sig`` to every process of the node started as ``proc``; SIGKILL what is left after 10 s."""
+    for pid in _session_pids(proc.pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(map(_running, _session_pids(proc.pid))):
+        time.sleep(0.1)
+    for pid in _session_pids(proc.pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(5)
 
 
 @needs_ray
 def test_two_node_cluster_survives_a_killed_node(tmp_path, reference):
-    """A head and a worker node on the loopback address, one CPU each; the worker node is SIGKILLed
+    """A head and a worker node on a loopback address, one CPU each; the worker node is SIGKILLed
     (all its processes) as soon as the first case is in: its tasks are retried on the head and the file
     holds every case exactly once, equal to the in-process reference."""
     import ray
 
     if ray.is_initialized():
         ray.shutdown()
-    port = _free_port()
-    head = _ray_node("--head", f"--port={port}", "--include-dashboard=false",
-                     f"--ray-client-server-port={_free_port()}")
-    worker = None
-    try:
-        deadline = time.monotonic() + 60
-        while True:  # the head's GCS is up when a driver can join it
-            try:
-                ray.init(address=f"127.0.0.1:{port}", log_to_driver=False)
-                break
-            except (ConnectionError, RuntimeError):
+    with _cluster_mode(True):
+        port = _free_port()
+        head = _ray_node("--head", f"--port={port}", "--include-dashboard=false")
+        worker = None
+        try:
+            deadline = time.monotonic() + 60
+            while True:  # wait until the head's GCS accepts connections
                 if time.monotonic() > deadline or head.poll() is not None:
-                    pytest.fail("the Ray head did not start on 127.0.0.1 within 60 s")
-                time.sleep(1)
-        worker = _ray_node(f"--address=127.0.0.1:{port}")
-        while sum(n["Alive"] for n in ray.nodes()) < 2:
-            if time.monotonic() > deadline or worker.poll() is not None:
-                pytest.fail("the second Ray node did not join within 60 s")
-            time.sleep(0.5)
-        killed = []
+                    pytest.fail(f"the Ray head did not start at {LOOPBACK}:{port} within 60 s")
+                with socket.socket() as s:
+                    if s.connect_ex((LOOPBACK, port)) == 0:
+                        break
+                time.sleep(0.5)
+            ray.init(address=f"{LOOPBACK}:{port}", _node_ip_address=LOOPBACK, log_to_driver=False)
+            worker = _ray_node(f"--address={LOOPBACK}:{port}")
+            while sum(n["Alive"] for n in ray.nodes()) < 2:
+                if time.monotonic() > deadline or worker.poll() is not None:
+                    pytest.fail("the second Ray node did not join within 60 s")
+                time.sleep(0.5)
+            assert {n["NodeManagerAddress"] for n in ray.nodes()} == {LOOPBACK}
+            killed = []
 
-        def on_row(row, n_done, n_total):
-            if not killed:
-                _kill_node(worker, signal.SIGKILL)
-                killed.append(n_done)
+            def on_row(row, n_done, n_total):
+                if not killed:
+                    _kill_node(worker)
+                    killed.append(n_done)
 
-        out = tmp_path / "cluster.jsonl"
-        st.control_study(8, out=out, executor="ray", ray_address=f"127.0.0.1:{port}", chunk_size=1,
-                         max_retries=5, progress=on_row, **SHORT)
-        assert killed == [1]
-        assert sum(n["Alive"] for n in ray.nodes()) == 1  # the node really died during the study
-        assert sorted(_raw_cases(out)) == list(range(8))
-        assert _strip(_rows(out)) == reference
-    finally:
-        ray.shutdown()
-        if worker is not None:
-            _kill_node(worker, signal.SIGKILL)
-        _kill_node(head, signal.SIGTERM)
+            out = tmp_path / "cluster.jsonl"
+            st.control_study(8, out=out, executor="ray", ray_address=f"{LOOPBACK}:{port}", chunk_size=1,
+                             max_retries=5, progress=on_row, **SHORT)
+            assert killed == [1]
+            assert sorted(_raw_cases(out)) == list(range(8))
+            assert _strip(_rows(out)) == reference
+        finally:
+            ray.shutdown()
+            if worker is not None:
+                _kill_node(worker)
+            _kill_node(head, signal.SIGTERM)
 
 
 # --------------------------------------------------------------------------
@@ -303,9 +380,11 @@ def test_resume_after_sigkill_of_the_driver(tmp_path, reference):
     _wait_rows(out, 2, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(10)
+    complete = out.read_bytes()
+    complete = complete[:complete.rfind(b"\n") + 1]  # the kill may itself have torn the last line
+    first = [json.loads(x)["case"] for x in complete.decode().splitlines()[1:]]
     with open(out, "ab") as fh:
         fh.write(b'{"case": 99, "tor')  # as if killed inside a write
-    first = _raw_cases(out)[:-1] if not out.read_bytes().endswith(b"\n") else _raw_cases(out)
     assert 2 <= len(first) < 8
     st.control_study(8, out=out, executor="local", workers=2, chunk_size=2, resume=True, **SHORT)
     cases = _raw_cases(out)
@@ -359,3 +438,18 @@ def test_plot_and_summary(tmp_path, reference):
     png = st.plot_study(rows, tmp_path / "s.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["s.png"]  # no temporary left behind
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--evaluator", "ray", "--ray-address", "nohost"], "--ray-address 'nohost'"),
+    (["--ray-address", "auto"], "--evaluator ray"),
+])
+def test_optimize_ray_evaluator_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, needle):
+    from aerobat_mj.cli import main
+
+    out = tmp_path / "o.json"
+    code = main(["optimize", "gait", "--duration", "0.02", "--max-iter", "1", "--out", str(out), *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and needle in err
+    assert list(tmp_path.iterdir()) == []

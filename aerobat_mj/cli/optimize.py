@@ -20,6 +20,13 @@ def _evaluator(args, problem):
         from ..optimize import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
 
         return BatchEvaluator(problem, nthread=args.workers)
+    if args.evaluator == "ray":
+        from ..studies import RayEvaluator, check_ray_address  # lazy: Ray and the engine
+
+        check_ray_address(args.ray_address)
+        return RayEvaluator(problem, address=args.ray_address, num_cpus=args.workers)
+    if args.ray_address is not None:
+        raise ValueError("--ray-address needs --evaluator ray")
     return None  # process pool over the exact simulator
 
 
@@ -121,10 +128,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-iter", type=int, default=40,
                    help="optimiser iterations: CMA-ES generations or trust-constr iterations")
     s.add_argument("--workers", type=int, default=None, help="processes / threads (default: all cores)")
-    s.add_argument("--evaluator", choices=["exact", "batch"], default="exact",
+    s.add_argument("--evaluator", choices=["exact", "batch", "ray"], default="exact",
                    help="exact: one simulation per evaluation in a process pool; batch: each population at "
                         "once on MuJoCo's native engine (the exact constraint with RK4 where the native "
-                        "plugins are built, else PD servos on mujoco.batch)")
+                        "plugins are built, else PD servos on mujoco.batch); ray: each population in chunks "
+                        "on Ray, one exact batch per chunk (docs/SCALING.md)")
+    s.add_argument("--ray-address", default=None,
+                   help="with --evaluator ray: 'auto' or HOST:PORT joins that cluster (default: start a local Ray)")
     s.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
     s.add_argument("--sigma", type=float, default=0.1, help="CMA-ES initial step, fraction of the bounds")
     s.add_argument("--seed", type=int, default=1, help="CMA-ES random seed (the run is deterministic given it)")
