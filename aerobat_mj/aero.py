@@ -427,6 +427,7 @@ class AeroForce:
         self._kernel = _fast_kernel() if fast else None
         self._paper = aero_model == "paper"
         self._ids32 = self.body_ids.astype(np.int64)
+        self._scratch = np.zeros((model.nbody, 6))  # measure()'s throw-away xfrc rows
         # The compiled kernel indexes xmat/xpos/xipos/cvel/subtree_com/xfrc_applied by these fixed
         # ids with no bounds check: prove them in range once, and guard every call by identity.
         _check_body_ids(model, self.body_ids, self.root)
@@ -488,7 +489,7 @@ class AeroForce:
         (2, 3): world frame, N and N·m about the elbows.
         """
         if self._kernel is not None:
-            if getattr(self, "_scratch", None) is None or self._scratch.shape[0] != data.xfrc_applied.shape[0]:
+            if self._scratch.shape != data.xfrc_applied.shape:
                 self._scratch = np.zeros_like(data.xfrc_applied)
             self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
                          self.root, self.wind, self.r, self.c, self.q, self._paper,

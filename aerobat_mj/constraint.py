@@ -357,7 +357,7 @@ def gait_state(target) -> np.ndarray | None:
         return None
     s[0:11] = base.k1
     s[11] = base.frequency_hz
-    s[13], s[14] = 1.0724, 0.2
+    s[13], s[14] = PerchingOffset.t0, PerchingOffset.T  # unused while perching is off
     s[19] = -1.0
     if off is not None:
         s[12] = 1.0

@@ -12,6 +12,7 @@ m/s (world frame) and rad/s (body frame, ω_B^B).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +20,9 @@ import mujoco
 import numpy as np
 
 from . import native
+from .aero import DEFAULT_N_STRIPS
 from .gait import JOINT_ORDER
+from .params import PAPER, PAPER_K1_DEG, PAPER_K2
 
 native.register()  # MuJoCo is loaded: the native plugins must be registered before any model loads
 
@@ -82,9 +85,10 @@ def _aero_config(aero_model: str, n_strips: int, wind, chord: float, span: float
     return "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in rows)
 
 
-def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady", n_strips: int = 16,
-                   wind=(-2.0, 0.0, 0.0), chord: float = 0.15, span: float = 0.15,
-                   density: float = 1.0) -> str:
+def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady",
+                   n_strips: int = DEFAULT_N_STRIPS, wind=tuple(PAPER.wind), chord: float = PAPER.wing_chord,
+                   span: float = PAPER.wing_span,
+                   density: float = PAPER.air_density) -> str:
     """The MJCF text of ``aerobat_aero.xml``: ``plain`` (default: the bundled ``aerobat.xml``) with
     the ``aerobat.strip_aero`` plugin declared and attached to both wing bodies.
 
@@ -151,8 +155,6 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     ``air=False`` leaves the aerodynamics out.  The committed ``models/aerobat_flight.xml`` is this on
     defaults.  Integrator: RK4 at 0.2 ms (the converged reference of docs/REPRODUCTION.md).
     """
-    from .params import PAPER_K1_DEG, PAPER_K2
-
     k1 = PAPER_K1_DEG if k1_deg is None else k1_deg
     d = PAPER_K2[1] if d_deg is None else d_deg
     if air:
@@ -197,8 +199,6 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     text = text.replace("  </sensor>", "    <!-- the constraint torques λ, N·m, paper order -->\n" + lam + "\n  </sensor>", 1)
     text = text.replace('<option timestep="0.0002" integrator="implicitfast"', '<option timestep="0.0002" integrator="RK4"', 1)
     # Table I's hinges are undamped: the plain file keeps its soft servos' damping on the joints
-    import re
-
     text = re.sub(r'(<joint axis="[^"]*") damping="[^"]*"', r"\1", text)
     text = re.sub(r'(<key name="[^"]*" qpos="[^"]*") ctrl="[^"]*"', r"\1", text)
     return text.replace('<mujoco model="aerobat with air">', '<mujoco model="aerobat in flight">', 1)
@@ -245,8 +245,9 @@ def aero_instance(model: mujoco.MjModel) -> int:
     return -1
 
 
-def load_aero_model(*, aero_model: str = "quasi-steady", n_strips: int = 16, wind=(-2.0, 0.0, 0.0),
-                    chord: float = 0.15, span: float = 0.15, density: float = 1.0) -> mujoco.MjModel:
+def load_aero_model(*, aero_model: str = "quasi-steady", n_strips: int = DEFAULT_N_STRIPS,
+                    wind=tuple(PAPER.wind), chord: float = PAPER.wing_chord, span: float = PAPER.wing_span,
+                    density: float = PAPER.air_density) -> mujoco.MjModel:
     """The bundled robot with the native aerodynamics plugin, configured as given.
 
     Raises:
