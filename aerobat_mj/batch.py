@@ -1,8 +1,20 @@
-"""``simulate_batch()``: many PD-mode rollouts at once, on :class:`mujoco.batch.Batch`.
+"""``simulate_batch()``: many rollouts at once, natively where the plugins serve them.
 
 Units: s, m, rad, N, N·m, kg·m²/s (see :mod:`aerobat_mj.params`).
 
-Every member of a batch follows exactly the scheme of
+The native engine (the default wherever the plugins are built) runs every member in one
+``mujoco.rollout`` of the flight model (:func:`aerobat_mj.engine.run_native`): the gait
+plugin's exact constraint (``constraint="exact"``), or its servo law (``constraint="pd"``
+with implicitfast or implicit: position servos on the gait, the command taken at mid-step,
+the servos' damping as joint damping), the air in the aero plugin, and no Python inside a
+chunk of steps.  ``simulate()`` runs the same function as a batch of one, so a member
+equals its single run bit for bit by construction.
+
+The Python PD loop below (``backend="python"``, and whatever the native engine cannot
+serve: per-member models, Euler or RK4, arbitrary callable gaits) is the readable
+reference; it agrees with the native servo law to round-off (tests/test_engine.py).
+
+In the Python PD loop every member follows exactly the scheme of
 ``aerobat_mj.sim.simulate(gait, constraint="pd", aero_update="step", ...)``:
 same model preparation (:func:`aerobat_mj.sim.prepare_model`: timestep,
 integrator, servo gains from :func:`aerobat_mj.constraint.pd_gains`), same
@@ -40,7 +52,7 @@ members run on unaffected.
 The loop is :func:`aerobat_mj.engine.run_pd` (this module validates the
 arguments, defines the costs and assembles the result; :class:`BatchResult`,
 :class:`BatchDiverged` and :class:`GaitStack` are the engine's, named here too).
-``constraint="exact"`` runs :func:`aerobat_mj.engine.run_exact` instead (one
+``constraint="exact"`` runs :func:`aerobat_mj.engine.run_native` instead (one
 ``mujoco.rollout`` of the flight model for all members, the function
 ``simulate()`` runs as a batch of one), and ``aero_update="stage"`` puts PD
 mode's air in the native aero plugin (evaluated at every stage) instead of the
@@ -66,6 +78,7 @@ from . import native
 from .constraint import DEFAULT_BANDWIDTH_HZ, gait_state
 from .engine import (  # noqa: F401 - the PD engine's pieces keep their historical names here
     EXACT_CHUNK_STEPS,
+    NATIVE_PD_INTEGRATORS,
     BatchDiverged,
     BatchResult,
     GaitStack,
@@ -81,7 +94,7 @@ from .engine import (  # noqa: F401 - the PD engine's pieces keep their historic
     initial_state,
     make_trajectory,
     prepare_model,
-    run_exact,
+    run_native,
     run_pd,
 )
 from .gait import FlappingGait, RollTarget, RollTargets
@@ -278,7 +291,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
                    failed_cost: float = math.nan, persistent: bool = True,
                    progress: bool | Callable[[float], None] = False,
                    allow_unvalidated_timestep: bool = False, constraint: str = "pd",
-                   aero_update: str = "step") -> BatchResult:
+                   aero_update: str = "step", backend: str | None = None) -> BatchResult:
     """Simulate one Aerobat per gait in PD mode, all at once, and return a :class:`BatchResult`.
 
     Each member equals ``simulate(gait, duration, constraint="pd",
@@ -326,7 +339,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
             :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP` (PD mode) with a
             ``UserWarning`` instead of refusing it.
         constraint: ``"pd"`` (default: the servos) or ``"exact"`` (the native
-            constraint for every member; see :func:`aerobat_mj.engine.run_exact`).
+            constraint for every member; see :func:`aerobat_mj.engine.run_native`).
         aero_update: PD mode's air.  ``"step"`` (default, the results every
             existing study used): the kernel's wrench from the state at the start
             of each step, written to ``xfrc_applied`` and held over the step (a
@@ -336,7 +349,22 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
             wind as plugin state (each member equals ``simulate(constraint="pd")``
             on the plugin); ``model``/``models`` must then carry the plugin
             (models/aerobat_aero.xml) or be omitted.  The two differ by the hold's
-            first-order error, so they are never silently swapped.
+            first-order error, so they are never silently swapped.  With one
+            stage per step (implicitfast, implicit) the two are the same physics.
+        backend: ``"native"``, ``"python"`` or None (native wherever it can
+            serve the batch).  Native PD mode is the gait plugin's servo law
+            (:func:`aerobat_mj.engine.native_servo_model`) stepped by the same
+            ``mujoco.rollout`` engine as the exact constraint: the gait, the
+            servo command (the gait at mid-step, as in the Python loop) and the
+            air all inside MuJoCo, and the divergence guard on every member.  It
+            serves the bundled model (no ``model``/``models``), expressible gaits
+            (FlappingGait, PerchingGait, ClosedLoopTarget) and the integrators of
+            :data:`aerobat_mj.engine.NATIVE_PD_INTEGRATORS`; ``aero_kernel`` and
+            ``persistent`` do not apply to it.  Everything else, or
+            ``backend="python"``, runs the Python PD loop
+            (:func:`aerobat_mj.engine.run_pd`, servo commands from numpy every
+            step), which agrees with the native one to round-off
+            (tests/test_engine.py).
 
     Returns:
         A :class:`BatchResult`; failed members are listed in ``result.failed``
@@ -361,8 +389,14 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
                                      allow_unvalidated_timestep=allow_unvalidated_timestep)
     if constraint != "pd":
         raise ValueError(f"constraint must be 'pd' or 'exact', got {constraint!r}")
+    if backend not in (None, "native", "python"):
+        raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
     cfg = SimConfig.make(float(durations.max()), "pd", aero, winds[0], timestep, integrator, n_strips,
                          aero_update, bandwidth_hz, allow_unvalidated_timestep)
+    if _native_pd_possible(backend, gl, cfg, model, models):
+        return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread,
+                                      returns=returns, cost_fn=cost_fn, cost_weights=cost_weights,
+                                      failed_cost=failed_cost, progress=progress)
     if returns not in ("trajectories", "costs"):
         raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
     if cost_fn is not None and not callable(cost_fn):
@@ -388,13 +422,34 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
 # The optimisers' evaluator
 # ----------------------------------------------------------------------------
 
+def _native_pd_possible(backend: str | None, gl: list, cfg: SimConfig, model, models) -> bool:
+    """Whether a PD batch runs natively (the servo law); ``backend="native"`` refuses what it cannot serve."""
+    if backend == "python":
+        return False
+    why = None
+    if model is not None or models is not None:
+        why = "per-member or given models (model=, models=) run on the Python PD loop"
+    elif cfg.integrator not in NATIVE_PD_INTEGRATORS:
+        why = f"integrator {cfg.integrator!r} runs on the Python PD loop (native: {NATIVE_PD_INTEGRATORS})"
+    elif any(gait_state(g) is None for g in gl):
+        why = "a gait that is not a FlappingGait, PerchingGait or ClosedLoopTarget runs on the Python PD loop"
+    elif not native.available():
+        if backend == "native":
+            native.require()
+        return False
+    if why is not None:
+        if backend == "native":
+            raise ValueError(f"backend='native': {why}; pass backend='python' or None")
+        return False
+    return True
+
+
 def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, initial, n_strips, model, models,
                           nthread, returns, cost_fn, cost_weights, failed_cost, progress,
                           allow_unvalidated_timestep) -> BatchResult:
-    """The exact constraint for every member, natively: :func:`aerobat_mj.engine.run_exact`, the
+    """The exact constraint for every member, natively: :func:`aerobat_mj.engine.run_native`, the
     function ``simulate(gait, constraint="exact")`` runs as a batch of one, so each member equals
     its single run bit for bit by construction."""
-    nsim = len(gl)
     if model is not None or models is not None:
         raise ValueError("constraint='exact' in the batch runs the bundled model (its plugins carry the "
                          "physics); per-member models are for constraint='pd'")
@@ -403,6 +458,18 @@ def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, i
         raise ValueError(f"constraint='exact': members {bad[:5]} are not FlappingGait, PerchingGait or "
                          "ClosedLoopTarget gaits, which the native constraint cannot express; use simulate() "
                          "with backend='python' for them")
+    cfg = SimConfig.make(float(durations.max()), "exact", aero, winds[0], timestep, integrator, n_strips,
+                         "stage", DEFAULT_BANDWIDTH_HZ, allow_unvalidated_timestep)
+    return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread, returns=returns,
+                                  cost_fn=cost_fn, cost_weights=cost_weights, failed_cost=failed_cost,
+                                  progress=progress)
+
+
+def _simulate_batch_native(gl, durations, winds, cfg: SimConfig, *, initial, nthread, returns, cost_fn,
+                           cost_weights, failed_cost, progress) -> BatchResult:
+    """Every member on the native engine (:func:`aerobat_mj.engine.run_native`, exact or PD by
+    ``cfg.constraint``), the function ``simulate()`` runs as a batch of one."""
+    nsim = len(gl)
     if returns not in ("trajectories", "costs"):
         raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
     if cost_fn is not None and not callable(cost_fn):
@@ -412,12 +479,10 @@ def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, i
         raise ValueError(f"cost_weights must be 4 finite numbers (Q diagonal), got {cost_weights!r}")
     if progress is not None and not isinstance(progress, bool) and not callable(progress):
         raise ValueError(f"progress must be a bool or a callable, got {progress!r}")
-    cfg = SimConfig.make(float(durations.max()), "exact", aero, winds[0], timestep, integrator, n_strips,
-                         "stage", DEFAULT_BANDWIDTH_HZ, allow_unvalidated_timestep)
     inits = _check_initial(initial, nsim)
     nth = _nthread(nthread, nsim)
     n_steps = int(np.rint(durations / cfg.timestep).astype(int).max())
-    bar = tqdm(total=n_steps, unit="step", desc=f"exact batch of {nsim}") if progress is True else None
+    bar = tqdm(total=n_steps, unit="step", desc=f"{cfg.constraint} batch of {nsim}") if progress is True else None
     if bar is not None:
         report = lambda done, k: bar.update(k)  # noqa: E731
     elif callable(progress):
@@ -425,7 +490,7 @@ def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, i
     else:
         report = None
     try:
-        run = run_exact(cfg, gl, durations, winds, inits, nthread=nth, keep=returns == "trajectories",
+        run = run_native(cfg, gl, durations, winds, inits, nthread=nth, keep=returns == "trajectories",
                         cost_weights=Q, cost_fn=cost_fn, progress=report, hint=divergence_hint(cfg))
     finally:
         if bar is not None:
@@ -437,9 +502,12 @@ def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, i
         costs[j] = failed_cost
         if user is not None:
             user[j] = failed_cost
-    meta = {"constraint": "exact", "backend": "native", "aero": cfg.aero, "timestep": cfg.timestep,
+    meta = {"constraint": cfg.constraint, "backend": "native", "aero": cfg.aero, "timestep": cfg.timestep,
             "integrator": cfg.integrator, "n_strips": cfg.n_strips, "nthread": nth, "nsim": nsim,
             "timestep_validated": cfg.timestep_validated, "mujoco": mujoco.__version__}
+    if cfg.constraint == "pd":
+        meta.update(aero_update=cfg.aero_update, bandwidth_hz=cfg.bandwidth_hz,
+                    aero_backend="plugin" if cfg.aero else "none")
     trajs = None
     if returns == "trajectories":
         trajs = [run.trajectory(j, nthread=nth, nsim=nsim, member=j) for j in range(nsim)]

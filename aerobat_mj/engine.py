@@ -5,16 +5,19 @@ Units: s, m, rad, N, N·m, kg·m²/s (see :mod:`aerobat_mj.params`).
 Every simulation of the package runs through this module:
 
 * :func:`aerobat_mj.sim.simulate` on the native backend is a batch of one of
-  :func:`run_exact`, the same function that
-  ``aerobat_mj.batch.simulate_batch(constraint="exact")`` runs, so a member of
-  the batch equals its single run bit for bit by construction;
+  :func:`run_native`, the same function that
+  ``aerobat_mj.batch.simulate_batch`` runs natively, so a member of the batch
+  equals its single run bit for bit by construction.  Exact or PD is a choice
+  of model variant (:func:`native_variant`): the gait plugin's exact λ, or its
+  servo law (PD mode, :data:`NATIVE_PD_INTEGRATORS`);
 * the Python reference loop (``simulate(backend="python")``, an arbitrary
   callable gait) and the controlled runs
   (:func:`aerobat_mj.control.simulate_controlled`, the controller called only
   at its control rate between engine steps) are one loop, :func:`run_python`;
-* the PD batch (:func:`aerobat_mj.batch.simulate_batch`) steps
-  ``mujoco.batch``;
-* all of them take their model variants from here (:func:`exact_variant`,
+* the Python PD batch (``simulate_batch(..., backend="python")``: per-member
+  models, the numpy/numba air kernels, PD with Euler or RK4) steps
+  ``mujoco.batch`` with the servo commands set from numpy, :func:`run_pd`;
+* all of them take their model variants from here (:func:`native_variant`,
   :func:`prepare_model`, :func:`aero_base_model`), start from
   :func:`initial_state`, and assemble their records with the one
   :func:`make_trajectory` and the one :func:`meta_record`.
@@ -53,7 +56,15 @@ from .constraint import (
     set_pd_gains,
 )
 from .gait import JOINT_ORDER, FlappingGait, GaitPopulation, PerchingGait
-from .model import AerobatIndex, aero_instance, flight_model_xml, gait_instance, load_aero_model, load_model
+from .model import (
+    SERVO_STATE_OFFSET,
+    AerobatIndex,
+    aero_instance,
+    flight_model_xml,
+    gait_instance,
+    load_aero_model,
+    load_model,
+)
 from .momentum import momentum_matrices, spatial_momentum
 from .params import PAPER
 from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
@@ -538,17 +549,53 @@ class Failure:
         return SimulationDiverged(self.message, self.time)
 
 
-def exact_variant(cfg: SimConfig) -> mujoco.MjModel:
-    """A private copy of the native flight model (constraint plugin, and the aero plugin unless
-    ``cfg.aero`` is None) with ``cfg``'s timestep (s) and integrator."""
-    m = copy.copy(native_exact_model(cfg.aero, cfg.n_strips))
+@functools.lru_cache(maxsize=16)
+def native_servo_model(aero_model: str | None, n_strips: int, bandwidth_hz: float) -> mujoco.MjModel:
+    """The flight model whose gait plugin runs its servo law: PD mode natively.  The gains are
+    :func:`aerobat_mj.constraint.pd_gains` at ``bandwidth_hz`` (Hz) of the same robot, the gains
+    ``simulate(constraint="pd")`` sets on the bundled servos; compiled once, callers copy it."""
+    native.require()
+    kp, kv, inertia = pd_gains(native_exact_model(aero_model, n_strips), bandwidth_hz=bandwidth_hz)
+    air = {} if aero_model is None else {"aero_model": aero_model, "n_strips": n_strips}
+    xml = flight_model_xml(air=aero_model is not None, law="servo", servo_kp=kp, servo_kv=kv,
+                           servo_inertia=inertia, **air)
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+NATIVE_PD_INTEGRATORS = ("implicitfast", "implicit")
+"""The integrators of native PD mode: one stage per step, so the servo law's command (the gait at
+t + h/2) is exactly the Python loop's zero-order hold at mid-step, and the air evaluated at the
+stage is the air held over the step (``aero_update`` "stage" and "step" coincide); the servos'
+damping, as joint damping, is implicit in both as a position actuator's kv is.  PD mode is
+validated only for these two (:data:`MAX_VALIDATED_TIMESTEP`)."""
+
+
+def native_variant(cfg: SimConfig) -> mujoco.MjModel:
+    """A private copy of the native flight model for ``cfg``: the exact constraint
+    (``cfg.constraint == "exact"``) or the servo law (``"pd"``), with the aero plugin unless
+    ``cfg.aero`` is None, and ``cfg``'s timestep (s) and integrator."""
+    if cfg.constraint == "pd":
+        m = copy.copy(native_servo_model(cfg.aero, cfg.n_strips, float(cfg.bandwidth_hz)))
+    else:
+        m = copy.copy(native_exact_model(cfg.aero, cfg.n_strips))
     m.opt.timestep = cfg.timestep
     m.opt.integrator = INTEGRATORS[cfg.integrator]
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     return m
 
 
+exact_variant = native_variant  # its historical name
+
+
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def plugin_state_offset(m: mujoco.MjModel) -> int:
+    """Where ``plugin_state`` starts in a full physics state of ``m`` (after time, qpos, qvel, act
+    and history)."""
+    S = mujoco.mjtState
+    return int(mujoco.mj_stateSize(m, S.mjSTATE_TIME | S.mjSTATE_QPOS | S.mjSTATE_QVEL | S.mjSTATE_ACT
+                                   | S.mjSTATE_HISTORY))
 
 
 def exact_initial_states(m: mujoco.MjModel, gaits: Sequence, winds: np.ndarray, inits: Sequence,
@@ -560,6 +607,7 @@ def exact_initial_states(m: mujoco.MjModel, gaits: Sequence, winds: np.ndarray, 
     gadr = m.plugin_stateadr[gait_instance(m)]
     aadr = m.plugin_stateadr[aero_instance(m)] if aero else None
     x0 = np.empty((len(gaits), mujoco.mj_stateSize(m, _FULL)))
+    cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # members sharing a gait and start
     for k, g in enumerate(gaits):
         st = gait_state(g)
         if st is None:
@@ -570,7 +618,10 @@ def exact_initial_states(m: mujoco.MjModel, gaits: Sequence, winds: np.ndarray, 
         d.plugin_state[gadr:gadr + GAIT_STATE_SIZE] = st
         if aadr is not None:
             d.plugin_state[aadr:aadr + 3] = winds[k]
-        d.qpos[:], d.qvel[:] = initial_state(m, g, inits[k])
+        key = (id(g), id(inits[k]))
+        if key not in cache:
+            cache[key] = initial_state(m, g, inits[k])
+        d.qpos[:], d.qvel[:] = cache[key]
         mujoco.mj_getState(m, d, x0[k], _FULL)
     return x0
 
@@ -613,7 +664,11 @@ def trajectory_from_records(m: mujoco.MjModel, state: np.ndarray, sens: np.ndarr
         af, at = w[:, :, 0:3].copy(), w[:, :, 3:6].copy()
     else:
         af = at = np.zeros((n, 2, 3))
-    torque = np.column_stack([sens[:, sl[f"lambda_{j}"]][:, 0] for j in JOINT_ORDER])
+    if f"lambda_{JOINT_ORDER[0]}" in sl:
+        torque = np.column_stack([sens[:, sl[f"lambda_{j}"]][:, 0] for j in JOINT_ORDER])
+    else:  # the servo law: its sensors hold kp·(u − θ); the damping −kv·θ̇ is the hinges' joint damping
+        kv = m.dof_damping[ix.dof_adr]
+        torque = np.column_stack([sens[:, sl[f"servo_{j}"]][:, 0] for j in JOINT_ORDER]) - kv * ix.joint_rates(qv)
     return make_trajectory(ix, tt, qp, qv, np.asarray(gait(tt)[0]), sens[:, sl["angular_momentum"]].copy(),
                            sens[:, sl["com_pos"]].copy(), sens[:, sl["com_vel"]].copy(), torque, af, at, meta)
 
@@ -647,7 +702,12 @@ def meta_record(gait, cfg: SimConfig, initial, wall0: float, *, duration: float 
 # ----------------------------------------------------------------------------
 
 EXACT_CHUNK_STEPS = 500
-"""Steps per rollout call of the exact engine in a batch (bounds its per-sample memory in costs mode)."""
+"""The fewest steps per rollout call of the native engine in a batch (its historical fixed chunk)."""
+
+CHUNK_BYTES = 32 * 2**20
+"""The per-sample output one rollout call of the native engine may hold (states and sensors of all
+members), bytes: chunks are as long as this allows, at least :data:`EXACT_CHUNK_STEPS` steps; it
+bounds the memory of a costs-mode batch and amortises the checks between chunks."""
 
 
 @dataclass(eq=False)
@@ -687,9 +747,16 @@ class ExactRun:
         """Member k's :class:`Trajectory` (to its last valid sample), with ``extra`` in its meta."""
         n = int(min(self.good[k], self.steps[k] + 1))
         g = self.guards[k]
+        pd = self.cfg.constraint == "pd"
         meta = meta_record(self.gaits[k], self.cfg, self.inits[k], self.wall0, duration=self.durations[k],
                            wind=self.winds[k], backend="native",
-                           aero_backend="plugin" if self.cfg.aero else "none", constraint_backend="plugin")
+                           aero_backend="plugin" if self.cfg.aero else "none",
+                           constraint_backend="servo plugin" if pd else "plugin")
+        if pd:  # the servo gains: kp from the plugin state, kv the hinges' joint damping
+            adr = int(self.model.plugin_stateadr[gait_instance(self.model)]) + SERVO_STATE_OFFSET
+            kp = self.state[k, 0, plugin_state_offset(self.model) + adr:][:8]
+            meta["pd"] = {"bandwidth_hz": self.cfg.bandwidth_hz, "kp": kp.tolist(),
+                          "kv": self.model.dof_damping[AerobatIndex(self.model).dof_adr].tolist()}
         if g is not None:
             meta["divergence_guard"] = {"speed_limit_m_s": g.speed_limit, "peak_ratios": dict(g.peaks)}
         if k in self.failures:
@@ -698,12 +765,13 @@ class ExactRun:
         return trajectory_from_records(self.model, self.state[k, :n], self.sens[k, :n], self.gaits[k], meta)
 
 
-def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence, *, nthread: int = 0,
+def run_native(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence, *, nthread: int = 0,
               keep: bool = True, cost_weights=None, cost_fn: Callable | None = None,
-              progress: Callable[[int, float], None] | None = None, chunk_steps: int = EXACT_CHUNK_STEPS,
+              progress: Callable[[int, float], None] | None = None, chunk_steps: int | None = None,
               hint: str = "") -> ExactRun:
-    """Run every member with the exact constraint natively: ``mujoco.rollout`` of the flight model,
-    whose per-member gait and wind are plugin state; no Python inside a chunk of steps.
+    """Run every member natively: ``mujoco.rollout`` of the flight model (:func:`native_variant`:
+    the exact constraint, or for ``cfg.constraint == "pd"`` the gait plugin's servo law), whose
+    per-member gait and wind are plugin state; no Python inside a chunk of steps.
 
     Sample i of a member is its state before step i and the sensors of that state (the rollout's
     first forward of the step); the last sample's sensors take one ``mj_forward``.  Between chunks
@@ -719,11 +787,15 @@ def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence
         nthread: rollout threads (0: the calling thread).
         keep: record every state and its sensors (else costs only).
         progress: called with (steps done, steps in the chunk) after each chunk.
-        chunk_steps: steps per rollout call (results do not depend on it).
+        chunk_steps: steps per rollout call (results do not depend on it); default: as many as
+            :data:`CHUNK_BYTES` allows, at least :data:`EXACT_CHUNK_STEPS`.
         hint: the fix appended to failure messages.
     """
     wall0 = _time.perf_counter()
-    m = exact_variant(cfg)
+    if cfg.constraint == "pd" and cfg.integrator not in NATIVE_PD_INTEGRATORS:
+        raise ValueError(f"native PD mode runs {NATIVE_PD_INTEGRATORS}, not {cfg.integrator!r}: "
+                         "use the Python path (backend='python') for it")
+    m = native_variant(cfg)
     gl = list(gaits)
     nsim = len(gl)
     winds = np.asarray(winds, dtype=float).reshape(nsim, 3)
@@ -753,13 +825,24 @@ def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence
 
     def scan(block: np.ndarray, bsens: np.ndarray, first: int) -> None:
         k = block.shape[1]
+        # per sample: a finite state whose time advanced (mujoco.rollout ends a member at an unstable
+        # step, e.g. a huge qacc, and repeats its last state: the first sample whose time does not advance)
+        fin_all = np.isfinite(block[:, :, :1 + nq + nv]).all(axis=2)  # time, qpos, qvel (the rest is constant)
+        tt_all = block[:, :, 0]
+        prev_all = np.concatenate([(last_t if first > 0 else np.full(nsim, -np.inf))[:, None], tt_all[:, :-1]],
+                                  axis=1)
+        adv_all = tt_all > prev_all
         for j in range(nsim):
             n_in = min(k, int(steps[j]) - first + 1)  # this block's samples within member j's run
             if j in failures or n_in <= 0:
                 continue
             S, E = block[j, :n_in], bsens[j, :n_in]
-            fin = np.isfinite(S).all(axis=1)
+            fin = fin_all[j, :n_in]
             n_fin = n_in if fin.all() else int(np.argmin(fin))
+            adv = adv_all[j, :n_fin]
+            n_run = n_fin if adv.all() else int(np.argmin(adv))
+            stalled = n_run < n_fin
+            n_fin = n_run
             if guards[j] is None:
                 guards[j] = DivergenceGuard(gl[j], E[0, cp], E[0, cv], winds[j], gravity, t0=float(S[0, 0]),
                                             hint=hint)
@@ -770,6 +853,11 @@ def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence
                 i = int(ci[hit[0]])
                 failures[j] = Failure(float(S[i, 0]), hit[1])
                 good[j] = first + i
+            elif stalled:
+                tb = float(S[n_fin - 1, 0] if n_fin > 0 else last_t[j]) + dt
+                failures[j] = Failure(tb, f"simulation diverged at t = {tb:.6f} s (MuJoCo stopped the run: an "
+                                          f"unstable step, NaN/inf or huge acceleration); {hint}")
+                good[j] = first + n_fin
             elif n_fin < n_in:
                 tb = float(S[n_fin, 0])
                 if not math.isfinite(tb):
@@ -794,17 +882,27 @@ def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence
                                          bsens[:, i, am]), dtype=float)
                 user[:] += np.where(use[:, i], val, 0.0)
 
+    if chunk_steps is None:
+        per_step = nsim * (nstate + m.nsensordata) * 8
+        chunk_steps = max(EXACT_CHUNK_STEPS, CHUNK_BYTES // max(1, per_step))
     datas = [mujoco.MjData(m) for _ in range(max(1, nthread))]
     roll = mujoco.rollout.Rollout(nthread=nthread)
     cur = x0.copy()
     done = 0
     try:
         with np.errstate(invalid="ignore", over="ignore"):
+            bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # outputs reused across chunks
             while done < n_steps and len(failures) < nsim:
                 k = min(chunk_steps, n_steps - done)
-                st, sd = roll.rollout(m, datas, cur, nstep=k)
+                if k not in bufs:  # the checks read time, qpos and qvel only: the rest is copied to keep it
+                    bufs[k] = (np.empty((nsim, k, nstate)), np.empty((nsim, k, m.nsensordata)),
+                               np.empty((nsim, k, nstate if keep else 1 + nq + nv)))
+                st, sd, block = bufs[k]
+                roll.rollout(m, datas, cur, nstep=k, state=st, sensordata=sd)
                 # samples done .. done+k-1 are the states before each step, whose sensors are sd
-                block = np.concatenate([cur[:, None], st[:, :-1]], axis=1)
+                ncol = block.shape[2]
+                block[:, 0] = cur[:, :ncol]
+                block[:, 1:] = st[:, :-1, :ncol]
                 scan(block, sd, done)
                 if keep:
                     state[:, done:done + k] = block
@@ -830,6 +928,9 @@ def run_exact(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequence
     return ExactRun(model=m, cfg=cfg, gaits=gl, winds=winds, inits=list(inits), durations=durations, steps=steps,
                     state=state, sens=sens, good=good, failures=failures, costs=costs, user=user, guards=guards,
                     wall0=wall0)
+
+
+run_exact = run_native  # its historical name
 
 
 # ----------------------------------------------------------------------------

@@ -140,10 +140,19 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.17g}" for v in values)
 
 
+GAIT_PLUGIN_STATE_SIZE = 40
+"""Numbers in the ``aerobat.gait_constraint`` plugin's per-simulation state: the gait (24, see
+:func:`aerobat_mj.constraint.gait_state`) and the servo law's gains (8 kp, 8 inertias)."""
+
+SERVO_STATE_OFFSET = 24
+"""Where the servo law's kp (8, N·m/rad) and feed-forward inertias (8, kg·m²) start in that state."""
+
+
 def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool = False,
                      t0: float = 1.0724, T: float = 0.2, d_deg=None, symmetry: str = "paper",
                      target: str = "closed", kp: float = 120.0, kd: float = 120.0,
-                     feedforward: bool = True, air: bool = True, **aero) -> str:
+                     feedforward: bool = True, air: bool = True, law: str = "exact",
+                     servo_kp=None, servo_kv=None, servo_inertia=None, **aero) -> str:
     """The MJCF text of ``aerobat_flight.xml``: the robot with air whose hinges follow a gait exactly.
 
     ``aerobat_aero.xml`` with its position servos replaced by the ``aerobat.gait_constraint``
@@ -154,7 +163,28 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     closed loop's kp (1/s²), kd (1/s) and feedforward; ``aero`` goes to :func:`aero_model_xml`, and
     ``air=False`` leaves the aerodynamics out.  The committed ``models/aerobat_flight.xml`` is this on
     defaults.  Integrator: RK4 at 0.2 ms (the converged reference of docs/REPRODUCTION.md).
+
+    ``law="servo"`` makes the same plugin drive the hinges as PD mode's position servos instead
+    (the native PD of :func:`aerobat_mj.engine.run_native`): ``servo_kp`` (8, N·m/rad) and
+    ``servo_inertia`` (8, kg·m², default 0) go to its config, ``servo_kv`` (8, N·m·s/rad) becomes
+    the hinges' joint damping (the servos' damping, treated implicitly), the integrator is
+    implicitfast at 0.1 ms (:data:`aerobat_mj.engine.DEFAULT_PD_TIMESTEP`) and the torque sensors
+    are named ``servo_<joint>`` (the servo's stiffness and feed-forward part; the damping part is
+    −kv·θ̇).
     """
+    if law not in ("exact", "servo"):
+        raise ValueError(f"law must be 'exact' or 'servo', got {law!r}")
+    servo = law == "servo"
+    if servo:
+        gains = {}
+        for name, v, n_ok in (("servo_kp", servo_kp, True), ("servo_kv", servo_kv, True),
+                              ("servo_inertia", np.zeros(8) if servo_inertia is None else servo_inertia, False)):
+            if v is None:
+                raise ValueError(f"law='servo' needs {name}: eight numbers, paper order (see constraint.pd_gains)")
+            a = np.asarray(v, dtype=float)
+            if a.shape != (8,) or not np.all(np.isfinite(a)) or np.any(a < 0) or (n_ok and np.any(a <= 0)):
+                raise ValueError(f"{name} must be eight finite numbers {'> 0' if n_ok else '>= 0'}, got {v!r}")
+            gains[name] = a
     k1 = PAPER_K1_DEG if k1_deg is None else k1_deg
     d = PAPER_K2[1] if d_deg is None else d_deg
     if air:
@@ -179,6 +209,11 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
               ("target", target, "open: θ̈_c = θ̈_r; closed: eq. optimization_2_constraints"),
               ("kp", f"{kp:.17g}", "closed-loop gain, 1/s^2"), ("kd", f"{kd:.17g}", "closed-loop gain, 1/s"),
               ("feedforward", "true" if feedforward else "false", "add θ̈_r in the closed loop")]
+    if servo:
+        config += [("law", "servo", "position servos on the gait (PD mode) instead of the exact λ"),
+                   ("servo_kp", _fmt(gains["servo_kp"]), "servo position gains, N·m/rad, paper order"),
+                   ("servo_inertia", _fmt(gains["servo_inertia"]),
+                    "acceleration feed-forward inertias, kg·m², paper order")]
     rows = "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in config)
     ext = ("    <!-- the paper's joint-acceleration constraint: exact λ at every integrator stage\n"
            "         (aerobat_mj/native/gait_constraint.c); its config is the reset value of the\n"
@@ -194,13 +229,25 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
         text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world "
                             "frame, left then right -->\n"
                             '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
-    lam = "\n".join(f'    <actuatorfrc name="lambda_{j}_{s}" actuator="{j}_{s}"/>'
+    prefix, what = ("servo", "the servo torques kp·(u − θ), N·m, paper order (add −kv·θ̇ for the total)") \
+        if servo else ("lambda", "the constraint torques λ, N·m, paper order")
+    lam = "\n".join(f'    <actuatorfrc name="{prefix}_{j}_{s}" actuator="{j}_{s}"/>'
                      for s in ("left", "right") for j in _JOINTS)
-    text = text.replace("  </sensor>", "    <!-- the constraint torques λ, N·m, paper order -->\n" + lam + "\n  </sensor>", 1)
-    text = text.replace('<option timestep="0.0002" integrator="implicitfast"', '<option timestep="0.0002" integrator="RK4"', 1)
+    text = text.replace("  </sensor>", f"    <!-- {what} -->\n" + lam + "\n  </sensor>", 1)
+    if not servo:
+        text = text.replace('<option timestep="0.0002" integrator="implicitfast"',
+                            '<option timestep="0.0002" integrator="RK4"', 1)
+    else:
+        text = text.replace('<option timestep="0.0002" integrator="implicitfast"',
+                            '<option timestep="0.0001" integrator="implicitfast"', 1)
     # Table I's hinges are undamped: the plain file keeps its soft servos' damping on the joints
     text = re.sub(r'(<joint axis="[^"]*") damping="[^"]*"', r"\1", text)
     text = re.sub(r'(<key name="[^"]*" qpos="[^"]*") ctrl="[^"]*"', r"\1", text)
+    if servo:  # the servos' damping, on the hinges (implicit in the implicit integrators)
+        for k, (sd, j) in enumerate((sd, j) for sd in ("left", "right") for j in _JOINTS):
+            text, n = re.subn(rf'(<joint name="{j}_{sd}")', rf'\1 damping="{gains["servo_kv"][k]:.17g}"', text)
+            if n != 1:
+                raise RuntimeError(f"flight model: hinge {j}_{sd} not found once")
     return text.replace('<mujoco model="aerobat with air">', '<mujoco model="aerobat in flight">', 1)
 
 
@@ -214,7 +261,7 @@ def gait_instance(model: mujoco.MjModel) -> int:
     """The id of the model's ``aerobat.gait_constraint`` instance, or −1 if it has none."""
     ids = {int(model.actuator_plugin[a]) for a in range(model.nu) if model.actuator_plugin[a] >= 0}
     for i in ids:
-        if model.plugin_statenum[i] == 24:
+        if model.plugin_statenum[i] == GAIT_PLUGIN_STATE_SIZE:
             return i
     return -1
 

@@ -492,10 +492,12 @@ class BatchEvaluator:
             :data:`aerobat_mj.sim.DEFAULT_TIMESTEP` (exact).
         aero_kernel: "numba" (default: faster, and bit-identical to ``simulate``) or "numpy" (PD only).
         constraint: "exact", "pd", or None (exact if the problem's is and the plugins are built).
+        backend: :func:`simulate_batch`'s ``backend``: None (native wherever it serves the batch:
+            PD mode then runs the gait plugin's servo law), "native" or "python" (the Python PD loop).
     """
 
     def __init__(self, problem, *, nthread: int | None = None, timestep: float | None = None,
-                 aero_kernel: str = "numba", constraint: str | None = None) -> None:
+                 aero_kernel: str = "numba", constraint: str | None = None, backend: str | None = None) -> None:
         kind = getattr(problem, "kind", None)
         if kind not in ("gait", "perch"):
             raise ValueError(f"BatchEvaluator needs a GaitProblem or PerchProblem (kind 'gait'/'perch'), "
@@ -513,6 +515,9 @@ class BatchEvaluator:
         dflt = DEFAULT_TIMESTEP if constraint == "exact" else OPTIM_TIMESTEP
         self.timestep = float(ts) if ts is not None else dflt
         self.aero_kernel = aero_kernel
+        if backend not in (None, "native", "python"):
+            raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
+        self.backend = backend
         self.last_result: BatchResult | None = None
 
     def __call__(self, xs: Sequence) -> np.ndarray:
@@ -523,7 +528,7 @@ class BatchEvaluator:
         gaits = [p.gait(x) for x in pts]
         common = {"aero": p.aero, "wind": p.wind, "timestep": self.timestep, "initial": p.initial,
                   "n_strips": p.n_strips, "nthread": self.nthread, "returns": "costs",
-                  "aero_kernel": self.aero_kernel, "constraint": self.constraint}
+                  "aero_kernel": self.aero_kernel, "constraint": self.constraint, "backend": self.backend}
         if p.kind == "gait":
             res = simulate_batch(gaits, p.duration, cost_weights=p.Q, **common)
             costs = res.costs.copy()
@@ -539,7 +544,10 @@ class BatchEvaluator:
 
     def describe(self) -> dict:
         """What this evaluator computes (part of an optimisation's settings, so a resumed log matches)."""
-        return {"type": "batch", "constraint": self.constraint, "timestep": self.timestep}
+        out = {"type": "batch", "constraint": self.constraint, "timestep": self.timestep}
+        if self.backend is not None:
+            out["backend"] = self.backend
+        return out
 
     def close(self) -> None:
         """Nothing to release (the batch lives for one call)."""

@@ -2,9 +2,11 @@
 
 Units: s, m, rad, N, N·m (see :mod:`aerobat_mj.params`).
 
-On the native backend (the default wherever the plugins are built) an exact run
-of an expressible gait is a batch of one of :func:`aerobat_mj.engine.run_exact`:
-the flight model stepped by ``mujoco.rollout``, with no Python in the loop.
+On the native backend (the default wherever the plugins are built) a run of an
+expressible gait is a batch of one of :func:`aerobat_mj.engine.run_native`: the
+flight model stepped by ``mujoco.rollout``, with no Python in the loop, its gait
+plugin applying the exact constraint or (``constraint="pd"`` with implicitfast
+or implicit) the servo law.
 
 ``backend="python"`` (and every case the plugins cannot serve) runs the
 readable references: one MuJoCo control callback installed for the run's
@@ -44,6 +46,7 @@ from .engine import (
     GUARD_INTERVAL,
     INTEGRATORS,
     MAX_VALIDATED_TIMESTEP,
+    NATIVE_PD_INTEGRATORS,
     SPEED_SAFETY,
     WING_REACH,
     DivergenceGuard,
@@ -58,7 +61,7 @@ from .engine import (
     meta_record,
     native_exact_model,
     prepare_model,
-    run_exact,
+    run_native,
     run_python,
 )
 from .gait import FlappingGait
@@ -160,16 +163,22 @@ def _note_once(key: str, message: str) -> None:
 
 
 
-def _native_exact_possible(backend: str | None, aero_backend: str | None, cfg: SimConfig, gait,
-                           model) -> bool:
-    """Whether this run goes to the native constraint (else the Python λ), noting why not once."""
+def _native_possible(backend: str | None, aero_backend: str | None, cfg: SimConfig, gait, model) -> bool:
+    """Whether this run goes to the native engine (else the Python references), noting why not once."""
     if backend not in (None, *BACKENDS):
         raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
     if aero_backend not in (None, *AERO_BACKENDS):
         raise ValueError(f"aero_backend must be one of {AERO_BACKENDS} or None, got {aero_backend!r}")
-    if backend == "python" or cfg.constraint != "exact":
+    if backend == "python":
         return False
-    if aero_backend == "python" or model is not None or cfg.aero_update != "stage":
+    pd = cfg.constraint == "pd"
+    if pd and cfg.integrator not in NATIVE_PD_INTEGRATORS:
+        if backend == "native":
+            raise ValueError(f"backend='native' runs PD mode with {NATIVE_PD_INTEGRATORS}, not "
+                             f"{cfg.integrator!r}: pass backend='python'")
+        return False
+    # PD mode's integrators have one stage per step, where the held air and the stage air coincide
+    if aero_backend == "python" or model is not None or (cfg.aero_update != "stage" and not pd):
         if backend == "native":
             raise ValueError("backend='native' runs the bundled model with its aero plugin: drop model=, "
                              "aero_backend='python' and aero_update='step', or pass backend='python'")
@@ -251,7 +260,7 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
     cfg = SimConfig.make(duration, constraint, aero, wind, timestep, integrator, n_strips, aero_update,
                          bandwidth_hz, allow_unvalidated_timestep)
     _aero.ensure_callback_free()  # before load_model: MuJoCo runs the callback while compiling
-    if _native_exact_possible(backend, aero_backend, cfg, gait, model):
+    if _native_possible(backend, aero_backend, cfg, gait, model):
         return _simulate_native(gait, cfg, initial, progress)
     if backend == "python" and aero_backend is None and cfg.aero is not None:
         aero_backend = "python"
@@ -330,11 +339,11 @@ def simulate(gait=None, duration: float = 2.0, *, constraint: str = "exact", aer
 
 
 def _simulate_native(gait, cfg: SimConfig, initial, progress) -> Trajectory:
-    """One exact-constraint run with the physics inside MuJoCo: a batch of one of
-    :func:`aerobat_mj.engine.run_exact`, the function ``simulate_batch(constraint="exact")`` runs."""
+    """One run with the physics inside MuJoCo (the exact constraint or PD mode's servo law): a batch
+    of one of :func:`aerobat_mj.engine.run_native`, the function ``simulate_batch`` runs natively."""
     n_steps = int(round(cfg.duration / cfg.timestep))
     report = None if progress is None else (lambda done, k: progress(done * cfg.timestep))
-    run = run_exact(cfg, [gait], [cfg.duration], [cfg.wind], [initial], nthread=0, keep=True, progress=report,
+    run = run_native(cfg, [gait], [cfg.duration], [cfg.wind], [initial], nthread=0, keep=True, progress=report,
                     chunk_steps=n_steps if progress is None else max(1, n_steps // 50),
                     hint=divergence_hint(cfg))
     if run.failures:

@@ -74,22 +74,29 @@ NONDETERMINISTIC_KEYS = ("wall_s",)
 
 @dataclass(frozen=True)
 class Distribution:
-    """The perturbation distribution of the control study.
+    """The perturbation distribution of the control study and of the Gymnasium env's domain randomisation.
 
-    Case 0 is the nominal scenario (paper k1 gait, t0, wind, no noise).  Case k ≥ 1 draws,
-    from ``numpy.random.default_rng([seed, k])`` in this order:
+    This is the one definition of the ranges, their validation and the sampling rule:
+    :meth:`sample` draws one perturbation from a given generator, :meth:`draw` is case ``k`` of
+    a study, and :class:`aerobat_mj.envs.PerchEnv` (``randomize=``) draws its episodes with
+    :meth:`sample` from its own seeded generator.  :meth:`sample` draws, in this order:
 
     * ``mass_scale`` (5,): each body's mass *and* inertia × U(1 − mass_spread, 1 + mass_spread),
       in :data:`aerobat_mj.model.BODY_NAMES` order;
     * ``wind`` (3,): ``wind`` + U(−wind_spread, wind_spread)³ m/s (air velocity, world frame);
     * ``phase_shift``: the gait is shifted by U(0, phase_spread) wingbeats, so the manoeuvre starts
       at t0 in an arbitrary phase of the beat;
-    * ``noise_seed``: the seed of the controller's sensor noise (attitude σ = noise_attitude_deg deg
-      per axis, body rate σ = noise_rate rad/s per axis, white, at every control update);
+    * ``noise_seed`` ∈ [0, 2³¹ − 1): the seed of the sensor noise (attitude σ = noise_attitude_deg
+      deg per axis, body rate σ = noise_rate rad/s per axis, white, at every control update);
     * ``t0``: t0 + U(−t0_spread, t0_spread) s (the manoeuvre's start; 0 spread: always t0).
 
-    With the defaults, cases equal ``scripts/control_study.py``'s ``draw_case`` (the
-    Gymnasium env :class:`aerobat_mj.envs.PerchEnv` has its own copy of these ranges).
+    Every draw is made even when its spread is 0 (U(a, a) = a exactly), so the generator's
+    stream, and hence every later field, does not depend on which spreads are zero.
+
+    Case 0 of a study is the nominal scenario (paper k1 gait, t0, wind, no noise); case k ≥ 1 is
+    :meth:`sample` of ``numpy.random.default_rng([seed, k])``.  With the defaults these are the
+    cases of ``scripts/control_study.py`` (which uses this class).  ``seed`` is only the study's:
+    the env seeds its generator with ``reset(seed=...)``.
     """
 
     seed: int = 2024
@@ -112,28 +119,53 @@ class Distribution:
                 raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
         if self.mass_spread >= 1:
             raise ValueError(f"mass_spread must be below 1 (masses stay positive), got {self.mass_spread!r}")
-        w = tuple(float(v) for v in self.wind)
+        try:
+            w = tuple(float(v) for v in self.wind)
+        except (TypeError, ValueError):
+            w = ()
         if len(w) != 3 or not all(math.isfinite(v) for v in w):
             raise ValueError(f"wind must be 3 finite numbers (m/s), got {self.wind!r}")
         object.__setattr__(self, "wind", w)
         if not (math.isfinite(self.t0) and self.t0 - self.t0_spread > 0):
             raise ValueError(f"t0 − t0_spread must be positive (s), got t0 = {self.t0!r}, spread {self.t0_spread!r}")
 
-    def draw(self, k: int) -> dict:
-        """The perturbation of case ``k`` (JSON-serialisable; case 0 is nominal)."""
-        if k == 0:
-            return {"case": 0, "mass_scale": [1.0] * len(BODY_NAMES), "wind": list(self.wind),
-                    "phase_shift": 0.0, "noise_attitude_deg": 0.0, "noise_rate": 0.0, "noise_seed": 0,
-                    "t0": self.t0}
-        rng = np.random.default_rng([int(self.seed), int(k)])
+    @classmethod
+    def nominal(cls, **fields) -> Distribution:
+        """The distribution without perturbation or noise (every draw is the nominal scenario).
+
+        ``fields`` (e.g. ``wind``, ``t0``) are passed on; the spreads and noise σ are 0.
+        """
+        return cls(**({"mass_spread": 0.0, "wind_spread": 0.0, "phase_spread": 0.0, "noise_attitude_deg": 0.0,
+                       "noise_rate": 0.0, "t0_spread": 0.0} | fields))
+
+    def sample(self, rng: np.random.Generator) -> dict:
+        """One perturbation drawn from ``rng`` (the rule of the class docstring).
+
+        Returns:
+            ``mass_scale`` (5,) and ``wind`` (3,, m/s) as float arrays; ``phase_shift`` (wingbeats),
+            ``noise_attitude_deg`` (deg), ``noise_rate`` (rad/s) and ``t0`` (s) as floats;
+            ``noise_seed`` as an int.
+        """
         s = self.mass_spread
-        return {"case": int(k),
-                "mass_scale": rng.uniform(1.0 - s, 1.0 + s, len(BODY_NAMES)).tolist(),
-                "wind": (np.array(self.wind) + rng.uniform(-self.wind_spread, self.wind_spread, 3)).tolist(),
+        return {"mass_scale": rng.uniform(1.0 - s, 1.0 + s, len(BODY_NAMES)),
+                "wind": np.array(self.wind) + rng.uniform(-self.wind_spread, self.wind_spread, 3),
                 "phase_shift": float(rng.uniform(0.0, self.phase_spread)),
                 "noise_attitude_deg": float(self.noise_attitude_deg), "noise_rate": float(self.noise_rate),
                 "noise_seed": int(rng.integers(0, 2**31 - 1)),
                 "t0": float(self.t0 + rng.uniform(-self.t0_spread, self.t0_spread))}
+
+    def draw(self, k: int) -> dict:
+        """The perturbation of case ``k`` (JSON-serialisable; case 0 is nominal).
+
+        Case k ≥ 1 is ``{"case": k, **sample(numpy.random.default_rng([seed, k]))}`` with the
+        arrays as lists.
+        """
+        if k == 0:
+            return {"case": 0, "mass_scale": [1.0] * len(BODY_NAMES), "wind": list(self.wind),
+                    "phase_shift": 0.0, "noise_attitude_deg": 0.0, "noise_rate": 0.0, "noise_seed": 0,
+                    "t0": self.t0}
+        case = self.sample(np.random.default_rng([int(self.seed), int(k)]))
+        return {"case": int(k), **case, "mass_scale": case["mass_scale"].tolist(), "wind": case["wind"].tolist()}
 
     def ranges(self) -> dict[str, tuple[float, float]]:
         """The support of each scalar perturbation feature (for binning), feature → (lo, hi)."""

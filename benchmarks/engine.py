@@ -11,7 +11,8 @@ noisy: read them as ±20 %).
   model: both plugins) and step; and against the plain model (no air, no constraint).
   Target: ≤ 1.5× (it was 9.4× with the Python callbacks, shown as ``backend="python"``).
 * ``simulate_batch``, 16 members × 0.5 s, the whole call, against a bare ``Batch.step`` loop of the
-  same model: exact (RK4 0.2 ms, target ≤ 1.5×) and PD (implicitfast 0.1 ms, target ≤ 1.2×).
+  same model: exact (RK4 0.2 ms, target ≤ 1.5×) and PD (the gait plugin's servo law, implicitfast
+  0.1 ms, target ≤ 1.2×; the Python PD loop, ``backend="python"``, shown against the servo model).
 * thread scaling of the exact batch: nthread = 1 over nthread = 2 (target ≥ 1.7).
 """
 
@@ -27,8 +28,9 @@ from _common import ratio
 
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
+from aerobat_mj.engine import SimConfig, aero_base_model, native_exact_model, native_variant, prepare_model
 from aerobat_mj.gait import FlappingGait
-from aerobat_mj.sim import SimConfig, _aero_base_model, native_exact_model, prepare_model, simulate
+from aerobat_mj.sim import simulate
 
 G = FlappingGait.paper()
 
@@ -81,10 +83,15 @@ def main(argv: list[str] | None = None) -> int:
                              partial(_bare_batch, flight, nsim, int(dur / 2e-4), nth), args.repeats)))
     scale = rows[-1][2] / rows[-2][2]
     pd_cfg = SimConfig.make(dur, "pd", "quasi-steady", (-2, 0, 0), None, None, None, "step", DEFAULT_BANDWIDTH_HZ)
-    pd_model = prepare_model(_aero_base_model("quasi-steady", 16), pd_cfg)[0]
-    rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, PD model with air",
+    servo = native_variant(pd_cfg)  # the flight model with the gait plugin's servo law, implicitfast 0.1 ms
+    rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, same model",
                  *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs")),
-                         partial(_bare_batch, pd_model, nsim, int(dur / 1e-4), 2), args.repeats)))
+                         partial(_bare_batch, servo, nsim, int(dur / 1e-4), 2), args.repeats)))
+    pd_model = prepare_model(aero_base_model("quasi-steady", 16), pd_cfg)[0]
+    rows.append(("simulate_batch pd, backend=python", "bare Batch.step, PD model with air",
+                 *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs",
+                                                backend="python")),
+                         partial(_bare_batch, pd_model, nsim, int(dur / 1e-4), 2), 1)))
     print(f"{'what':<44} {'baseline':<32} {'s':>7} {'base s':>7} {'ratio':>6}")
     for what, base, ta, tb, r in rows:
         print(f"{what:<44} {base:<32} {ta:>7.3f} {tb:>7.3f} {r:>5.2f}×")

@@ -8,8 +8,11 @@
     MUJOCO_GL=egl python scripts/control_study.py --render  # renders/perch_controlled.mp4, perch_pid.mp4
 
 Case 0 is the nominal scenario of the paper (paper k1 gait, t0 = 1.0724 s,
-quasi-steady aero, v_air = [−2, 0, 0] m/s, no noise).  Cases 1… are drawn from
-``numpy.random.default_rng(seed)``, independently per case:
+quasi-steady aero, v_air = [−2, 0, 0] m/s, no noise).  Case k is
+:meth:`aerobat_mj.studies.Distribution.draw` (``Distribution(seed=--seed,
+noise_attitude_deg=--noise-attitude, noise_rate=--noise-rate)``, the distribution of
+``aerobat study control`` and of the Gymnasium env), drawn from
+``numpy.random.default_rng([seed, k])``, independently per case:
 
 * masses: each of the five bodies' mass and inertia × U(0.9, 1.1);
 * wind: [−2, 0, 0] + U(−1, 1)³ m/s;
@@ -18,6 +21,10 @@ quasi-steady aero, v_air = [−2, 0, 0] m/s, no noise).  Cases 1… are drawn fr
 * sensor noise: the controller reads the torso attitude with a random rotation
   of σ = ``--noise-attitude`` deg per axis and the body rate with σ =
   ``--noise-rate`` rad/s per axis, white, at every control update.
+
+``aerobat study control`` is the package's form of this study (process pool or Ray,
+JSON-lines results); this script keeps its own JSON file, the PHASE_TABLE
+calibration and the videos.
 
 The controller is built on the *nominal* model (it does not know the
 perturbed masses).  Every run simulates from t = 0 to t0 + 1.45 s and is
@@ -53,25 +60,22 @@ from aerobat_mj.control.controllers import _gait_phase
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from aerobat_mj.model import BODY_NAMES, load_model
 from aerobat_mj.params import PAPER_K2
+from aerobat_mj.studies import Distribution
 
 T0 = PAPER_K2[0]
-WIND = np.array([-2.0, 0.0, 0.0])
+WIND = np.array(Distribution().wind)
 DURATION = T0 + 1.45
 OUT = Path(__file__).resolve().parent.parent / "results" / "control_study.json"
 
 
 def draw_case(k: int, seed: int, noise_attitude_deg: float, noise_rate: float) -> dict:
-    """The perturbation of case k (case 0: nominal), JSON-serialisable."""
-    if k == 0:
-        return {"case": 0, "mass_scale": [1.0] * len(BODY_NAMES), "wind": WIND.tolist(), "phase_shift": 0.0,
-                "noise_attitude_deg": 0.0, "noise_rate": 0.0, "noise_seed": 0}
-    rng = np.random.default_rng([seed, k])
-    return {"case": k,
-            "mass_scale": rng.uniform(0.9, 1.1, len(BODY_NAMES)).tolist(),
-            "wind": (WIND + rng.uniform(-1.0, 1.0, 3)).tolist(),
-            "phase_shift": float(rng.uniform(0.0, 1.0)),
-            "noise_attitude_deg": noise_attitude_deg, "noise_rate": noise_rate,
-            "noise_seed": int(rng.integers(0, 2**31 - 1))}
+    """The perturbation of case k (case 0: nominal), JSON-serialisable: ``Distribution.draw(k)``.
+
+    The row has no ``t0`` (always :data:`T0` here), as this script's results always had.
+    """
+    case = Distribution(seed=seed, noise_attitude_deg=noise_attitude_deg, noise_rate=noise_rate, t0=T0).draw(k)
+    del case["t0"]
+    return case
 
 
 def perturbed_model(mass_scale):

@@ -1,8 +1,13 @@
-"""simulate_batch(): equality with simulate(constraint="pd", aero_update="step"), failures, costs, inputs."""
+"""The Python PD loop of simulate_batch() (``backend="python"``, :func:`aerobat_mj.engine.run_pd`):
+equality with simulate(constraint="pd", aero_update="step", backend="python"), failures, costs, inputs.
+
+The native PD batch (the gait plugin's servo law on the rollout engine, the default) is tested against
+this loop in tests/test_engine.py."""
 
 from __future__ import annotations
 
 import copy
+import functools
 
 import mujoco
 import mujoco.batch
@@ -10,11 +15,15 @@ import numpy as np
 import pytest
 from _states import roundoff
 
-from aerobat_mj.batch import BatchDiverged, BatchResult, GaitStack, roll_rate_cost, simulate_batch
+from aerobat_mj import batch as _batch
+from aerobat_mj.batch import BatchDiverged, BatchResult, GaitStack, roll_rate_cost
 from aerobat_mj.constraint import ClosedLoopTarget
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from aerobat_mj.model import load_model
 from aerobat_mj.sim import SimulationDiverged, simulate
+
+# every batch here is the Python PD loop
+simulate_batch = functools.partial(_batch.simulate_batch, backend="python")
 
 G = FlappingGait.paper()
 G2 = FlappingGait(G.mean * 0.8, G.amplitude * 0.9, G.phase + 0.1, 11.0)
@@ -59,7 +68,7 @@ class _ScalarOnly:
 
 
 def _single(gait, duration=DUR, **kw):
-    return simulate(gait, duration, constraint="pd", aero_update="step", **kw)
+    return simulate(gait, duration, constraint="pd", aero_update="step", backend="python", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -343,8 +352,10 @@ def test_roll_rate_cost_per_member_targets_bit_identical():
 
 def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the diverging member's MuJoCo warnings go to ./MUJOCO_LOG.TXT
-    from aerobat_mj.batch import BatchEvaluator
+    from aerobat_mj.batch import BatchEvaluator as _BatchEvaluator
     from aerobat_mj.optimize import DIVERGED_COST, GaitProblem, PerchProblem
+
+    BatchEvaluator = functools.partial(_BatchEvaluator, backend="python")  # noqa: N806 - the Python PD loop
 
     gp = GaitProblem(duration=0.05)
     ev = BatchEvaluator(gp, timestep=2e-4, constraint="pd")

@@ -185,14 +185,14 @@ def test_population_evaluators_are_the_gait_module_formulas():
 
 
 @needs_native
-def test_pd_batch_stage_mode_is_the_plugin_and_step_mode_stays_the_default():
+def test_python_pd_batch_stage_mode_is_the_plugin_and_step_mode_stays_the_default():
     winds = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.0)]
-    stage = simulate_batch([G, PERCH], 0.01, aero_update="stage", wind=winds)
-    step = simulate_batch([G, PERCH], 0.01, wind=winds)
+    stage = simulate_batch([G, PERCH], 0.01, aero_update="stage", wind=winds, backend="python")
+    step = simulate_batch([G, PERCH], 0.01, wind=winds, backend="python")
     assert stage.meta["aero_update"] == "stage" and stage.meta["aero_backend"] == "plugin"
     assert step.meta["aero_update"] == "step" and step.meta["aero_backend"] == "python"
     for k, g in enumerate([G, PERCH]):
-        ref = simulate(g, 0.01, constraint="pd", wind=winds[k])
+        ref = simulate(g, 0.01, constraint="pd", wind=winds[k], backend="python", aero_backend="plugin")
         assert ref.meta["aero_backend"] == "plugin"
         # bit-identical: the same model (the aero plugin's), the same servo commands and the same
         # mj_forward + implicitfast step; the recorded wrench is the compiled kernel aero.measure runs
@@ -202,6 +202,110 @@ def test_pd_batch_stage_mode_is_the_plugin_and_step_mode_stays_the_default():
         simulate_batch([G], 0.01, aero_update="stage", model=engine.load_model())
     with pytest.raises(ValueError, match=r"carries the aerobat.strip_aero plugin.*aero_update='stage'"):
         simulate_batch([G], 0.01, model=load_aero_model())
+
+
+# Error model of native PD (the gait plugin's servo law) against the Python PD loop.  The two runs
+# perform the same physics with differently ordered round-offs: the servo force kp·(u − θ) with the
+# damping −kv·θ̇ as joint damping instead of inside the actuator's bias, the gait's cos/sin from libm
+# instead of numpy, and (step mode) the air from the numba kernel instead of the C plugin.  Each step
+# then adds at most PD_STEP_OPS roundings of each recorded quantity's magnitude; the servo-damped runs
+# do not amplify it (linear accumulation over the 0.1 s here), so a field differs by at most
+# n_steps·PD_STEP_OPS roundings of its largest value (the torque: of its largest term, kv·θ̇ or kp·u).
+# A wrong gain, a command one step late (t instead of t + h/2) or the air held from another state is
+# off by ≥ 1e-6.
+PD_STEP_OPS = 16
+
+
+@needs_native
+@pytest.mark.parametrize("aero_update", ["step", "stage"])
+def test_native_pd_batch_agrees_with_the_python_pd_loop(aero_update):
+    gaits, dur = [G, PERCH, ClosedLoopTarget(G)], 0.1
+    winds = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0)]
+    nat = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update)
+    ref = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update, backend="python")
+    assert nat.meta["backend"] == "native" and not nat.failed and not ref.failed
+    n = nat.n_steps
+    for a, b in zip(nat, ref):
+        assert a.meta["constraint_backend"] == "servo plugin" and a.meta["pd"]["kp"] == b.meta["pd"]["kp"]
+        np.testing.assert_array_equal(a.meta["pd"]["kv"], b.meta["pd"]["kv"])
+        np.testing.assert_array_equal(a.time, b.time)
+        np.testing.assert_array_equal(a.target, b.target)  # the same gait formula at the same times
+        for f in ("qpos", "qvel", "angular_momentum", "com_pos", "com_vel", "aero_force", "aero_torque"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert np.abs(x - y).max() <= roundoff(n * PD_STEP_OPS, np.abs(y).max()), f
+        kv = np.asarray(a.meta["pd"]["kv"])
+        scale = max(np.abs(b.torque).max(), np.abs(kv * b.joint_rates).max())
+        assert np.abs(a.torque - b.torque).max() <= roundoff(n * PD_STEP_OPS, scale)
+    costs = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update, returns="costs")
+    np.testing.assert_allclose(costs.costs, ref.costs if ref.costs is not None else [t.gait_cost() for t in ref],
+                               rtol=float(2 * roundoff(n * PD_STEP_OPS, 1.0) + roundoff(n + 64, 1.0)), atol=0)
+
+
+@needs_native
+def test_native_pd_single_run_is_a_batch_of_one_and_the_guard_covers_pd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the blow-up's MuJoCo warnings go to ./MUJOCO_LOG.TXT
+    one = simulate(PERCH, 0.02, constraint="pd", wind=(-1.0, 0.5, 0.0))
+    assert one.meta["backend"] == "native" and one.meta["constraint_backend"] == "servo plugin"
+    huge = FlappingGait(G.mean, G.amplitude * 200.0, G.phase)
+    res = simulate_batch([G, huge, PERCH], 0.02, wind=[(-2, 0, 0), (-2, 0, 0), (-1.0, 0.5, 0.0)])
+    _same(res[2], one)  # bit-identical: the same engine call on the same member
+    assert list(res.failed) == [1] and "diverged" in res.messages[1] and np.isnan(res.costs[1])
+    # the guard (speed bounds) stops the member before any NaN, at a time on the step grid
+    assert np.isfinite(res[1].qpos).all() and 0 < res.failed[1] < 0.02
+    with pytest.raises(engine.SimulationDiverged):
+        simulate(huge, 0.02, constraint="pd")
+
+
+@needs_native
+def test_native_pd_refuses_what_it_cannot_serve():
+    def unvalidated():
+        return pytest.warns(UserWarning, match="no validated timestep")
+
+    with pytest.raises(ValueError, match="backend='native'.*integrator 'euler'"), unvalidated():
+        simulate_batch([G], 0.001, integrator="euler", backend="native", allow_unvalidated_timestep=True)
+    with pytest.raises(ValueError, match="backend='native'.*models"):
+        simulate_batch([G], 0.001, model=engine.load_model(), backend="native")
+    with pytest.raises(ValueError, match="backend='native' runs PD mode with"), unvalidated():
+        simulate(G, 0.001, constraint="pd", integrator="euler", backend="native", allow_unvalidated_timestep=True)
+    # what it cannot serve runs on the Python loop when no backend is named
+    with unvalidated():
+        eu = simulate_batch([G], 0.001, integrator="euler", allow_unvalidated_timestep=True)
+    assert eu.meta.get("backend") != "native"
+
+
+@needs_native
+def test_servo_law_force_is_the_pd_command():
+    """At random states the plugin's servo torque equals kp·(pd_command(gait(t + h/2)) − θ), the
+    command the Python loop writes to ctrl, to the round-off of a few operations on kp·u."""
+    from aerobat_mj.constraint import pd_command, pd_gains
+
+    m = copy.copy(engine.native_servo_model("quasi-steady", 4, 320.0))
+    kp, kv, inertia = pd_gains(engine.native_exact_model("quasi-steady", 4))
+    ix = AerobatIndex(m)
+    np.testing.assert_array_equal(m.dof_damping[ix.dof_adr], kv)  # the servos' damping, on the hinges
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(11)
+    ga = m.plugin_stateadr[gait_instance(m)]
+    for _ in range(20):
+        mujoco.mj_resetData(m, d)
+        d.plugin_state[ga:ga + GAIT_STATE_SIZE] = gait_state(PERCH)
+        d.time = rng.uniform(0.0, 0.02)
+        d.qpos[:] = engine.initial_state(m, G)[0]
+        ix.set_joints(d.qpos, rng.uniform(-1.5, 1.5, 8))
+        d.qvel[:] = rng.standard_normal(m.nv)
+        mujoco.mj_forward(m, d)
+        u = pd_command(*PERCH(d.time + 0.5 * m.opt.timestep), kp, kv, inertia)
+        expect = kp * (u - ix.joints(d.qpos))
+        got = d.actuator_force[ix.actuator_id]
+        assert np.abs(got - expect).max() <= roundoff(8, np.abs(kp * u).max())
+    bad = engine.flight_model_xml(law="servo", servo_kp=kp, servo_kv=kv).replace(
+        '<config key="servo_kp"', '<config key="servo_kp_unused"')
+    with pytest.raises(ValueError):
+        mujoco.MjModel.from_xml_string(bad)
+    with pytest.raises(ValueError, match="servo_kp"):
+        engine.flight_model_xml(law="servo", servo_kv=kv)
+    with pytest.raises(ValueError, match="servo_kp must be eight"):
+        engine.flight_model_xml(law="servo", servo_kp=-kp, servo_kv=kv)
 
 
 class _Probe:

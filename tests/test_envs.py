@@ -6,9 +6,6 @@ warm-up from t = 0 is short; physics, control law and criterion are the same.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -20,6 +17,7 @@ from aerobat_mj.envs import ENV_ID, PerchEnv, Randomization
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.model import BODY_NAMES, load_aero_model
 from aerobat_mj.native import available
+from aerobat_mj.studies import Distribution
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
@@ -172,7 +170,10 @@ def test_bad_actions_raise_one_line_or_are_clipped():
         venv.step(np.zeros(8))
     venv.close()
     for kwargs, word in (({"control_hz": 300}, "control_hz"), ({"after_t0": "glide"}, "after_t0"),
-                         ({"action_bound": -1}, "action_bound"), ({"randomize": {"wind_halfwidth": -1}}, "wind")):
+                         ({"action_bound": -1}, "action_bound"), ({"randomize": {"wind_halfwidth": -1}}, "wind"),
+                         ({"randomize": {"mass_spread": 1.5}}, "mass_spread"), ({"randomize": {"gust": 1}}, "gust"),
+                         ({"randomize": Distribution(t0_spread=0.1)}, "t0_spread"),
+                         ({"t0": 0.2, "randomize": Distribution()}, "t0")):
         with pytest.raises(ValueError, match=word) as err:
             PerchEnv(**kwargs)
         assert "\n" not in str(err.value)
@@ -189,25 +190,84 @@ def test_clipped_action_equals_the_bound():
     assert np.array_equal(oa, ob)
 
 
-def test_randomization_defaults_are_the_control_study_distribution():
-    """Support of scripts/control_study.py's draw_case equals Randomization()'s (300 draws, fixed seed)."""
-    path = Path(__file__).resolve().parent.parent / "scripts" / "control_study.py"
-    spec = importlib.util.spec_from_file_location("control_study", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    r = Randomization()
-    cases = [mod.draw_case(k, 2024, r.noise_attitude_deg, r.noise_rate) for k in range(1, 301)]
-    ms = np.array([c["mass_scale"] for c in cases])
-    wind = np.array([c["wind"] for c in cases])
-    ph = np.array([c["phase_shift"] for c in cases])
-    lo, hi = r.mass_scale
-    # 300 uniform draws come within 2 % of each end of the support with probability 1 − 2·0.98^300 > 0.99
-    assert ms.min() >= lo and ms.max() <= hi and ms.min() - lo < 0.02 * (hi - lo) and hi - ms.max() < 0.02 * (hi - lo)
-    w0, hw = np.array(r.wind), r.wind_halfwidth
-    assert np.all(wind.min(axis=0) >= w0 - hw) and np.all(wind.max(axis=0) <= w0 + hw)
-    assert np.all(wind.min(axis=0) < w0 - hw + 0.04 * hw) and np.all(wind.max(axis=0) > w0 + hw - 0.04 * hw)
-    assert ph.min() >= 0 and ph.max() <= 1 and r.phase
-    assert np.array_equal(np.array(mod.WIND), w0) and abs(mod.T0 - PerchEnv().config.t0) < 1e-12
+def test_env_randomization_is_the_study_distribution():
+    """The env's domain randomisation is studies.Distribution itself, drawn from the env's seeded generator.
+
+    Independent paths: gymnasium's ``reset(seed=s)`` seeding (``seeding.np_random``) against
+    ``numpy.random.default_rng(s)`` fed straight to ``Distribution.sample``; the same generator and
+    the same calls, so the cases must be equal bit for bit.
+    """
+    assert PerchEnv(record=False).config.randomization == Distribution()
+    assert PerchEnv(randomize=False, record=False).config.randomization == Distribution.nominal()
+    env = PerchEnv(**SHORT, record=False)
+    dist = env.config.randomization
+    assert dist == Distribution(t0=SHORT["t0"])  # the env's t0 is the distribution's
+    for s in (0, 11, 2**40 + 3):
+        env.reset(seed=s)
+        want = dist.sample(np.random.default_rng(s))
+        got = env.case
+        assert set(got) == set(want)
+        for k, v in want.items():
+            assert np.array_equal(np.asarray(got[k]), np.asarray(v)), k
+    # a Distribution passed in: used as is, its t0 the env's t0
+    d = Distribution(mass_spread=0.02, wind=(-1.0, 0.5, 0.0), wind_spread=0.0, phase_spread=0.25, t0=0.2)
+    env = PerchEnv(pre_t0=0.02, horizon=0.03, randomize=d, record=False)
+    assert env.config.randomization is d and env.config.t0 == 0.2
+    env.reset(seed=4)
+    c = env.case
+    assert np.all(np.abs(c["mass_scale"] - 1) <= 0.02) and c["wind"].tolist() == [-1.0, 0.5, 0.0]
+    assert 0 <= c["phase_shift"] <= 0.25
+
+
+def test_randomization_is_an_adapter_onto_distribution():
+    """The former parametrisation maps field by field; (0.9, 1.1) is mass_spread 0.1 exactly."""
+    from aerobat_mj.envs.perch import PerchConfig
+
+    assert Randomization().distribution() == Distribution()
+    assert Randomization.nominal().distribution() == Distribution.nominal()
+    r = Randomization(mass_scale=(0.8, 1.2), wind=(1, 2, 3), wind_halfwidth=0.5, phase=False,
+                      noise_attitude_deg=2.0, noise_rate=0.0)
+    assert r.distribution(0.3) == Distribution(mass_spread=0.2, wind=(1.0, 2.0, 3.0), wind_spread=0.5,
+                                               phase_spread=0.0, noise_attitude_deg=2.0, noise_rate=0.0, t0=0.3)
+    assert PerchEnv(**SHORT, randomize=r, record=False).config.randomization == r.distribution(SHORT["t0"])
+    assert PerchConfig(t0=0.5, randomization=r).randomization == r.distribution(0.5)  # direct construction
+    # the old name keeps sampling: what the Distribution samples from the same stream
+    a, b = r.sample(np.random.default_rng(9)), r.distribution().sample(np.random.default_rng(9))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    for bad, word in (({"mass_scale": (0.8, 1.1)}, "mass_scale"), ({"mass_scale": (0.0, 2.0)}, "mass_scale"),
+                      ({"wind_halfwidth": -1}, "wind_halfwidth"), ({"phase": -0.5}, "phase"),
+                      ({"wind": (1, 2)}, "wind")):
+        with pytest.raises(ValueError, match=word) as err:
+            Randomization(**bad)
+        assert "\n" not in str(err.value) and "Randomization." in str(err.value)
+
+
+def test_reset_with_a_study_row_flies_that_case():
+    """``reset(options={"case": Distribution.draw(k)})``: case k's perturbation, with its noise σ.
+
+    Row 0 is the nominal case with noise σ = 0, so an env randomised by default (noise on) must
+    then observe exactly what a nominal env observes (same physics inputs, same code: bit equal),
+    and a perturbed row sets exactly the row's masses, wind and phase.
+    """
+    d = Distribution(t0=SHORT["t0"])
+    env = PerchEnv(**SHORT, record=False)
+    nominal = PerchEnv(**SHORT, randomize=False, record=False)
+    o_row, _ = env.reset(seed=1, options={"case": d.draw(0)})
+    o_nom, _ = nominal.reset(seed=1)
+    assert np.array_equal(o_row, o_nom)
+    act = np.full(8, 0.05)
+    assert np.array_equal(env.step(act)[0], nominal.step(act)[0])
+    row = d.draw(5)
+    env.reset(seed=1, options={"case": row})
+    c = env.case
+    assert c["mass_scale"].tolist() == row["mass_scale"] and c["wind"].tolist() == row["wind"]
+    assert (c["phase_shift"], c["noise_seed"], c["noise_rate"]) == (row["phase_shift"], row["noise_seed"],
+                                                                    row["noise_rate"])
+    for bad, word in (({"t0": 1.0}, "t0"), ({"gust": 1.0}, "gust"), ({"mass_scale": [1.0] * 4}, "mass_scale"),
+                      ({"noise_rate": -1.0}, "noise_rate")):
+        with pytest.raises(ValueError, match=word) as err:
+            env.reset(seed=0, options={"case": bad})
+        assert "\n" not in str(err.value)
 
 
 def test_linear_policy_features_vanish_before_t0_and_batch():

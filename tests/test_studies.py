@@ -60,19 +60,53 @@ def reference(tmp_path_factory):
 # distribution, interval, file
 # --------------------------------------------------------------------------
 
-def test_distribution_is_the_control_scripts_draw_case():
-    """The package's distribution against the script's own ``draw_case`` (an independent copy):
-    the same generator calls in the same order, so the draws are identical bit for bit."""
+def test_distribution_draws_the_committed_control_study_cases():
+    """``Distribution().draw(k)`` against ``results/control_study.json``, written by the script's former,
+    independent copy of the rule (before the one definition): the same generator calls in the same
+    order give the same floats, so the 100 committed cases must be reproduced bit for bit, and so must
+    the script's ``draw_case`` (now a wrapper) that resumes that file."""
     sys.path.insert(0, str(ROOT / "scripts"))
     try:
         import control_study as script
     finally:
         sys.path.remove(str(ROOT / "scripts"))
-    d = st.Distribution()
-    for k in range(6):
+    data = json.loads((ROOT / "results" / "control_study.json").read_text())
+    cfg = data["settings"]
+    d = st.Distribution(seed=cfg["seed"], noise_attitude_deg=cfg["noise_attitude_deg"], noise_rate=cfg["noise_rate"])
+    rows = {r["case"]: r for r in data["rows"]}
+    assert len(rows) >= 100 and 0 in rows
+    for k, row in rows.items():
         mine = d.draw(k)
-        assert mine.pop("t0") == d.t0
-        assert mine == script.draw_case(k, d.seed, d.noise_attitude_deg, d.noise_rate)
+        assert mine.pop("t0") == d.t0 == cfg["t0"]
+        assert {f: row[f] for f in mine} == mine, k
+        assert script.draw_case(k, cfg["seed"], cfg["noise_attitude_deg"], cfg["noise_rate"]) == mine, k
+
+
+def test_draw_is_sample_of_the_case_generator():
+    """Case k ≥ 1 is ``sample(default_rng([seed, k]))`` (the env's draw from its own generator), and
+    the sampling rule, spelled out here call by call, holds for non-default spreads (incl. t0): every
+    field equal bit for bit, in the documented order (a reordering changes every later field)."""
+    d = st.Distribution(seed=5, mass_spread=0.3, wind=(1.0, -0.5, 2.0), wind_spread=0.25, phase_spread=0.5,
+                        noise_attitude_deg=2.0, noise_rate=0.3, t0=0.9, t0_spread=0.05)
+    for k in (1, 2, 77):
+        row = d.draw(k)
+        s = d.sample(np.random.default_rng([5, k]))
+        assert row == {"case": k, **s, "mass_scale": s["mass_scale"].tolist(), "wind": s["wind"].tolist()}
+        rng = np.random.default_rng([5, k])
+        want = {"case": k, "mass_scale": rng.uniform(0.7, 1.3, 5).tolist(),
+                "wind": (np.array([1.0, -0.5, 2.0]) + rng.uniform(-0.25, 0.25, 3)).tolist(),
+                "phase_shift": float(rng.uniform(0.0, 0.5)), "noise_attitude_deg": 2.0, "noise_rate": 0.3,
+                "noise_seed": int(rng.integers(0, 2**31 - 1)), "t0": float(0.9 + rng.uniform(-0.05, 0.05))}
+        assert list(row) == list(want) and row == want
+    # a zero spread still draws (U(a, a) = a exactly), so the other fields do not move
+    z = st.Distribution(seed=5, mass_spread=0.0, wind_spread=0.0, phase_spread=0.0)
+    a, b = z.draw(3), st.Distribution(seed=5).draw(3)
+    assert a["mass_scale"] == [1.0] * 5 and a["wind"] == [-2.0, 0.0, 0.0] and a["phase_shift"] == 0.0
+    assert a["noise_seed"] == b["noise_seed"]
+    n = st.Distribution.nominal(seed=5)
+    assert (n.mass_spread, n.wind_spread, n.phase_spread, n.noise_attitude_deg, n.noise_rate, n.t0_spread) == (0,) * 6
+    assert {k: v for k, v in n.draw(3).items() if k != "noise_seed"} == \
+        {k: v for k, v in n.draw(0).items() if k not in ("noise_seed", "case")} | {"case": 3}
 
 
 def test_distribution_ranges_and_independence_of_order():
@@ -443,6 +477,7 @@ def test_plot_and_summary(tmp_path, reference):
 @pytest.mark.parametrize(("args", "needle"), [
     (["--evaluator", "ray", "--ray-address", "nohost"], "--ray-address 'nohost'"),
     (["--ray-address", "auto"], "--evaluator ray"),
+    (["--batch-constraint", "pd"], "--evaluator batch"),
 ])
 def test_optimize_ray_evaluator_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, needle):
     from aerobat_mj.cli import main

@@ -16,10 +16,12 @@ __all__ = ["register"]
 
 
 def _evaluator(args, problem):
+    if args.batch_constraint is not None and args.evaluator != "batch":
+        raise ValueError("--batch-constraint needs --evaluator batch")
     if args.evaluator == "batch":
         from ..optimize import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
 
-        return BatchEvaluator(problem, nthread=args.workers)
+        return BatchEvaluator(problem, nthread=args.workers, constraint=args.batch_constraint)
     if args.evaluator == "ray":
         from ..studies import RayEvaluator, check_ray_address  # lazy: Ray and the engine
 
@@ -133,6 +135,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "once on MuJoCo's native engine (the exact constraint with RK4 where the native "
                         "plugins are built, else PD servos on mujoco.batch); ray: each population in chunks "
                         "on Ray, one exact batch per chunk (docs/SCALING.md)")
+    s.add_argument("--batch-constraint", choices=["exact", "pd"], default=None,
+                   help="with --evaluator batch: exact (the default where the native plugins are built: "
+                        "RK4 at 0.2 ms) or pd (the servos, implicitfast at 0.1 ms: the cheap approximate "
+                        "search of docs/BATCH.md)")
     s.add_argument("--ray-address", default=None,
                    help="with --evaluator ray: 'auto' or HOST:PORT joins that cluster (default: start a local Ray)")
     s.add_argument("--popsize", type=int, default=None, help="CMA-ES population")

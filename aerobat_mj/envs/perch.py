@@ -75,12 +75,19 @@ incrementally while stepping (for ``terminated``) and, in the single env, by
 ``perching_outcome`` itself on the recorded episode when it ends
 (``info["outcome"]``).
 
-Domain randomisation (:class:`Randomization`, on by default) is the
-perturbation distribution of ``scripts/control_study.py``: each body's mass and
-inertia × U(0.9, 1.1), wind [−2, 0, 0] + U(−1, 1)³ m/s, the gait shifted by
-U(0, 1) wingbeats, noise σ = 1° and 0.1 rad/s; ``randomize=False`` is the
-nominal case.  The servo gains are always the nominal model's (as the study's
-controller).  ``reset(seed=s)`` is deterministic.
+Domain randomisation (on by default) is an :class:`aerobat_mj.studies.Distribution`,
+the perturbation distribution of ``aerobat study control`` — one definition of the
+ranges, their validation and the sampling rule for both.  Its defaults: each body's
+mass and inertia × U(0.9, 1.1), wind [−2, 0, 0] + U(−1, 1)³ m/s, the gait shifted by
+U(0, 1) wingbeats, noise σ = 1° and 0.1 rad/s; ``randomize=False`` is
+:meth:`Distribution.nominal() <aerobat_mj.studies.Distribution.nominal>`.  Each
+``reset`` draws ``Distribution.sample(env.np_random)``, so ``reset(seed=s)`` is
+deterministic; ``reset(options={"case": distribution.draw(k)})`` runs case k of a study
+(the same masses, wind and phase; the sensor-noise sequence is the env's own).  The
+distribution's ``seed`` is the study's and not used here, and its t0 is the env's
+(``t0_spread`` must be 0: an env has one t0).  :class:`Randomization` is the older
+parametrisation, kept as a thin adapter that builds a Distribution.  The servo gains
+are always the nominal model's (as the study's controller).
 """
 
 from __future__ import annotations
@@ -105,11 +112,13 @@ from ..gait import FlappingGait, RollTarget
 from ..model import BODY_NAMES, AerobatIndex, aero_instance, load_aero_model, load_model
 from ..params import PAPER_K2
 from ..sim import DEFAULT_PD_TIMESTEP, initial_state
+from ..studies import Distribution
 from ..trajectory import Trajectory, quat_to_mat
 
 __all__ = [
     "OBS_DIM",
     "OBS_LAYOUT",
+    "Distribution",
     "Randomization",
     "RewardWeights",
     "PerchConfig",
@@ -139,15 +148,27 @@ _HOLD_TILT = 15.0        # deg
 _DIVERGED_QVEL = 1e4     # |qvel| bound of simulate_controlled
 
 
+_RENAMED = {"wind_spread": "wind_halfwidth", "phase_spread": "phase"}
+
+
 @dataclass(frozen=True)
 class Randomization:
-    """Domain randomisation; the defaults are ``scripts/control_study.py``'s distribution.
+    """The env's former randomisation fields: a compatibility adapter onto :class:`~aerobat_mj.studies.Distribution`.
+
+    New code passes a :class:`aerobat_mj.studies.Distribution` (``randomize=``); this class only
+    translates its fields, and the Distribution validates and samples.  The defaults map to
+    ``Distribution()``'s ranges.
 
     Attributes:
-        mass_scale: (lo, hi): each of the five bodies' mass and inertia × U(lo, hi); None: nominal.
-        wind: nominal air velocity, world frame, m/s.
-        wind_halfwidth: each wind component + U(−w, w), m/s (0: the nominal wind).
-        phase: shift the gait by U(0, 1) wingbeats (any phase at t0); False: no shift.
+        mass_scale: (lo, hi), each of the five bodies' mass and inertia × U(lo, hi); None: nominal.
+            The distribution is symmetric about 1: ``mass_spread = (hi − lo)/2`` (rounded to 12
+            decimals, so (0.9, 1.1) is exactly 0.1).  A (lo, hi) whose centre is not 1 (to 1e-9),
+            which the former class accepted, is refused with a ValueError: the study's
+            distribution has no such case, and one distribution serves both.
+        wind: nominal air velocity, world frame, m/s (``Distribution.wind``).
+        wind_halfwidth: each wind component + U(−w, w), m/s (``Distribution.wind_spread``).
+        phase: True: shift the gait by U(0, 1) wingbeats; False: no shift; a number p ≥ 0:
+            U(0, p) wingbeats (``Distribution.phase_spread``).
         noise_attitude_deg: σ of the attitude noise per axis, deg.
         noise_rate: σ of the body-rate noise per axis, rad/s.
     """
@@ -155,36 +176,53 @@ class Randomization:
     mass_scale: tuple | None = (0.9, 1.1)
     wind: tuple = (-2.0, 0.0, 0.0)
     wind_halfwidth: float = 1.0
-    phase: bool = True
+    phase: bool | float = True
     noise_attitude_deg: float = 1.0
     noise_rate: float = 0.1
 
     @classmethod
     def nominal(cls) -> Randomization:
-        """The paper's scenario: no perturbation, no noise."""
+        """The paper's scenario: no perturbation, no noise (maps to ``Distribution.nominal()``)."""
         return cls(mass_scale=None, wind_halfwidth=0.0, phase=False, noise_attitude_deg=0.0, noise_rate=0.0)
 
     def __post_init__(self) -> None:
-        if self.mass_scale is not None:
+        self.distribution()  # validates (one-line ValueError)
+
+    def _mass_spread(self) -> float:
+        if self.mass_scale is None:
+            return 0.0
+        try:
             lo, hi = (float(x) for x in self.mass_scale)
-            if not (0 < lo <= hi and math.isfinite(hi)):
-                raise ValueError(f"Randomization.mass_scale must be (lo, hi) with 0 < lo <= hi, got {self.mass_scale!r}")
-        w = np.asarray(self.wind, dtype=float)
-        if w.shape != (3,) or not np.all(np.isfinite(w)):
-            raise ValueError(f"Randomization.wind must be 3 finite numbers (m/s), got {self.wind!r}")
-        for name in ("wind_halfwidth", "noise_attitude_deg", "noise_rate"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"Randomization.{name} must be a finite non-negative number, got {v!r}")
+        except (TypeError, ValueError):
+            raise ValueError(f"Randomization.mass_scale must be (lo, hi) or None, got {self.mass_scale!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi and abs(0.5 * (lo + hi) - 1.0) <= 1e-9):
+            raise ValueError(f"Randomization.mass_scale = {self.mass_scale!r} is not symmetric about 1, and the "
+                             f"distribution is U(1 − s, 1 + s): pass (1 − s, 1 + s) or Distribution(mass_spread=s)")
+        return round(0.5 * (hi - lo), 12)
+
+    def _phase_spread(self) -> float:
+        if isinstance(self.phase, (bool, np.bool_)):
+            return 1.0 if self.phase else 0.0
+        return self.phase  # a number of wingbeats; Distribution checks it
+
+    def distribution(self, t0: float = float(PAPER_K2[0])) -> Distribution:
+        """The :class:`~aerobat_mj.studies.Distribution` of these fields with manoeuvre start ``t0`` (s)."""
+        mass_spread, phase_spread = self._mass_spread(), self._phase_spread()
+        try:
+            return Distribution(mass_spread=mass_spread, wind=self.wind, wind_spread=self.wind_halfwidth,
+                                phase_spread=phase_spread, noise_attitude_deg=self.noise_attitude_deg,
+                                noise_rate=self.noise_rate, t0=t0)
+        except ValueError as err:
+            msg = str(err)
+            for new, old in _RENAMED.items():
+                msg = msg.replace(new, old)
+            if msg.startswith("mass_spread"):
+                msg = f"mass_scale {self.mass_scale!r}: {msg}"
+            raise ValueError(f"Randomization.{msg}") from None
 
     def sample(self, rng: np.random.Generator) -> dict:
-        """One episode's perturbation: mass_scale (5,), wind (3,) m/s, phase_shift (wingbeats), noise_seed."""
-        ms = rng.uniform(*self.mass_scale, len(BODY_NAMES)) if self.mass_scale is not None \
-            else np.ones(len(BODY_NAMES))
-        wind = np.asarray(self.wind, dtype=float) + (rng.uniform(-1.0, 1.0, 3) * self.wind_halfwidth
-                                                     if self.wind_halfwidth > 0 else 0.0)
-        shift = float(rng.uniform(0.0, 1.0)) if self.phase else 0.0
-        return {"mass_scale": ms, "wind": wind, "phase_shift": shift, "noise_seed": int(rng.integers(0, 2**63 - 1))}
+        """One episode's perturbation: :meth:`Distribution.sample <aerobat_mj.studies.Distribution.sample>`."""
+        return self.distribution().sample(rng)
 
 
 @dataclass(frozen=True)
@@ -210,15 +248,22 @@ class PerchConfig:
     after_t0: str = "stop"
     t_stop: float = AttitudeParams().t_stop
     action_bound: tuple = field(default=(np.pi,) * 8)
-    randomization: Randomization = field(default_factory=Randomization)
+    randomization: Distribution = field(default_factory=Distribution)
     reward: RewardWeights = field(default_factory=RewardWeights)
     terminate_on_failure: bool = True
     timestep: float = DEFAULT_PD_TIMESTEP
+
+    def __post_init__(self) -> None:
+        if isinstance(self.randomization, Randomization):  # the compatibility form: its Distribution at t0
+            object.__setattr__(self, "randomization", self.randomization.distribution(self.t0))
 
     @staticmethod
     def make(control_hz=200.0, t0=None, pre_t0=0.05, horizon=1.45, after_t0="stop", t_stop=None,
              action_bound=np.pi, randomize=True, reward=None, terminate_on_failure=True) -> PerchConfig:
         """Validate the keyword arguments of :class:`PerchEnv` into a config (one-line ValueErrors)."""
+        if isinstance(randomize, Distribution) and t0 is None:
+            t0 = randomize.t0
+
         def pos(name, v):
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
@@ -246,19 +291,7 @@ class PerchConfig:
             raise ValueError(f"action_bound must be a number or 8 numbers (rad), got {action_bound!r}") from None
         if not (np.all(np.isfinite(b)) and np.all(b > 0)):
             raise ValueError(f"action_bound must be positive and finite (rad), got {np.asarray(action_bound).tolist()}")
-        if randomize is True:
-            rnd = Randomization()
-        elif randomize is False or randomize is None:
-            rnd = Randomization.nominal()
-        elif isinstance(randomize, Randomization):
-            rnd = randomize
-        elif isinstance(randomize, dict):
-            try:
-                rnd = Randomization(**randomize)
-            except TypeError as err:
-                raise ValueError(f"randomize: {err}; fields are those of aerobat_mj.envs.Randomization") from None
-        else:
-            raise ValueError(f"randomize must be True, False, a Randomization or a dict, got {randomize!r}")
+        rnd = _distribution(randomize, t0)
         if reward is None:
             rw = RewardWeights()
         elif isinstance(reward, RewardWeights):
@@ -302,6 +335,38 @@ class PerchConfig:
     def n_steps(self) -> int:
         """Control steps of a full episode."""
         return math.ceil((self.n_t0 + round(self.horizon / self.timestep) - self.n_start) / self.nsub)
+
+
+_RANDOMIZATION_FIELDS = frozenset(f.name for f in dataclasses.fields(Randomization))
+_DISTRIBUTION_FIELDS = frozenset(f.name for f in dataclasses.fields(Distribution))
+
+
+def _distribution(randomize, t0: float) -> Distribution:
+    """The env's :class:`~aerobat_mj.studies.Distribution` of ``randomize`` (see :class:`PerchEnv`), t0 in s."""
+    if randomize is True:
+        return Distribution(t0=t0)
+    if randomize is False or randomize is None:
+        return Distribution.nominal(t0=t0)
+    if isinstance(randomize, Randomization):
+        return randomize.distribution(t0)
+    if isinstance(randomize, dict):
+        keys = set(randomize)
+        if keys <= _RANDOMIZATION_FIELDS:
+            return Randomization(**randomize).distribution(t0)
+        if not keys <= _DISTRIBUTION_FIELDS:
+            raise ValueError(f"randomize: unknown field(s) {sorted(keys - _DISTRIBUTION_FIELDS)}; a dict holds the "
+                             f"fields of aerobat_mj.studies.Distribution (or of aerobat_mj.envs.Randomization)")
+        randomize = Distribution(**({"t0": t0} | randomize))
+    if not isinstance(randomize, Distribution):
+        raise ValueError(f"randomize must be True, False, an aerobat_mj.studies.Distribution, a Randomization "
+                         f"or a dict, got {randomize!r}")
+    if randomize.t0_spread != 0:
+        raise ValueError(f"randomize.t0_spread = {randomize.t0_spread!r}: an env has one t0; use t0_spread=0 and "
+                         f"t0= per env")
+    if abs(randomize.t0 - t0) > 1e-12:
+        raise ValueError(f"t0 = {t0!r} s differs from randomize.t0 = {randomize.t0!r} s; give the distribution "
+                         f"t0={t0!r} or leave the env's t0 unset")
+    return randomize
 
 
 def _smoothstep(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -420,6 +485,7 @@ class PerchEngine:
         self.k = np.zeros(self.n, dtype=int)         # physics step index of each member
         self.shift = np.zeros(self.n)                # gait phase shift, s
         self.noise = [np.random.default_rng(0) for _ in range(self.n)]
+        self.noise_sigma = np.zeros((self.n, 2))     # per member: attitude σ deg, body-rate σ rad/s
         self.case: list[dict] = [{} for _ in range(self.n)]
         self._warm_cache: OrderedDict = OrderedDict()
         self.qpos = np.zeros((self.n, self.model.nq))
@@ -437,7 +503,12 @@ class PerchEngine:
         return m
 
     def reset(self, ids: np.ndarray, cases: list[dict]) -> None:
-        """Start members ``ids`` on the given perturbations (warm-up from t = 0 to t_start)."""
+        """Start members ``ids`` on the given perturbations (warm-up from t = 0 to t_start).
+
+        A case holds ``mass_scale`` (5,), ``wind`` (3,) m/s, ``phase_shift`` (wingbeats) and
+        ``noise_seed``, and optionally ``noise_attitude_deg``/``noise_rate`` (default the config's
+        distribution's): the keys of :meth:`aerobat_mj.studies.Distribution.sample`.
+        """
         cfg = self.cfg
         ids = np.asarray(ids, dtype=int)
         todo, states, pending, twins = [], {}, {}, []
@@ -458,6 +529,9 @@ class PerchEngine:
                 pending[key] = i
                 todo.append((i, key))
             self.noise[i] = np.random.default_rng(case["noise_seed"])
+            rnd = cfg.randomization
+            self.noise_sigma[i] = (case.get("noise_attitude_deg", rnd.noise_attitude_deg),
+                                   case.get("noise_rate", rnd.noise_rate))
         st = self.batch.state
         full = int(mujoco.mjtState.mjSTATE_INTEGRATION)
         if todo:
@@ -583,7 +657,8 @@ class PerchEngine:
         ids = np.asarray(ids, dtype=int)
         rngs = [self.noise[i] for i in ids]
         return observation(self.qpos[ids], self.qvel[ids], self.tracker.R0[ids], self.tracker.has_R0[ids],
-                           self.time(ids), self.shift[ids], self.cfg, self.gait, self.ix, rngs)
+                           self.time(ids), self.shift[ids], self.cfg, self.gait, self.ix, rngs,
+                           self.noise_sigma[ids])
 
     def done_by_time(self, ids: np.ndarray) -> np.ndarray:
         """Members whose episode reached the time limit (``truncated``)."""
@@ -592,22 +667,25 @@ class PerchEngine:
 
 def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.ndarray, t: np.ndarray,
                 shift: np.ndarray, cfg: PerchConfig, gait: FlappingGait, ix: AerobatIndex,
-                rngs: list | None = None) -> np.ndarray:
+                rngs: list | None = None, sigma: np.ndarray | None = None) -> np.ndarray:
     """Observations (n, 31), float32, of states qpos (n, nq), qvel (n, nv) at times t (n,) s.
 
     R0 (n, 3, 3) is the torso attitude at the t0 sample where ``has_R0``
     (identity attitude otherwise); ``shift`` (n,) the gait phase shifts, s;
-    ``rngs`` one generator per row for the sensor noise of ``cfg.randomization``
-    (None: no noise).
+    ``rngs`` one generator per row for the sensor noise (None: no noise), whose
+    σ per row are ``sigma`` (n, 2): attitude deg, body rate rad/s (None: those of
+    ``cfg.randomization`` for every row).
     """
     qp, qv = _finite(qpos), _finite(qvel)
     R = quat_to_mat(_safe_quat(qp[:, 3:7]))
     rel = np.where(has_R0[:, None, None], np.einsum("nji,njk->nik", R0, R), np.eye(3))
     w = qv[:, 3:6].copy()
-    rnd = cfg.randomization
-    if rngs is not None and (rnd.noise_attitude_deg > 0 or rnd.noise_rate > 0):
-        sa, sr = np.deg2rad(rnd.noise_attitude_deg), rnd.noise_rate
+    if sigma is None:
+        rnd = cfg.randomization
+        sigma = np.tile([rnd.noise_attitude_deg, rnd.noise_rate], (len(t), 1))
+    if rngs is not None and np.any(sigma > 0):
         for j, g in enumerate(rngs):
+            sa, sr = np.deg2rad(sigma[j, 0]), sigma[j, 1]
             if sa > 0:
                 rel[j] = rel[j] @ _skew_exp(g.normal(0.0, sa, (1, 3)))[0]
             if sr > 0:
@@ -627,6 +705,43 @@ def _safe_quat(q: np.ndarray) -> np.ndarray:
     q = _finite(q)
     nrm = np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(nrm > 0, q, np.array([1.0, 0.0, 0.0, 0.0]))
+
+
+def _override(case: dict, changes: dict, t0: float) -> dict:
+    """``case`` with the fields of ``changes`` (a partial case, or a row of ``Distribution.draw``), checked."""
+    if not isinstance(changes, dict):
+        raise ValueError(f"reset option 'case' must be a dict of perturbation fields, got {changes!r}")
+    unknown = set(changes) - set(case) - {"case"}
+    if unknown:
+        raise ValueError(f"unknown case field(s) {sorted(unknown)}; the fields are {sorted(case)}")
+    out = dict(case)
+    for key, v in changes.items():
+        if key == "case":
+            continue
+        if key in ("mass_scale", "wind"):
+            n = len(case[key])
+            try:
+                v = np.array(v, dtype=float).reshape(n)
+            except (TypeError, ValueError):
+                raise ValueError(f"case {key} must be {n} numbers, got {v!r}") from None
+            if not (np.all(np.isfinite(v)) and (key == "wind" or np.all(v > 0))):
+                raise ValueError(f"case {key} must be finite{' and positive' if key == 'mass_scale' else ''}, "
+                                 f"got {v.tolist()}")
+        elif key == "noise_seed":
+            if isinstance(v, bool) or not (isinstance(v, (int, np.integer)) and v >= 0):
+                raise ValueError(f"case noise_seed must be a non-negative integer, got {v!r}")
+            v = int(v)
+        else:
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)) or \
+                    (key != "phase_shift" and v < 0):
+                raise ValueError(f"case {key} must be a finite{'' if key == 'phase_shift' else ' non-negative'} "
+                                 f"number, got {v!r}")
+            v = float(v)
+            if key == "t0" and abs(v - t0) > 1e-12:
+                raise ValueError(f"case t0 = {v!r} s differs from the env's t0 = {t0!r} s; create the env with "
+                                 f"t0={v!r}")
+        out[key] = v
+    return out
 
 
 @dataclass(frozen=True)
@@ -777,8 +892,12 @@ class PerchEnv(gym.Env):
         after_t0: ``"stop"`` (the base target stops flapping over t_stop) or ``"flap"``.
         t_stop: s.
         action_bound: rad, scalar or (8,): the action space is ±action_bound.
-        randomize: True (the control study's distribution), False (nominal), a
-            :class:`Randomization` or a dict of its fields.
+        randomize: True (``aerobat_mj.studies.Distribution()``, the control study's
+            distribution), False (``Distribution.nominal()``), an
+            :class:`aerobat_mj.studies.Distribution` (its t0 is the env's t0 when ``t0`` is not
+            given, and must equal it when it is; ``t0_spread`` must be 0; ``seed`` is unused), a
+            :class:`Randomization` (the compatibility form), or a dict of the fields of either.
+            ``env.config.randomization`` is the resulting Distribution.
         reward: :class:`RewardWeights` or a dict of its fields.
         terminate_on_failure: end the episode as soon as success is impossible.
         render_mode: None or ``"rgb_array"`` (the package's EGL renderer, :func:`aerobat_mj.render.render_frames`).
@@ -817,7 +936,8 @@ class PerchEnv(gym.Env):
 
     @property
     def case(self) -> dict:
-        """This episode's perturbation (mass_scale, wind m/s, phase_shift wingbeats, noise_seed)."""
+        """This episode's perturbation: the fields of :meth:`aerobat_mj.studies.Distribution.sample`
+        (mass_scale, wind m/s, phase_shift wingbeats, noise σ deg and rad/s, noise_seed, t0 s)."""
         return dict(self.engine.case[0])
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -827,8 +947,8 @@ class PerchEnv(gym.Env):
             unknown = set(options) - {"case"}
             if unknown:
                 raise ValueError(f"unknown reset option(s) {sorted(unknown)}; the only option is 'case' "
-                                 f"(a dict with mass_scale, wind, phase_shift, noise_seed)")
-            case = {**case, **options["case"]}
+                                 f"(a dict with some of the fields of env.case, e.g. Distribution.draw(k))")
+            case = _override(case, options["case"], self.config.t0)
         self.engine.reset(self._ids, [case])
         self._done = False
         self._rec = {"time": [self.engine.time(self._ids)], "qpos": [self.engine.qpos[:1].copy()],

@@ -31,6 +31,11 @@
 // set from the config on every reset: one mujoco.batch.Batch can hold a whole population of gaits,
 // each member's state row carrying its own (aerobat_mj.constraint.gait_state writes it).
 //
+// The servo law (law="servo").  The same instance can instead drive the hinges as the package's PD
+// mode does: eight position servos whose command is the gait with velocity and acceleration
+// feed-forward (servo_compute below; the gains are per-simulation state too, so perturbed members
+// carry their own).  It is an ordinary actuator: none of the exact law's structure checks apply.
+//
 // The plugin keeps no global state: its configuration lives in plugin_data, one copy per mjData.
 
 #include <errno.h>
@@ -61,6 +66,9 @@ static const char* const kAttributes[] = {
   "kp",           // closed-loop position gain, 1/s^2, >= 0; default 120
   "kd",           // closed-loop rate gain, 1/s, >= 0; default 120
   "feedforward",  // "true" (default) or "false": add theta_ddot_r in the closed loop
+  "law",          // "exact" (default: the Lagrange multiplier) or "servo" (position servos, below)
+  "servo_kp",     // servo law: eight position gains, N*m/rad, > 0 (paper order); required with it
+  "servo_inertia",  // servo law: eight acceleration feed-forward inertias, kg*m^2, >= 0; default 0
 };
 #define NATTRIBUTE ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 #define NJOINT 8
@@ -78,20 +86,27 @@ enum {
   S_KP = 21,         // 1/s^2
   S_KD = 22,         // 1/s
   S_FF = 23,         // 0 or 1
-  NSTATE = 24
+  S_SKP = 24,        // 8: servo law's position gains, N*m/rad
+  S_SI = 32,         // 8: servo law's feed-forward inertias, kg*m^2
+  NSTATE = 40
 };
 
 static const double kPaperK1[11] = {-75.3, -16.2, -50.7, -9.2, 45.0, 17.3, 27.2, 29.1,
                                     -91.0, -112.0, -92.5};
 static const double kPaperD[4] = {-55.7, 0.0, 0.0, -16.6};
 
+enum { LAW_EXACT = 0, LAW_SERVO = 1 };
+
 typedef struct {
+  int law;               // LAW_EXACT or LAW_SERVO
   int actuator[NJOINT];  // actuator ids, paper order
   int out[NJOINT];       // their actuator_force addresses
   int dof[NJOINT];       // hinge dof addresses
   int qadr[NJOINT];      // hinge qpos addresses
   mjtNum gear[NJOINT];   // transmission gears (force = lambda / gear)
-  mjtNum* scratch;       // (2 nv + 2 NJOINT nv,) work space of compute (plugin_data is per thread)
+  int nother;            // dofs that are not the eight hinges (nv - 8)
+  int* other;            // their addresses (nother,)
+  mjtNum* scratch;       // (2 nv^2 + 3 nv,) work space of compute (plugin_data is per thread)
 } GaitConfig;
 
 // ---------------------------------------------------------------------------------------------
@@ -141,7 +156,7 @@ static int read_choice(const mjModel* m, int instance, const char* key, const ch
 // the state's reset value from the config; 0 on success
 static int config_state(const mjModel* m, int instance, mjtNum* s) {
   const mjtNum deg = mjPI / 180.0;
-  int perch, mirror, closed, noff;
+  int perch, mirror, closed, noff, law;
   if (read_vector(m, instance, "k1", 11, kPaperK1, s + S_K1, "eleven numbers (degrees)") ||
       read_scalar(m, instance, "frequency", 10.0, 1, s + S_FREQ) ||
       read_choice(m, instance, "perching", "off", "on", &perch) ||
@@ -152,8 +167,28 @@ static int config_state(const mjModel* m, int instance, mjtNum* s) {
       read_choice(m, instance, "target", "open", "closed", &closed) ||
       read_scalar(m, instance, "kp", 120.0, 0, s + S_KP) ||
       read_scalar(m, instance, "kd", 120.0, 0, s + S_KD) ||
-      read_choice(m, instance, "feedforward", "true", "false", &noff)) {
+      read_choice(m, instance, "feedforward", "true", "false", &noff) ||
+      read_choice(m, instance, "law", "exact", "servo", &law)) {
     return -1;
+  }
+  static const double kZero[NJOINT] = {0};
+  if (law == LAW_SERVO && !config_value(m, instance, "servo_kp")) {
+    return config_fail(kName, instance, "servo_kp", "(unset)",
+                       "eight position gains > 0, N*m/rad, with law=\"servo\"");
+  }
+  if (read_vector(m, instance, "servo_kp", NJOINT, kZero, s + S_SKP, "eight numbers > 0 (N*m/rad)") ||
+      read_vector(m, instance, "servo_inertia", NJOINT, kZero, s + S_SI, "eight numbers >= 0 (kg*m^2)")) {
+    return -1;
+  }
+  for (int k = 0; k < NJOINT; k++) {
+    if (law == LAW_SERVO && !(s[S_SKP + k] > 0)) {
+      return config_fail(kName, instance, "servo_kp", config_value(m, instance, "servo_kp"),
+                         "eight numbers > 0 (N*m/rad)");
+    }
+    if (!(s[S_SI + k] >= 0)) {
+      return config_fail(kName, instance, "servo_inertia", config_value(m, instance, "servo_inertia"),
+                         "eight numbers >= 0 (kg*m^2)");
+    }
   }
   for (int i = 0; i < 11; i++) s[S_K1 + i] *= deg;
   for (int i = 0; i < 4; i++) s[S_D + i] *= deg;
@@ -175,6 +210,7 @@ static int refuse(int instance, const char* why) {
 static void free_gait(GaitConfig* cfg) {
   if (!cfg) return;
   free(cfg->scratch);
+  free(cfg->other);
   free(cfg);
 }
 
@@ -182,9 +218,18 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
   mjtNum state[NSTATE];
   if (config_state(m, instance, state)) return NULL;
 
+  int law;
+  read_choice(m, instance, "law", "exact", "servo", &law);  // checked by config_state
   GaitConfig* cfg = calloc(1, sizeof(GaitConfig));
-  if (cfg) cfg->scratch = malloc(sizeof(mjtNum) * (2 + 2 * NJOINT) * (m->nv > 0 ? m->nv : 1));
-  if (!cfg || !cfg->scratch) {
+  if (cfg) cfg->law = law;
+  const int nv1 = m->nv > 0 ? m->nv : 1;
+  if (cfg) cfg->scratch = malloc(sizeof(mjtNum) * (2 * nv1 * nv1 + 3 * nv1));
+  if (cfg) cfg->other = malloc(sizeof(int) * nv1);
+  if (!cfg || !cfg->scratch || !cfg->other) {
+    if (cfg) {
+      free(cfg->scratch);
+      free(cfg->other);
+    }
     free(cfg);
     refuse(instance, "out of memory");
     return NULL;
@@ -222,6 +267,18 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
     free_gait(cfg);
     return NULL;
   }
+  for (int v = 0; v < m->nv; v++) {
+    int hinge = 0;
+    for (int k = 0; k < NJOINT; k++) hinge |= cfg->dof[k] == v;
+    if (!hinge) cfg->other[cfg->nother++] = v;
+  }
+  if (cfg->nother != m->nv - NJOINT) {
+    refuse(instance, "two of its actuators drive the same hinge");
+    free_gait(cfg);
+    return NULL;
+  }
+  // the servo law is an ordinary actuator: contacts, limits, equalities and other actuators are fine
+  if (cfg->law == LAW_SERVO) return cfg;
   // the robot: the tree holding the hinges
   int root = m->body_rootid[m->jnt_bodyid[m->actuator_trnid[2 * cfg->actuator[0]]]];
   if (m->neq > 0) {
@@ -342,11 +399,32 @@ static void gait_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data
   if (config_state(m, instance, plugin_state)) mju_zero(plugin_state, NSTATE);
 }
 
+// The servo law: each hinge's actuator is a position servo on the gait,
+//     force = kp (u - theta),  u = theta_r + (kv/kp) theta_dot_r + (I/kp) theta_ddot_r,
+// the command of aerobat_mj.constraint.pd_command, with the gait taken at t + h/2 (h the timestep):
+// with one stage per step (Euler, implicit, implicitfast) that is the zero-order hold of the command
+// at the step's midpoint that the package's Python PD loop sets as ctrl.  The servo's damping
+// -kv theta_dot is the hinge's joint damping (dof_damping, read here as kv), so that the implicit
+// integrators treat it implicitly, as they would a position actuator's kv.
+static void servo_compute(const mjModel* m, mjData* d, const GaitConfig* cfg, const mjtNum* s) {
+  mjtNum th[NJOINT], thd[NJOINT], thdd[NJOINT];
+  reference(s, d->time + 0.5 * m->opt.timestep, th, thd, thdd);
+  for (int k = 0; k < NJOINT; k++) {
+    mjtNum kp = s[S_SKP + k], kv = m->dof_damping[cfg->dof[k]];
+    mjtNum u = th[k] + (kv / kp) * thd[k] + (s[S_SI + k] / kp) * thdd[k];
+    d->actuator_force[cfg->out[k]] = (kp * u + (-kp) * d->qpos[cfg->qadr[k]]) / cfg->gear[k];
+  }
+}
+
 static void gait_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
   if (!(capability_bit & mjPLUGIN_ACTUATOR)) return;
   const GaitConfig* cfg = (const GaitConfig*)d->plugin_data[instance];
   if (!cfg) return;
   const mjtNum* s = d->plugin_state + m->plugin_stateadr[instance];
+  if (cfg->law == LAW_SERVO) {
+    servo_compute(m, d, cfg, s);
+    return;
+  }
   const int nv = m->nv;
 
   // f = tau - h: passive (air included) + applied + J^T xfrc - bias
@@ -359,28 +437,44 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
       mj_applyFT(m, d, x, x + 3, d->xipos + 3 * b, b, f);
     }
   }
-  // x = M^-1 f, and the columns of M^-1 at the hinge dofs
-  mjtNum* x = f + nv;
-  mj_solveM(m, d, x, f, 1);
-  mjtNum* unit = x + nv;
-  mjtNum* cols = unit + NJOINT * nv;
-  mju_zero(unit, NJOINT * nv);
-  for (int k = 0; k < NJOINT; k++) unit[k * nv + cfg->dof[k]] = 1.0;
-  mj_solveM(m, d, cols, unit, NJOINT);
-  // S = J M^-1 J^T, rhs = theta_ddot_c - J M^-1 f; S lambda = rhs (Cholesky: S is SPD)
-  mjtNum S[NJOINT * NJOINT], rhs[NJOINT], lam[NJOINT];
-  commanded(m, d, cfg, s, rhs);
+  // The hinges' accelerations are given (a = theta_ddot_c), so lambda follows from the block rows
+  // of M qacc = f + J^T lambda over the other dofs o and the hinges h:
+  //     M_oo qacc_o = f_o - M_oh a,     lambda = M_ho qacc_o + M_hh a - f_h,
+  // which equals (J M^-1 J^T)^-1 (a - J M^-1 f) (the Schur complement of M_oo is (M^-1)_hh^-1) and
+  // costs one dense Cholesky solve of the no x no block (no = nv - 8: the free joint's 6 for the robot
+  // alone) instead of nine sparse solves with M.
+  mjtNum* full = f + nv;              // (nv, nv) dense M
+  mjtNum* Moo = full + nv * nv;       // (no, no)
+  mjtNum* r = Moo + nv * nv;          // (no,) right-hand side, then qacc_o
+  mjtNum* y = r + nv;                 // (no,)
+  mj_fullM(m, d, full);
+  mjtNum a[NJOINT];
+  commanded(m, d, cfg, s, a);
+  const int no = cfg->nother;
+  const int* o = cfg->other;
+  for (int i = 0; i < no; i++) {
+    mjtNum ri = f[o[i]];
+    const mjtNum* row = full + o[i] * nv;
+    for (int k = 0; k < NJOINT; k++) ri -= row[cfg->dof[k]] * a[k];
+    r[i] = ri;
+    for (int j = 0; j < no; j++) Moo[i * no + j] = row[o[j]];
+  }
+  if (no > 0) {
+    if (mju_cholFactor(Moo, no, 0) < no) {
+      mju_warning("%s: the inertia of the unconstrained dofs is singular at t = %g; no constraint force "
+                  "applied", kName, d->time);
+      for (int k = 0; k < NJOINT; k++) d->actuator_force[cfg->out[k]] = 0;
+      return;
+    }
+    mju_cholSolve(y, Moo, r, no);
+  }
   for (int k = 0; k < NJOINT; k++) {
-    rhs[k] -= x[cfg->dof[k]];
-    for (int l = 0; l < NJOINT; l++) S[k * NJOINT + l] = cols[k * nv + cfg->dof[l]];
+    const mjtNum* row = full + cfg->dof[k] * nv;
+    mjtNum lam = -f[cfg->dof[k]];
+    for (int i = 0; i < no; i++) lam += row[o[i]] * y[i];
+    for (int l = 0; l < NJOINT; l++) lam += row[cfg->dof[l]] * a[l];
+    d->actuator_force[cfg->out[k]] = lam / cfg->gear[k];
   }
-  if (mju_cholFactor(S, NJOINT, 0) < NJOINT) {
-    mju_warning("%s: J M^-1 J^T is singular at t = %g; no constraint force applied", kName, d->time);
-    for (int k = 0; k < NJOINT; k++) d->actuator_force[cfg->out[k]] = 0;
-    return;
-  }
-  mju_cholSolve(lam, S, rhs, NJOINT);
-  for (int k = 0; k < NJOINT; k++) d->actuator_force[cfg->out[k]] = lam[k] / cfg->gear[k];
 }
 
 mjPLUGIN_LIB_INIT(aerobat_gait_constraint) {
