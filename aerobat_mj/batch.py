@@ -334,7 +334,8 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
         persistent: keep one MjData per member (≈0.2 MB each), which lets each
             step continue from the previous call's position/velocity stages.
         progress: True for a tqdm bar, or a callable given the simulated time (s)
-            after each step.
+            after each chunk of steps (:data:`aerobat_mj.engine.CHUNK_BYTES`) on the
+            native engine, after each step on the Python loop.
         allow_unvalidated_timestep: run a step beyond
             :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP` (PD mode) with a
             ``UserWarning`` instead of refusing it.

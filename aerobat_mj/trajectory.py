@@ -55,18 +55,26 @@ def euler_zyx_continuous(R: np.ndarray) -> np.ndarray:
         return a
     b = np.stack([a[:, 0] + np.pi, np.pi - a[:, 1], a[:, 2] + np.pi], axis=1)
     pi, tau = math.pi, 2.0 * math.pi
-    out = []
-    prev = a[0].tolist()
-    for ca, cb in zip(a.tolist(), b.tolist(), strict=True):  # scalar loop: numpy per sample is 10× slower
-        best, best_d = None, 0.0
-        for cand in (ca, cb):
-            c = [p + (x - p + pi) % tau - pi for x, p in zip(cand, prev, strict=True)]  # nearest 2π-equivalent
-            d = abs(c[0] - prev[0]) + abs(c[1] - prev[1]) + abs(c[2] - prev[2])
-            if best is None or d < best_d:
-                best, best_d = c, d
-        out.append(best)
-        prev = best
-    return np.array(out)
+
+    def wrap(x: np.ndarray) -> np.ndarray:  # the 2π-equivalent nearest 0
+        return (x + pi) % tau - pi
+
+    # The nearest-solution choice depends only on which solution the previous sample took (the
+    # wrapped differences do not see the unwrapping), so the four distances are vectorised and
+    # only a boolean chain is sequential; ties keep the principal solution.
+    def dist(x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.abs(wrap(x[1:] - p[:-1])).sum(axis=1)
+
+    b_after_a = (dist(b, a) < dist(a, a)).tolist()
+    b_after_b = (dist(b, b) < dist(a, b)).tolist()
+    take_b = [False]  # sample 0: the principal solution is its own nearest
+    for ba, bb in zip(b_after_a, b_after_b, strict=True):
+        take_b.append(bb if take_b[-1] else ba)
+    x = np.where(np.array(take_b)[:, None], b, a)
+    out = np.empty_like(x)
+    out[0] = x[0]
+    out[1:] = x[0] + np.cumsum(wrap(np.diff(x, axis=0)), axis=0)
+    return out
 
 
 @dataclass

@@ -1,5 +1,9 @@
 """Cost of batched PD rollouts (simulate_batch) against a bare mujoco.batch step, in one run.
 
+The rows "numpy aero" and "numba aero" are the Python PD loop (``backend="python"``, whose air
+kernels they name); "native" is the default engine (the gait plugin's servo law and the aero
+plugin, one ``mujoco.rollout``).  "bare" steps the plain PD model without air.
+
     python benchmarks/batch.py --quick          # 2-3 minutes
     python benchmarks/batch.py                  # longer runs, more repeats, nsim up to 512
     python benchmarks/batch.py --optim          # also: a gait-optimisation proxy (500 × 2-s evaluations)
@@ -52,10 +56,15 @@ def _bare(m, q0, v0, nsim: int, nsteps: int, nthread: int, persistent: bool, sta
     return (time.perf_counter() - t) / (nsteps * nsim)
 
 
+def _kw(kernel: str) -> dict:
+    """simulate_batch's arguments for a row: "native", or the Python PD loop with that air kernel."""
+    return {"backend": "native"} if kernel == "native" else {"backend": "python", "aero_kernel": kernel}
+
+
 def _batched(nsim: int, duration: float, nthread: int, kernel: str, returns: str = "costs"):
     """(seconds per member-step of the stepping loop, total wall s of the call)."""
     t = time.perf_counter()
-    r = simulate_batch([G] * nsim, duration, nthread=nthread, aero_kernel=kernel, returns=returns)
+    r = simulate_batch([G] * nsim, duration, nthread=nthread, returns=returns, **_kw(kernel))
     total = time.perf_counter() - t
     return r.wall_time_s / (r.n_steps * nsim), total
 
@@ -69,12 +78,12 @@ def _memory_probe(nsim: int, duration: float, nthread: int, returns: str, kernel
     import json
 
     if nsim > 0:
-        simulate_batch([G], 0.002, aero_kernel=kernel)  # imports and compilation, before tracing
+        simulate_batch([G], 0.002, **_kw(kernel))  # imports and compilation, before tracing
     gc.collect()
     rss0 = _rss_mb()
     tracemalloc.start()
     if nsim > 0:
-        simulate_batch([G] * nsim, duration, nthread=nthread, aero_kernel=kernel, returns=returns)
+        simulate_batch([G] * nsim, duration, nthread=nthread, returns=returns, **_kw(kernel))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     print(json.dumps({"traced_mb": peak / 2**20, "rss0_mb": rss0, "rss_mb": _rss_mb()}))
@@ -100,7 +109,7 @@ def _optim_proxy(n_eval: int, pop: int, nthread: int, kernel: str, seed: int = 0
     for start in range(0, n_eval, pop):
         n = min(pop, n_eval - start)
         gaits = [FlappingGait.from_k1(k1 * (1 + 0.02 * rng.standard_normal(11))) for _ in range(n)]
-        r = simulate_batch(gaits, 2.0, nthread=nthread, aero_kernel=kernel, returns="costs")
+        r = simulate_batch(gaits, 2.0, nthread=nthread, returns="costs", **_kw(kernel))
         best = min(best, float(np.nanmin(r.costs)))
     return time.perf_counter() - t, best
 
@@ -132,13 +141,15 @@ def main() -> None:
     print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} CPUs, nthread = {nthread}, "
           f"{nsteps} steps of {cfg.timestep * 1e3:g} ms per run, {repeats} repeats (medians)")
 
-    simulate_batch([G], 0.002, aero_kernel="numba")  # compile the numba loop once, outside the timings
+    simulate_batch([G], 0.002, **_kw("numba"))  # compile the numba loop once, outside the timings
+    simulate_batch([G], 0.002, **_kw("native"))  # compile the servo-law model once
     none, vel = int(mujoco.mjtStage.mjSTAGE_NONE), int(mujoco.mjtStage.mjSTAGE_VEL)
     configs = {
         "bare Batch.step": lambda n: _bare(m, q0, v0, n, nsteps, nthread, False, none),
         "bare Batch.step(persistent, stage=VEL)": lambda n: _bare(m, q0, v0, n, nsteps, nthread, True, vel),
         "simulate_batch numpy aero": lambda n: _batched(n, duration, nthread, "numpy")[0],
         "simulate_batch numba aero": lambda n: _batched(n, duration, nthread, "numba")[0],
+        "simulate_batch native": lambda n: _batched(n, duration, nthread, "native")[0],
     }
     print("\nper-member-step cost, µs (ratio to bare Batch.step)")
     print(f"{'':42s}" + "".join(f"{'nsim=' + str(n):>18s}" for n in sizes))
@@ -160,15 +171,15 @@ def main() -> None:
     walls = []
     for _ in range(repeats):
         t = time.perf_counter()
-        simulate(G, duration, constraint="pd", aero_update="step")
+        simulate(G, duration, constraint="pd", aero_update="step", backend="python")
         walls.append(time.perf_counter() - t)
     single = duration / statistics.median(walls)
-    print(f"  simulate(constraint='pd', aero_update='step'), one run: {single:8.2f}")
+    print(f"  simulate(constraint='pd', aero_update='step', backend='python'), one run: {single:8.2f}")
     for n in (1, 16, 128):
-        for kernel in ("numpy", "numba"):
+        for kernel in ("numpy", "numba", "native"):
             walls = [_batched(n, duration, nthread, kernel)[1] for _ in range(repeats)]
             thr = n * duration / statistics.median(walls)
-            print(f"  simulate_batch nsim={n:<4d} {kernel:5s} aero: {thr:8.2f}  ({thr / single:5.1f}× simulate)")
+            print(f"  simulate_batch nsim={n:<4d} {kernel:6s}: {thr:8.2f}  ({thr / single:5.1f}× simulate)")
     walls = [_batched(16, duration, nthread, "numpy", "trajectories")[1] for _ in range(repeats)]
     print(f"  simulate_batch nsim=16   numpy aero, returns='trajectories': {16 * duration / statistics.median(walls):8.2f}")
 
@@ -178,18 +189,19 @@ def main() -> None:
     cases = ((128, "costs"), (16, "trajectories")) if args.quick else \
         ((128, "costs"), (16, "trajectories"), (128, "trajectories"))
     for n, returns in cases:
-        r = _memory(n, mem_dur, nthread, returns, "numba")
-        print(f"  nsim={n:<4d} returns={returns!r:15s}: {r['traced_mb']:8.1f} MB traced, "
-              f"peak RSS {r['rss_mb']:7.1f} MB (+{r['rss_mb'] - r['rss0_mb']:7.1f} MB)")
+        for kernel in ("numba", "native"):
+            r = _memory(n, mem_dur, nthread, returns, kernel)
+            print(f"  {kernel:6s} nsim={n:<4d} returns={returns!r:15s}: {r['traced_mb']:8.1f} MB traced, "
+                  f"peak RSS {r['rss_mb']:7.1f} MB (+{r['rss_mb'] - r['rss0_mb']:7.1f} MB)")
 
     if args.optim:
         print(f"\ngait-optimisation proxy: {args.n_eval} evaluations of 2 s, batches of {args.pop}")
         t = time.perf_counter()
-        simulate(G, 0.2, constraint="pd", aero_update="step")
+        simulate(G, 0.2, constraint="pd", aero_update="step", backend="python")
         serial = (time.perf_counter() - t) * 10 * args.n_eval
-        for kernel in ("numpy", "numba"):
+        for kernel in ("numpy", "numba", "native"):
             wall, best = _optim_proxy(args.n_eval, args.pop, nthread, kernel)
-            print(f"  simulate_batch ({kernel} aero): {wall:7.1f} s  ({args.n_eval / wall:5.2f} evaluations/s,"
+            print(f"  simulate_batch ({kernel}): {wall:7.1f} s  ({args.n_eval / wall:5.2f} evaluations/s,"
                   f" best cost {best:.4f}); serial simulate() estimate {serial:7.1f} s "
                   f"({serial / wall:4.1f}×)")
 

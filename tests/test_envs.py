@@ -270,6 +270,38 @@ def test_reset_with_a_study_row_flies_that_case():
         assert "\n" not in str(err.value)
 
 
+def test_engine_fast_paths_equal_the_reference_formulas():
+    """The engine's command and attitude code is bit-identical to the reference functions it replaces.
+
+    ``PerchEngine.commands`` (shared rows for equal (step, phase shift), θ̄ rows after t0 + t_stop,
+    four-column gait) against ramp_command(pd_command(base_target(...))) on members spread over
+    every phase (before t0, across t0, in the fade-out, across its end, after it, duplicates);
+    ``_quat_mat`` against ``quat_to_mat`` on non-unit quaternions.  No physics: only arithmetic.
+    """
+    from aerobat_mj.constraint import pd_command
+    from aerobat_mj.envs.perch import PerchConfig, PerchEngine, _quat_mat, base_target, ramp_command
+    from aerobat_mj.trajectory import quat_to_mat
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(7, 5, 4)) * rng.uniform(0.1, 3.0, (7, 5, 1))
+    assert np.array_equal(_quat_mat(q), quat_to_mat(q))
+    for after in ("stop", "flap"):
+        cfg = PerchConfig.make(after_t0=after)
+        eng = PerchEngine(7, cfg)
+        n_fade = round(cfg.t_stop / cfg.timestep)
+        eng.k[:] = [cfg.n_start, cfg.n_t0 - 20, cfg.n_t0 + n_fade // 2, cfg.n_t0 + n_fade - 10,
+                    cfg.n_t0 + n_fade + 100, cfg.n_t0 + n_fade + 100, cfg.n_t0 + 2 * n_fade]
+        eng.shift[:] = [0.0, 0.013, 0.05, 0.0, 0.02, 0.02, 0.07]
+        eng.offset[:] = rng.normal(0.0, 0.1, (7, 8))
+        new = rng.normal(0.0, 0.1, (7, 8))
+        tm = eng.tgrid[eng.k[:, None] + np.arange(cfg.nsub)] + 0.5 * cfg.timestep
+        base = pd_command(*base_target(eng.gait, tm, eng.shift[:, None], cfg), eng.kp, eng.kv, eng.inertia)
+        frac = ((np.arange(cfg.nsub) + 0.5) / cfg.nsub)[None, :, None]
+        want = ramp_command(base, eng.offset[:, None, :], new[:, None, :], frac, eng.kv / eng.kp, cfg.control_period)
+        for ids in (np.arange(7), np.array([4, 5]), np.array([6]), np.array([0, 4]), np.array([2])):
+            assert np.array_equal(eng.commands(ids, new[ids]), want[ids]), (after, ids.tolist())
+
+
 def test_linear_policy_features_vanish_before_t0_and_batch():
     obs = np.zeros((2, 31), np.float32)
     obs[:, 0:9] = np.eye(3).ravel()

@@ -106,14 +106,14 @@ import mujoco.batch
 import numpy as np
 from gymnasium import spaces
 
-from ..constraint import pd_command, pd_gains, set_pd_gains
+from ..constraint import pd_gains, set_pd_gains
 from ..control import AttitudeParams, PerchingOutcome, perching_outcome
 from ..gait import FlappingGait, RollTarget
 from ..model import BODY_NAMES, AerobatIndex, aero_instance, load_aero_model, load_model
 from ..params import PAPER_K2
 from ..sim import DEFAULT_PD_TIMESTEP, initial_state
 from ..studies import Distribution
-from ..trajectory import Trajectory, quat_to_mat
+from ..trajectory import Trajectory
 
 __all__ = [
     "OBS_DIM",
@@ -401,6 +401,111 @@ def base_target(gait: FlappingGait, t, shift, cfg: PerchConfig) -> tuple[np.ndar
             (1.0 - s) * thdd - 2.0 * sd * thd - sdd * osc)
 
 
+class _BaseCommand:
+    """The servo command of the base target, ``pd_command(*base_target(gait, t, shift, cfg), kp, kv, I)``, fast.
+
+    The same floating-point operations in the same order as :meth:`FlappingGait.left
+    <aerobat_mj.gait.FlappingGait.left>`, :func:`base_target` and
+    :func:`~aerobat_mj.constraint.pd_command` (so bit-identical to them; tests/test_envs.py checks it),
+    with the gait's constants folded once ((−A)·ω and (−A)·ω·ω, as ``left`` forms them) and the gait
+    and its fade-out evaluated on the four left-wing columns only (the right wing's are the same
+    numbers; the gains, which differ per side, enter in the eight-column ``pd_command``).
+
+    After t0 + t_stop with ``after_t0 == "stop"`` the smoothstep is exactly 1 and its derivatives
+    exactly 0, so θ_b = θ̄ + 0·osc, θ̇_b = ±0, θ̈_b = ±0 and the command is θ̄ + (kv/kp)·(±0) + (I/kp)·(±0),
+    which is θ̄ itself, bit for bit, when no θ̄ is zero: those rows are filled with θ̄ (``const``).
+    """
+
+    def __init__(self, gait: FlappingGait, cfg: PerchConfig, kp: np.ndarray, kv: np.ndarray,
+                 inertia: np.ndarray) -> None:
+        w = gait.omega
+        self.cfg = cfg
+        self.omega = w                                       # rad/s
+        self.phase = np.concatenate([[0.0], gait.phase])     # rad, as FlappingGait.left
+        self.amp = gait.amplitude                            # rad
+        self.mean = gait.mean                                # rad (4,)
+        self.amp_w = -gait.amplitude * w                     # rad/s, (−A)·ω
+        self.amp_ww = -gait.amplitude * w * w                # rad/s², (−A)·ω·ω
+        self.kv_kp = kv / kp                                 # s
+        self.i_kp = inertia / kp                             # s²
+        self.stop = cfg.after_t0 == "stop"
+        mean8 = np.concatenate([gait.mean, gait.mean])
+        self.const = mean8 if self.stop and bool(np.all(mean8 != 0.0)) else None
+
+    def __call__(self, tm: np.ndarray, shift: np.ndarray) -> np.ndarray:
+        """Commands (m, nsub, 8), rad, at mid-step times tm (m, nsub) s for phase shifts shift (m,) s."""
+        cfg = self.cfg
+        out = np.empty(tm.shape + (8,))
+        rows = None
+        if self.stop:
+            u = (tm - cfg.t0) / cfg.t_stop
+            if self.const is not None:
+                flat = (u >= 1.0).all(axis=1)
+                if flat.all():
+                    out[:] = self.const
+                    return out
+                if flat.any():
+                    out[flat] = self.const
+                    rows = np.flatnonzero(~flat)
+                    tm, shift, u = tm[rows], shift[rows], u[rows]
+        arg = self.omega * (tm + shift[:, None])[..., None] + self.phase
+        c = np.cos(arg)
+        th = self.amp * c + self.mean
+        thd = self.amp_w * np.sin(arg)
+        thdd = self.amp_ww * c
+        if self.stop:
+            s, sd, sdd = _smoothstep(u)
+            sd, sdd = (sd / cfg.t_stop)[..., None], (sdd / cfg.t_stop ** 2)[..., None]
+            one_s = (1.0 - s)[..., None]
+            osc = th - self.mean
+            th, thd, thdd = (self.mean + one_s * osc, one_s * thd - sd * osc,
+                             one_s * thdd - (2.0 * sd) * thd - sdd * osc)
+        dst = out if rows is None else np.empty(th.shape[:-1] + (8,))
+        kv, ik = self.kv_kp, self.i_kp
+        dst[..., :4] = th + kv[:4] * thd + ik[:4] * thdd
+        dst[..., 4:] = th + kv[4:] * thd + ik[4:] * thdd
+        if rows is not None:
+            out[rows] = dst
+        return out
+
+
+def _quat_mat(q: np.ndarray) -> np.ndarray:
+    """:func:`aerobat_mj.trajectory.quat_to_mat` with the same operations, fewer calls: (…, 4) → (…, 3, 3).
+
+    q / ‖q‖ (``np.linalg.norm``'s ``sqrt(add.reduce(q·q))``), then each entry by the same
+    expression (products are commutative in IEEE arithmetic, so x·y computed once serves both
+    entries that use it); bit-identical to quat_to_mat (tests/test_envs.py checks it).
+    """
+    q = np.asarray(q, dtype=float)
+    q = q / np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (yy + zz)
+    R[..., 0, 1] = 2 * (xy - wz)
+    R[..., 0, 2] = 2 * (xz + wy)
+    R[..., 1, 0] = 2 * (xy + wz)
+    R[..., 1, 1] = 1 - 2 * (xx + zz)
+    R[..., 1, 2] = 2 * (yz - wx)
+    R[..., 2, 0] = 2 * (xz - wy)
+    R[..., 2, 1] = 2 * (yz + wx)
+    R[..., 2, 2] = 1 - 2 * (xx + yy)
+    return R
+
+
+def _rel_row2(R0: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row 2 of R0ᵀ·R, (rel[2, 0], rel[2, 1], rel[2, 2]), for R0 (m, 3, 3) and R (m, …, 3, 3).
+
+    Each entry Σ_j R0[j, 2]·R[j, k] summed j = 0, 1, 2 in order, elementwise (as the einsum
+    ``ji,njk->nik`` of one member computes it), so every member's numbers are those of a batch of one.
+    """
+    e = (slice(None),) + (None,) * (R.ndim - 3)
+    a0, a1, a2 = R0[:, 0, 2][e], R0[:, 1, 2][e], R0[:, 2, 2][e]
+    return tuple(a0 * R[..., 0, k] + a1 * R[..., 1, k] + a2 * R[..., 2, k] for k in range(3))  # type: ignore[return-value]
+
+
 def _skew_exp(v: np.ndarray) -> np.ndarray:
     """Rotation matrices exp([v]×) for rotation vectors v (n, 3), rad → (n, 3, 3)."""
     a = np.linalg.norm(v, axis=1)
@@ -493,6 +598,11 @@ class PerchEngine:
         self.tracker = _Tracker(self.n, cfg)
         self.u_prev = np.zeros(self.n)
         self.offset = np.zeros((self.n, 8))          # the action of the last control step, rad
+        self.R = np.tile(np.eye(3), (self.n, 1, 1))  # torso attitude of qpos (quat_to_mat), kept with qpos
+        self._base = _BaseCommand(self.gait, cfg, self.kp, self.kv, self.inertia)
+        self._sub = np.arange(cfg.nsub)
+        self._frac = ((self._sub + 0.5) / cfg.nsub)[None, :, None]
+        self._kv_kp = self.kv / self.kp
 
     # -- reset -----------------------------------------------------------------
     def _perturbed(self, mass_scale: np.ndarray) -> mujoco.MjModel:
@@ -546,8 +656,7 @@ class PerchEngine:
             n = cfg.n_start
             if n > 0:
                 tm = self.tgrid[:n] + 0.5 * cfg.timestep
-                th, thd, thdd = base_target(self.gait, tm[None, :], self.shift[tid][:, None], cfg)
-                ctrl = pd_command(th, thd, thdd, self.kp, self.kv, self.inertia)
+                ctrl = self._base(np.broadcast_to(tm, (len(tid), n)), self.shift[tid])
                 try:
                     self.batch.rollout(n, control=ctrl, record=(), ids=tid)
                 except mujoco.batch.SimulationError as err:
@@ -572,6 +681,7 @@ class PerchEngine:
         self.qpos[ids] = self.batch.qpos[ids]
         self.qvel[ids] = self.batch.qvel[ids]
         assert nq == self.qpos.shape[1] and nv == self.qvel.shape[1]
+        self.R[ids] = _quat_mat(_safe_quat(self.qpos[ids, 3:7]))
 
     # -- step ------------------------------------------------------------------
     def commands(self, ids: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -582,12 +692,18 @@ class PerchEngine:
         feed-forward): :func:`ramp_command`.
         """
         cfg = self.cfg
-        idx = self.k[ids][:, None] + np.arange(cfg.nsub)[None, :]
-        tm = self.tgrid[idx] + 0.5 * cfg.timestep
-        th, thd, thdd = base_target(self.gait, tm, self.shift[ids][:, None], cfg)
-        frac = (np.arange(cfg.nsub) + 0.5) / cfg.nsub
-        return ramp_command(pd_command(th, thd, thdd, self.kp, self.kv, self.inertia), self.offset[ids][:, None, :],
-                            offsets[:, None, :], frac[None, :, None], self.kv / self.kp, cfg.control_period)
+        k, shift = self.k[ids], self.shift[ids]
+        # members at the same step with the same phase shift share their base command: compute it once
+        if (k == k[0]).all() and (shift == shift[0]).all():
+            k, shift, inv = k[:1], shift[:1], None
+        else:
+            _, first, inv = np.unique(np.stack([k.astype(float), shift], axis=1), axis=0, return_index=True,
+                                      return_inverse=True)
+            k, shift, inv = k[first], shift[first], inv.reshape(-1)
+        tm = self.tgrid[k[:, None] + self._sub[None, :]] + 0.5 * cfg.timestep
+        base = self._base(tm, shift)
+        return ramp_command(base if inv is None else base[inv], self.offset[ids][:, None, :], offsets[:, None, :],
+                            self._frac, self._kv_kp, cfg.control_period)
 
     def step(self, ids: np.ndarray, offsets: np.ndarray) -> dict:
         """Advance members ``ids`` by one control step with joint offsets (len(ids), 8), rad.
@@ -619,18 +735,21 @@ class PerchEngine:
         qp, qv = rec["qpos"], rec["qvel"]
         # a member whose MuJoCo warnings rose (e.g. a huge qacc) stopped stepping inside the rollout
         diverged |= self.batch.warning[ids, :, 1].sum(axis=1) > warn0
-        times = self.tgrid[self.k[ids][:, None] + 1 + np.arange(cfg.nsub)[None, :]]
+        times = self.tgrid[self.k[ids][:, None] + 1 + self._sub[None, :]]
+        # non-finite qpos or qvel, or |qvel| > 1e4: NaN propagates through max/min, ±inf shows in one of them
         with np.errstate(invalid="ignore"):
-            diverged |= ~(np.isfinite(qp).all(axis=(1, 2)) & np.isfinite(qv).all(axis=(1, 2)))
-            diverged |= np.abs(np.nan_to_num(qv, nan=0.0)).max(axis=(1, 2)) > _DIVERGED_QVEL
+            axes = (1, 2)
+            ok = np.isfinite(qp.max(axis=axes)) & np.isfinite(qp.min(axis=axes))
+            ok &= (qv.max(axis=axes) <= _DIVERGED_QVEL) & (qv.min(axis=axes) >= -_DIVERGED_QVEL)
+            diverged |= ~ok
         self.k[ids] += cfg.nsub
         self.qpos[ids], self.qvel[ids] = qp[:, -1], qv[:, -1]
+        R = _quat_mat(_safe_quat(self.qpos[ids, 3:7]))
+        self.R[ids] = R
         out = self.tracker.update(ids, times, qp, qv, diverged)
         # reward
         rw = cfg.reward
-        R = quat_to_mat(_safe_quat(self.qpos[ids, 3:7]))
-        R0 = self.tracker.R0[ids]
-        rel22 = np.where(self.tracker.has_R0[ids], np.einsum("nji,njk->nik", R0, R)[:, 2, 2], 1.0)
+        rel22 = np.where(self.tracker.has_R0[ids], _rel_row2(self.tracker.R0[ids], R)[2], 1.0)
         u = (1.0 - rel22) / 2.0
         reward = rw.progress * (u - self.u_prev[ids])
         self.u_prev[ids] = u
@@ -658,7 +777,7 @@ class PerchEngine:
         rngs = [self.noise[i] for i in ids]
         return observation(self.qpos[ids], self.qvel[ids], self.tracker.R0[ids], self.tracker.has_R0[ids],
                            self.time(ids), self.shift[ids], self.cfg, self.gait, self.ix, rngs,
-                           self.noise_sigma[ids])
+                           self.noise_sigma[ids], R=self.R[ids])
 
     def done_by_time(self, ids: np.ndarray) -> np.ndarray:
         """Members whose episode reached the time limit (``truncated``)."""
@@ -667,29 +786,49 @@ class PerchEngine:
 
 def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.ndarray, t: np.ndarray,
                 shift: np.ndarray, cfg: PerchConfig, gait: FlappingGait, ix: AerobatIndex,
-                rngs: list | None = None, sigma: np.ndarray | None = None) -> np.ndarray:
+                rngs: list | None = None, sigma: np.ndarray | None = None, R: np.ndarray | None = None) -> np.ndarray:
     """Observations (n, 31), float32, of states qpos (n, nq), qvel (n, nv) at times t (n,) s.
 
     R0 (n, 3, 3) is the torso attitude at the t0 sample where ``has_R0``
     (identity attitude otherwise); ``shift`` (n,) the gait phase shifts, s;
     ``rngs`` one generator per row for the sensor noise (None: no noise), whose
     σ per row are ``sigma`` (n, 2): attitude deg, body rate rad/s (None: those of
-    ``cfg.randomization`` for every row).
+    ``cfg.randomization`` for every row).  ``R`` (n, 3, 3), optional, is the torso attitude of qpos
+    when the caller has it (``quat_to_mat`` of its finite, non-zero quaternions).
+
+    The noise is drawn row by row from each row's generator (attitude then rate, as
+    ``g.normal(0, σ, 3)`` draws: σ·z of the generator's standard normals, in one call per row) and
+    applied to all rows at once (row-wise numpy operations, the same numbers as row by row).
     """
     qp, qv = _finite(qpos), _finite(qvel)
-    R = quat_to_mat(_safe_quat(qp[:, 3:7]))
+    if R is None:
+        R = _quat_mat(_safe_quat(qp[:, 3:7]))
     rel = np.where(has_R0[:, None, None], np.einsum("nji,njk->nik", R0, R), np.eye(3))
     w = qv[:, 3:6].copy()
     if sigma is None:
         rnd = cfg.randomization
         sigma = np.tile([rnd.noise_attitude_deg, rnd.noise_rate], (len(t), 1))
     if rngs is not None and np.any(sigma > 0):
-        for j, g in enumerate(rngs):
-            sa, sr = np.deg2rad(sigma[j, 0]), sigma[j, 1]
-            if sa > 0:
-                rel[j] = rel[j] @ _skew_exp(g.normal(0.0, sa, (1, 3)))[0]
-            if sr > 0:
-                w[j] += g.normal(0.0, sr, 3)
+        sa, sr = np.deg2rad(sigma[:, 0]), sigma[:, 1]
+        da, dr = sa > 0, sr > 0
+        if da.all() and dr.all():
+            z = np.array([g.standard_normal(6) for g in rngs]).reshape(len(rngs), 6)
+        else:
+            z = np.zeros((len(rngs), 6))
+            for j, g in enumerate(rngs):
+                if da[j] and dr[j]:
+                    z[j] = g.standard_normal(6)
+                elif da[j]:
+                    z[j, :3] = g.standard_normal(3)
+                elif dr[j]:
+                    z[j, 3:] = g.standard_normal(3)
+        # Generator.normal(loc, σ) is loc + σ·(standard normal): 0.0 + σ·z, the same numbers
+        if da.any():
+            rows = np.flatnonzero(da)
+            rel[rows] = rel[rows] @ _skew_exp(0.0 + sa[rows, None] * z[rows, :3])
+        if dr.any():
+            rows = np.flatnonzero(dr)
+            w[rows] += 0.0 + sr[rows, None] * z[rows, 3:]
     phi = gait.omega * (t + shift)
     obs = np.concatenate([rel.reshape(-1, 9), w, ix.joints(qp), ix.joint_rates(qv),
                           np.sin(phi)[:, None], np.cos(phi)[:, None], (t - cfg.t0)[:, None]], axis=1)
@@ -789,46 +928,68 @@ class _Tracker:
 
     def update(self, ids: np.ndarray, times: np.ndarray, qpos: np.ndarray, qvel: np.ndarray,
                diverged: np.ndarray) -> dict:
+        """Advance the criterion of members ``ids`` over their new samples.
+
+        times (m, nsub) s, qpos (m, nsub, nq), qvel (m, nsub, nv), diverged (m,) bool.  All members
+        at once: every quantity is computed row by row with elementwise operations (the same
+        numbers as member by member), and the decisions follow the per-member rules of the class
+        docstring in order (R0, reached, then the hold).
+        """
         t0 = self.cfg.t0
-        for j, i in enumerate(ids):
-            if self.success[i] or self.failed[i]:
-                continue
-            t = times[j]
-            if diverged[j]:
-                self.failed[i] = True
-                continue
-            after0 = t >= t0
-            if not after0.any():
-                continue
-            R = quat_to_mat(qpos[j, :, 3:7])
-            if not self.has_R0[i]:
-                self.R0[i] = R[int(np.argmax(after0))]
-                self.has_R0[i] = True
-            rel = np.einsum("ji,njk->nik", self.R0[i], R)
-            tilt = np.rad2deg(np.arccos(np.clip(-rel[:, 2, 2], -1.0, 1.0)))
-            if not self.reached[i]:
-                roll = np.arctan2(rel[:, 2, 1], rel[:, 2, 2])
-                pitch = -np.arcsin(np.clip(rel[:, 2, 0], -1.0, 1.0))
-                ok = after0 & (t <= t0 + _REACH_WINDOW) & (np.abs(roll) >= _ROLL_BAND) & (np.abs(pitch) <= _PITCH_BAND)
-                if ok.any():
-                    self.reached[i] = True
-                    self.t_reached[i] = t[int(np.argmax(ok))]
-                elif t[-1] > t0 + _REACH_WINDOW:
-                    self.failed[i] = True
-                    continue
-            if self.reached[i]:
-                tr = self.t_reached[i]
-                after = (t > tr) & (t <= tr + _HOLD)
-                if after.any():
-                    rate = np.linalg.norm(qvel[j, after, 3:6], axis=1)
-                    self.max_rate[i] = max(self.max_rate[i], float(rate.max()))
-                    self.max_tilt[i] = max(self.max_tilt[i], float(tilt[after].max()))
-                if self.max_rate[i] >= _HOLD_RATE or self.max_tilt[i] > _HOLD_TILT:
-                    self.failed[i] = True
-                elif t[-1] >= tr + _HOLD - 1e-9:
-                    self.success[i] = True
+        ids = np.asarray(ids, dtype=int)
+        live = ~(self.success[ids] | self.failed[ids])
+        self.failed[ids[live & diverged]] = True
+        after0 = times >= t0
+        sel = np.flatnonzero(live & ~diverged & after0.any(axis=1))
+        if sel.size:
+            self._update_rows(ids[sel], times[sel], after0[sel], qpos[sel], qvel[sel])
         return {"success": self.success[ids].copy(), "failed": self.failed[ids].copy(),
                 "reached": self.reached[ids].copy(), "t_reached": self.t_reached[ids].copy()}
+
+    def _update_rows(self, mem: np.ndarray, t: np.ndarray, after0: np.ndarray, qpos: np.ndarray,
+                     qvel: np.ndarray) -> None:
+        """The criterion on members ``mem`` (live, finite, with samples at ≥ t0): t (m, nsub) s."""
+        t0 = self.cfg.t0
+        R = _quat_mat(qpos[:, :, 3:7])
+        new = ~self.has_R0[mem]
+        if new.any():
+            rows = np.flatnonzero(new)
+            self.R0[mem[rows]] = R[rows, np.argmax(after0[rows], axis=1)]
+            self.has_R0[mem[rows]] = True
+        rel20, rel21, rel22 = _rel_row2(self.R0[mem], R)
+        tilt = np.rad2deg(np.arccos(np.clip(-rel22, -1.0, 1.0)))
+        todo = ~self.reached[mem]
+        if todo.any():
+            rows = np.flatnonzero(todo)
+            roll = np.arctan2(rel21[rows], rel22[rows])
+            pitch = -np.arcsin(np.clip(rel20[rows], -1.0, 1.0))
+            tr = t[rows]
+            ok = after0[rows] & (tr <= t0 + _REACH_WINDOW) & (np.abs(roll) >= _ROLL_BAND) & \
+                (np.abs(pitch) <= _PITCH_BAND)
+            hit = ok.any(axis=1)
+            if hit.any():
+                h = rows[hit]
+                self.reached[mem[h]] = True
+                self.t_reached[mem[h]] = tr[hit, np.argmax(ok[hit], axis=1)]
+            self.failed[mem[rows[~hit & (tr[:, -1] > t0 + _REACH_WINDOW)]]] = True
+        rows = np.flatnonzero(self.reached[mem])
+        if not rows.size:
+            return
+        m = mem[rows]
+        t_r = self.t_reached[m]
+        th = t[rows]
+        after = (th > t_r[:, None]) & (th <= t_r[:, None] + _HOLD)
+        if after.any():
+            rate = np.linalg.norm(qvel[rows][:, :, 3:6], axis=-1)
+            # max over the samples in the window, then Python's max(old, new): new only if new > old
+            r_new = np.where(after, rate, -np.inf).max(axis=1)
+            g_new = np.where(after, tilt[rows], -np.inf).max(axis=1)
+            r_old, g_old = self.max_rate[m], self.max_tilt[m]
+            self.max_rate[m] = np.where(r_new > r_old, r_new, r_old)
+            self.max_tilt[m] = np.where(g_new > g_old, g_new, g_old)
+        broke = (self.max_rate[m] >= _HOLD_RATE) | (self.max_tilt[m] > _HOLD_TILT)
+        self.failed[m[broke]] = True
+        self.success[m[~broke & (th[:, -1] >= t_r + _HOLD - 1e-9)]] = True
 
 
 def check_action(action, bound: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
