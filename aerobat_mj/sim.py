@@ -44,7 +44,6 @@ from .engine import (
     DEFAULT_TIMESTEP,
     FLAP_RATE_PAPER,
     GUARD_INTERVAL,
-    INTEGRATORS,
     MAX_VALIDATED_TIMESTEP,
     NATIVE_PD_INTEGRATORS,
     SPEED_SAFETY,
@@ -68,12 +67,6 @@ from .gait import FlappingGait
 from .model import AerobatIndex, aero_instance
 from .params import PAPER
 from .trajectory import Trajectory
-
-# historical private names, kept for scripts and benchmarks
-_INTEGRATORS = INTEGRATORS
-_aero_base_model = aero_base_model
-_check_finite = check_finite
-_divergence_hint = divergence_hint
 
 __all__ = [
     "DEFAULT_TIMESTEP",

@@ -445,8 +445,8 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
   // alone) instead of nine sparse solves with M.
   mjtNum* full = f + nv;              // (nv, nv) dense M
   mjtNum* Moo = full + nv * nv;       // (no, no)
-  mjtNum* r = Moo + nv * nv;          // (no,) right-hand side, then qacc_o
-  mjtNum* y = r + nv;                 // (no,)
+  mjtNum* r = Moo + nv * nv;          // (no,) the right-hand side f_o - M_oh a
+  mjtNum* y = r + nv;                 // (no,) qacc_o
   mj_fullM(m, d, full);
   mjtNum a[NJOINT];
   commanded(m, d, cfg, s, a);
