@@ -254,6 +254,20 @@ def _check_durations(duration, nsim: int) -> np.ndarray:
     return d
 
 
+def _check_outputs(returns, cost_fn, cost_weights, progress) -> np.ndarray:
+    """The arguments about what a batch returns, checked once for every engine; returns Q (4,)."""
+    if returns not in ("trajectories", "costs"):
+        raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
+    if cost_fn is not None and not callable(cost_fn):
+        raise ValueError(f"cost_fn must be callable as cost_fn(time, qpos, qvel, angmom), got {cost_fn!r}")
+    Q = np.asarray(cost_weights, dtype=float)
+    if Q.shape != (4,) or not np.all(np.isfinite(Q)):
+        raise ValueError(f"cost_weights must be 4 finite numbers (Q diagonal), got {cost_weights!r}")
+    if progress is not None and not isinstance(progress, bool) and not callable(progress):
+        raise ValueError(f"progress must be a bool or a callable, got {progress!r}")
+    return Q
+
+
 def _nthread(nthread, nsim: int) -> int:
     if nthread is None:
         return max(1, min(nsim, os.cpu_count() or 1))
@@ -382,10 +396,11 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
     nsim = len(gl)
     winds = _check_wind(wind, nsim)
     durations = _check_durations(duration, nsim)
+    Q = _check_outputs(returns, cost_fn, cost_weights, progress)
     if constraint == "exact":
         return _simulate_batch_exact(gl, durations, winds, aero=aero, timestep=timestep, integrator=integrator,
                                      initial=initial, n_strips=n_strips, model=model, models=models,
-                                     nthread=nthread, returns=returns, cost_fn=cost_fn, cost_weights=cost_weights,
+                                     nthread=nthread, returns=returns, cost_fn=cost_fn, Q=Q,
                                      failed_cost=failed_cost, progress=progress,
                                      allow_unvalidated_timestep=allow_unvalidated_timestep)
     if constraint != "pd":
@@ -396,23 +411,14 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
                          aero_update, bandwidth_hz, allow_unvalidated_timestep)
     if _native_pd_possible(backend, gl, cfg, model, models):
         return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread,
-                                      returns=returns, cost_fn=cost_fn, cost_weights=cost_weights,
-                                      failed_cost=failed_cost, progress=progress)
-    if returns not in ("trajectories", "costs"):
-        raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
-    if cost_fn is not None and not callable(cost_fn):
-        raise ValueError(f"cost_fn must be callable as cost_fn(time, qpos, qvel, angmom), got {cost_fn!r}")
+                                      returns=returns, cost_fn=cost_fn, Q=Q, failed_cost=failed_cost,
+                                      progress=progress)
     if aero_kernel not in AERO_KERNELS:
         raise ValueError(f"aero_kernel must be one of {AERO_KERNELS}, got {aero_kernel!r}")
-    Q = np.asarray(cost_weights, dtype=float)
-    if Q.shape != (4,) or not np.all(np.isfinite(Q)):
-        raise ValueError(f"cost_weights must be 4 finite numbers (Q diagonal), got {cost_weights!r}")
     mlist = _check_models(model, models, nsim)
     plugin_air = _check_air(mlist, cfg)
     inits = _check_initial(initial, nsim)
     nth = _nthread(nthread, nsim)
-    if progress is not None and not isinstance(progress, bool) and not callable(progress):
-        raise ValueError(f"progress must be a bool or a callable, got {progress!r}")
 
     return run_pd(cfg, gl, durations, winds, mlist, inits, nthread=nth, returns=returns, cost_fn=cost_fn,
                   cost_weights=Q, aero_kernel=aero_kernel, failed_cost=failed_cost, persistent=persistent,
@@ -420,7 +426,7 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
 
 
 # ----------------------------------------------------------------------------
-# The optimisers' evaluator
+# The native engine's batches
 # ----------------------------------------------------------------------------
 
 def _native_pd_possible(backend: str | None, gl: list, cfg: SimConfig, model, models) -> bool:
@@ -446,7 +452,7 @@ def _native_pd_possible(backend: str | None, gl: list, cfg: SimConfig, model, mo
 
 
 def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, initial, n_strips, model, models,
-                          nthread, returns, cost_fn, cost_weights, failed_cost, progress,
+                          nthread, returns, cost_fn, Q, failed_cost, progress,
                           allow_unvalidated_timestep) -> BatchResult:
     """The exact constraint for every member, natively: :func:`aerobat_mj.engine.run_native`, the
     function ``simulate(gait, constraint="exact")`` runs as a batch of one, so each member equals
@@ -462,24 +468,14 @@ def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, i
     cfg = SimConfig.make(float(durations.max()), "exact", aero, winds[0], timestep, integrator, n_strips,
                          "stage", DEFAULT_BANDWIDTH_HZ, allow_unvalidated_timestep)
     return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread, returns=returns,
-                                  cost_fn=cost_fn, cost_weights=cost_weights, failed_cost=failed_cost,
-                                  progress=progress)
+                                  cost_fn=cost_fn, Q=Q, failed_cost=failed_cost, progress=progress)
 
 
 def _simulate_batch_native(gl, durations, winds, cfg: SimConfig, *, initial, nthread, returns, cost_fn,
-                           cost_weights, failed_cost, progress) -> BatchResult:
+                           Q: np.ndarray, failed_cost, progress) -> BatchResult:
     """Every member on the native engine (:func:`aerobat_mj.engine.run_native`, exact or PD by
     ``cfg.constraint``), the function ``simulate()`` runs as a batch of one."""
     nsim = len(gl)
-    if returns not in ("trajectories", "costs"):
-        raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
-    if cost_fn is not None and not callable(cost_fn):
-        raise ValueError(f"cost_fn must be callable as cost_fn(time, qpos, qvel, angmom), got {cost_fn!r}")
-    Q = np.asarray(cost_weights, dtype=float)
-    if Q.shape != (4,) or not np.all(np.isfinite(Q)):
-        raise ValueError(f"cost_weights must be 4 finite numbers (Q diagonal), got {cost_weights!r}")
-    if progress is not None and not isinstance(progress, bool) and not callable(progress):
-        raise ValueError(f"progress must be a bool or a callable, got {progress!r}")
     inits = _check_initial(initial, nsim)
     nth = _nthread(nthread, nsim)
     n_steps = int(np.rint(durations / cfg.timestep).astype(int).max())
@@ -492,7 +488,7 @@ def _simulate_batch_native(gl, durations, winds, cfg: SimConfig, *, initial, nth
         report = None
     try:
         run = run_native(cfg, gl, durations, winds, inits, nthread=nth, keep=returns == "trajectories",
-                        cost_weights=Q, cost_fn=cost_fn, progress=report, hint=divergence_hint(cfg))
+                         cost_weights=Q, cost_fn=cost_fn, progress=report, hint=divergence_hint(cfg))
     finally:
         if bar is not None:
             bar.close()

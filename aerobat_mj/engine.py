@@ -894,26 +894,27 @@ def run_native(cfg: SimConfig, gaits: Sequence, durations, winds, inits: Sequenc
             bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # outputs reused across chunks
             while done < n_steps and len(failures) < nsim:
                 k = min(chunk_steps, n_steps - done)
-                direct = keep and state[:, done + 1:done + k + 1].flags.c_contiguous  # one member: in place
-                if direct:  # the rollout writes the samples' states and sensors into the records
+                # samples done .. done+k-1 are the states before each step (block), whose sensors are sd;
+                # kept, they are the records themselves, and with one member (contiguous slices) the
+                # rollout writes straight into them
+                direct = keep and state[:, done + 1:done + k + 1].flags.c_contiguous \
+                    and sens[:, done:done + k].flags.c_contiguous
+                if direct:
                     st, sd = state[:, done + 1:done + k + 1], sens[:, done:done + k]
-                    roll.rollout(m, datas, cur, nstep=k, state=st, sensordata=sd)
-                    state[:, done] = cur
-                    block = state[:, done:done + k]
                 else:
-                    if k not in bufs:  # the checks read time, qpos and qvel only: the rest is copied to keep it
+                    if k not in bufs:  # the checks read time, qpos and qvel only
                         bufs[k] = (np.empty((nsim, k, nstate)), np.empty((nsim, k, m.nsensordata)),
-                                   np.empty((nsim, k, nstate if keep else 1 + nq + nv)))
-                    st, sd, block = bufs[k]
-                    roll.rollout(m, datas, cur, nstep=k, state=st, sensordata=sd)
-                    ncol = block.shape[2]
-                    block[:, 0] = cur[:, :ncol]
+                                   None if keep else np.empty((nsim, k, 1 + nq + nv)))
+                    st, sd, _ = bufs[k]
+                roll.rollout(m, datas, cur, nstep=k, state=st, sensordata=sd)
+                block = state[:, done:done + k] if keep else bufs[k][2]
+                ncol = block.shape[2]
+                block[:, 0] = cur[:, :ncol]
+                if not direct:
                     block[:, 1:] = st[:, :-1, :ncol]
-                # samples done .. done+k-1 are the states before each step (block), whose sensors are sd
+                    if keep:
+                        sens[:, done:done + k] = sd
                 scan(block, sd, done)
-                if keep and not direct:
-                    state[:, done:done + k] = block
-                    sens[:, done:done + k] = sd
                 cur = st[:, -1].copy()
                 done += k
                 if progress is not None:

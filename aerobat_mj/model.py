@@ -177,13 +177,13 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     servo = law == "servo"
     if servo:
         gains = {}
-        for name, v, n_ok in (("servo_kp", servo_kp, True), ("servo_kv", servo_kv, True),
-                              ("servo_inertia", np.zeros(8) if servo_inertia is None else servo_inertia, False)):
+        for name, v, positive in (("servo_kp", servo_kp, True), ("servo_kv", servo_kv, True),
+                                  ("servo_inertia", np.zeros(8) if servo_inertia is None else servo_inertia, False)):
             if v is None:
                 raise ValueError(f"law='servo' needs {name}: eight numbers, paper order (see constraint.pd_gains)")
             a = np.asarray(v, dtype=float)
-            if a.shape != (8,) or not np.all(np.isfinite(a)) or np.any(a < 0) or (n_ok and np.any(a <= 0)):
-                raise ValueError(f"{name} must be eight finite numbers {'> 0' if n_ok else '>= 0'}, got {v!r}")
+            if a.shape != (8,) or not np.all(np.isfinite(a)) or np.any(a < 0) or (positive and np.any(a <= 0)):
+                raise ValueError(f"{name} must be eight finite numbers {'> 0' if positive else '>= 0'}, got {v!r}")
             gains[name] = a
     k1 = PAPER_K1_DEG if k1_deg is None else k1_deg
     d = PAPER_K2[1] if d_deg is None else d_deg

@@ -15,6 +15,7 @@ from pathlib import Path
 
 __all__ = ["EXIT_USER_ERROR", "EXIT_INTERNAL_ERROR", "CLIError", "Parser", "one_line", "alternatives",
            "DefaultsHelpFormatter", "positive_float", "nonnegative_float", "finite_float", "positive_int",
+           "nonnegative_int",
            "Vector3Action", "add_wind_arg", "output_file"]
 
 EXIT_USER_ERROR = 2
@@ -89,15 +90,24 @@ def finite_float(text: str) -> float:
     return _float(text, "a finite number")
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer ≥ 1."""
+def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if v < low:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1."""
+    return _int_at_least(text, 1, "a positive integer")
+
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer ≥ 0."""
+    return _int_at_least(text, 0, "a whole number ≥ 0")
 
 
 class Vector3Action(argparse.Action):

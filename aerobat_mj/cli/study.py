@@ -12,6 +12,7 @@ from .args import (
     DefaultsHelpFormatter,
     Vector3Action,
     nonnegative_float,
+    nonnegative_int,
     output_file,
     positive_float,
     positive_int,
@@ -20,16 +21,6 @@ from .args import (
 __all__ = ["register"]
 
 DEFAULT_OUT = Path("out") / "study_control.jsonl"
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}")
-    return v
 
 
 @contextlib.contextmanager
@@ -90,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--cases", type=positive_int, default=100, help="cases including the nominal case 0")
     c.add_argument("--controller", default="attitude",
                    help="attitude, pid, or module:callable (a factory(case, model) returning a controller)")
-    c.add_argument("--seed", type=_nonnegative_int, default=2024, help="the distribution's seed")
+    c.add_argument("--seed", type=nonnegative_int, default=2024, help="the distribution's seed")
     c.add_argument("--mass-spread", type=nonnegative_float, default=0.1,
                    help="each body's mass and inertia × U(1 − s, 1 + s)")
     c.add_argument("--wind", action=Vector3Action, default=(-2.0, 0.0, 0.0), help="mean air velocity, m/s")
@@ -110,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--ray-address", default=None,
                    help="with --executor ray: 'auto' or HOST:PORT joins that cluster (default: start a local Ray)")
     c.add_argument("--chunk-size", type=positive_int, default=None, help="cases per task (default 2, docs/SCALING.md)")
-    c.add_argument("--max-retries", type=_nonnegative_int, default=3, help="ray: retries of a task whose node died")
+    c.add_argument("--max-retries", type=nonnegative_int, default=3, help="ray: retries of a task whose node died")
     c.add_argument("--out", type=output_file((".jsonl",), "the study results"), default=DEFAULT_OUT,
                    help="results, one JSON line per case; never overwritten (use --resume)")
     c.add_argument("--resume", action="store_true", help="continue --out: finished cases are skipped")

@@ -153,8 +153,8 @@ static int read_choice(const mjModel* m, int instance, const char* key, const ch
   return config_fail(kName, instance, key, v, expected);
 }
 
-// the state's reset value from the config; 0 on success
-static int config_state(const mjModel* m, int instance, mjtNum* s) {
+// the state's reset value from the config, and the law (LAW_EXACT or LAW_SERVO); 0 on success
+static int config_state(const mjModel* m, int instance, mjtNum* s, int* law_out) {
   const mjtNum deg = mjPI / 180.0;
   int perch, mirror, closed, noff, law;
   if (read_vector(m, instance, "k1", 11, kPaperK1, s + S_K1, "eleven numbers (degrees)") ||
@@ -196,6 +196,7 @@ static int config_state(const mjModel* m, int instance, mjtNum* s) {
   s[S_RIGHT] = mirror ? 1.0 : -1.0;
   s[S_CLOSED] = closed;
   s[S_FF] = noff ? 0.0 : 1.0;
+  *law_out = law;
   return 0;
 }
 
@@ -216,10 +217,9 @@ static void free_gait(GaitConfig* cfg) {
 
 static GaitConfig* make_config(const mjModel* m, int instance) {
   mjtNum state[NSTATE];
-  if (config_state(m, instance, state)) return NULL;
-
   int law;
-  read_choice(m, instance, "law", "exact", "servo", &law);  // checked by config_state
+  if (config_state(m, instance, state, &law)) return NULL;
+
   GaitConfig* cfg = calloc(1, sizeof(GaitConfig));
   if (cfg) cfg->law = law;
   const int nv1 = m->nv > 0 ? m->nv : 1;
@@ -396,7 +396,8 @@ static void gait_copy(mjData* dest, const mjModel* m, const mjData* src, int ins
 
 static void gait_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
   (void)plugin_data;
-  if (config_state(m, instance, plugin_state)) mju_zero(plugin_state, NSTATE);
+  int law;
+  if (config_state(m, instance, plugin_state, &law)) mju_zero(plugin_state, NSTATE);
 }
 
 // The servo law: each hinge's actuator is a position servo on the gait,
