@@ -100,7 +100,7 @@ from .engine import (  # noqa: F401 - the PD engine's pieces keep their historic
 from .gait import FlappingGait, RollTarget, RollTargets
 from .model import aero_instance
 from .momentum import INERT_MAP, spatial_momentum
-from .params import PAPER
+from .params import COST_WEIGHTS, PAPER
 
 __all__ = [
     "DEFAULT_COST_WEIGHTS",
@@ -115,8 +115,8 @@ __all__ = [
     "simulate_batch",
 ]
 
-DEFAULT_COST_WEIGHTS = (5.0, 5.0, 5.0, 1e-5)
-"""Q = diag(5, 5, 5, 1e-5) of the gait cost Σ zᵀQz, z = [Π (kg·m²/s); ṗ_B,z (m/s)] (eq. optimizer)."""
+DEFAULT_COST_WEIGHTS = COST_WEIGHTS
+"""The gait cost's Q (:data:`aerobat_mj.params.COST_WEIGHTS`)."""
 
 OPTIM_TIMESTEP = 1e-4
 """PD step for optimisation, s: ranks gaits like the exact path (docs/BATCH.md); 2e-4 does not."""

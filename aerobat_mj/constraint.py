@@ -28,13 +28,13 @@ Units: rad, rad/s, rad/s², N·m; gains in N·m/rad and N·m·s/rad.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from .gait import FlappingGait, PerchingGait, PerchingOffset
+from .gait import ClosedLoopTarget, plugin_fields
 from .model import AerobatIndex
+from .params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, PAPER_T0, PERCH_RAMP_T
 
 __all__ = [
     "DEFAULT_BANDWIDTH_HZ",
@@ -143,44 +143,6 @@ def lagrange_multiplier(M: np.ndarray, f: np.ndarray, theta_ddot_c: np.ndarray, 
     Minv = np.linalg.inv(M)
     A = Minv[np.ix_(dof, dof)]
     return np.linalg.solve(A, theta_ddot_c - (Minv @ f)[dof])
-
-
-@dataclass(frozen=True)
-class ClosedLoopTarget:
-    """The closed-loop constraint of eq. ``optimization_2_constraints``.
-
-    θ̈_c = θ̈_ff − kp·(θ − θ_r) − kd·(θ̇ − θ̇_r), paper gains kp = kd = 120.
-
-    Attributes:
-        reference: a gait giving θ_r, θ̇_r, θ̈_r (paper order, rad).
-        kp: 1/s².  kd: 1/s.
-        feedforward: add θ̈_r (default).  The paper's equation has none; without
-            it the 10 Hz flapping is tracked at ≈ 0.89 of its amplitude with a
-            phase lag, which detunes the momentum-stable gait it is meant to
-            superimpose on.  θ̈_r of the triangular offset is zero almost
-            everywhere, so the offset's kinks are still smoothed either way.
-    """
-
-    reference: object
-    kp: float = 120.0
-    kd: float = 120.0
-    feedforward: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a non-negative gain, got {v!r}")
-
-    def acceleration(self, t: float, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-        """θ̈_c (8,), rad/s², at time t (s) for the current joint state."""
-        th_r, thd_r, thdd_r = self.reference(t)
-        out = -self.kp * (theta - th_r) - self.kd * (theta_dot - thd_r)
-        return out + thdd_r if self.feedforward else out
-
-    def __call__(self, t):
-        """The reference itself, so a ClosedLoopTarget can stand where a gait is expected."""
-        return self.reference(t)
 
 
 def _make_lambda_kernel():
@@ -339,35 +301,31 @@ GAIT_STATE_SIZE = 24
 def gait_state(target) -> np.ndarray | None:
     """The ``aerobat.gait_constraint`` plugin state that reproduces ``target``, or None.
 
-    ``target`` is a :class:`~aerobat_mj.gait.FlappingGait`, a :class:`~aerobat_mj.gait.PerchingGait`
-    or a :class:`ClosedLoopTarget` around either; anything else (an arbitrary callable) returns None:
-    the plugin cannot express it and the Python path must run it.  Layout (SI, radians):
-    [k1 (11), frequency Hz, perching 0/1, t0 s, T s, d (4), right-wing offset sign (−1 paper,
-    +1 mirror), closed loop 0/1, kp 1/s², kd 1/s, feedforward 0/1]; the C source documents the same.
+    ``target`` is any gait whose :func:`~aerobat_mj.gait.plugin_fields` the plugin can express (a
+    :class:`~aerobat_mj.gait.FlappingGait`, a :class:`~aerobat_mj.gait.PerchingGait` or a
+    :class:`~aerobat_mj.gait.ClosedLoopTarget` around either); anything else (an arbitrary
+    callable) returns None: the plugin cannot express it and the Python path must run it.  Layout
+    (SI, radians): [k1 (11), frequency Hz, perching 0/1, t0 s, T s, d (4), right-wing offset sign
+    (−1 paper, +1 mirror), closed loop 0/1, kp 1/s², kd 1/s, feedforward 0/1]; the C source
+    documents the same.
     """
+    f = plugin_fields(target)
+    if f is None or f.get("shift", 0.0) != 0.0:
+        return None
     s = np.zeros(GAIT_STATE_SIZE)
-    ref = target.reference if isinstance(target, ClosedLoopTarget) else target
-    if isinstance(ref, PerchingGait):
-        base, off = ref.base, ref.offset
-    elif isinstance(ref, FlappingGait):
-        base, off = ref, None
-    else:
-        return None
-    if type(base) is not FlappingGait or (off is not None and type(off) is not PerchingOffset):
-        return None
-    s[0:11] = base.k1
-    s[11] = base.frequency_hz
-    s[13], s[14] = PerchingOffset.t0, PerchingOffset.T  # unused while perching is off
+    s[0:11] = f["k1"]
+    s[11] = f["frequency_hz"]
+    s[13], s[14] = PAPER_T0, PERCH_RAMP_T  # unused while perching is off
     s[19] = -1.0
-    if off is not None:
+    if f.get("perching"):
         s[12] = 1.0
-        s[13], s[14] = off.t0, off.T
-        s[15:19] = off.d
-        s[19] = off.sides[4]
-    s[21], s[22], s[23] = 120.0, 120.0, 1.0
-    if isinstance(target, ClosedLoopTarget):
+        s[13], s[14] = f["t0"], f["T"]
+        s[15:19] = f["d"]
+        s[19] = f["right_sign"]
+    s[21], s[22], s[23] = CLOSED_LOOP_KP, CLOSED_LOOP_KD, 1.0
+    if f.get("closed"):
         s[20] = 1.0
-        s[21], s[22], s[23] = target.kp, target.kd, float(target.feedforward)
+        s[21], s[22], s[23] = f["kp"], f["kd"], float(f["feedforward"])
     return s
 
 

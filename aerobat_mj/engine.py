@@ -48,14 +48,21 @@ from . import aero as _aero
 from . import native
 from .constraint import (
     GAIT_STATE_SIZE,
-    ClosedLoopTarget,
     gait_state,
     inert_actuators,
     pd_command,
     pd_gains,
     set_pd_gains,
 )
-from .gait import JOINT_ORDER, FlappingGait, GaitPopulation, PerchingGait
+from .gait import (
+    JOINT_ORDER,
+    ClosedLoopTarget,
+    FlappingGait,
+    GaitPopulation,
+    PerchingGait,
+    describe_gait,
+    max_flap_rate,
+)
 from .model import (
     SERVO_STATE_OFFSET,
     AerobatIndex,
@@ -65,7 +72,7 @@ from .model import (
     load_aero_model,
     load_model,
 )
-from .momentum import momentum_matrices, spatial_momentum
+from .momentum import spatial_momentum, zero_momentum_free_velocity
 from .params import PAPER
 from .trajectory import Trajectory, euler_zyx_continuous, quat_to_mat
 
@@ -168,14 +175,8 @@ def max_validated_timestep(constraint: str, integrator: str) -> float | None:
 # ----------------------------------------------------------------------------
 
 def _flap_rate(gait) -> float:
-    """Σ_j max|θ̇_j| of one wing, rad/s: Σ|A_j|·2πf (+ Σ|d_j|/T of a perching offset); 0 if unknown."""
-    if isinstance(gait, ClosedLoopTarget):
-        return _flap_rate(gait.reference)
-    if isinstance(gait, PerchingGait):
-        return _flap_rate(gait.base) + float(np.sum(np.abs(gait.offset.d))) / gait.offset.T
-    if isinstance(gait, FlappingGait):
-        return float(np.sum(np.abs(gait.amplitude))) * 2.0 * math.pi * gait.frequency_hz
-    return 0.0
+    """Σ_j max|θ̇_j| of one wing, rad/s (:func:`aerobat_mj.gait.max_flap_rate`); 0 if unknown."""
+    return max_flap_rate(gait)
 
 
 FLAP_RATE_PAPER = _flap_rate(FlappingGait.paper())
@@ -482,11 +483,7 @@ def initial_state(model: mujoco.MjModel, gait, initial=None, t0: float = 0.0) ->
         d = mujoco.MjData(model)
         d.qpos[:] = qpos
         mujoco.mj_fwdPosition(model, d)
-        jc, am = momentum_matrices(model, d)
-        A = np.vstack([jc, am])
-        fs = ix.free_dof
-        rhs = -A[:, ix.dof_adr] @ thd
-        qvel[fs] = np.linalg.solve(A[:, fs], rhs)
+        qvel[ix.free_dof] = zero_momentum_free_velocity(model, d, thd, ix)
     return qpos, qvel
 
 
@@ -507,28 +504,6 @@ def check_finite(d: mujoco.MjData, warn0: np.ndarray, full: bool = True) -> None
             f"{' ' if bad and which else ''}{', '.join(which)}); try a smaller timestep, "
             f"constraint='exact', or a gait closer to the paper's", float(d.time))
 
-
-
-def describe_gait(gait) -> dict:
-    """A JSON-serialisable description of a gait (for trajectory metadata)."""
-    if isinstance(gait, FlappingGait):
-        return {"type": "FlappingGait", "k1_deg": gait.k1_degrees.tolist(), "frequency_hz": gait.frequency_hz}
-    if isinstance(gait, PerchingGait):
-        o = gait.offset
-        out = {"type": "PerchingGait", "t0": o.t0, "T": o.T, "d_deg": np.rad2deg(o.d).tolist(),
-               "symmetry": o.symmetry}
-        if isinstance(gait.base, FlappingGait):
-            out["k1_deg"] = gait.base.k1_degrees.tolist()
-        else:
-            out["base"] = describe_gait(gait.base)
-        return out
-    if isinstance(gait, ClosedLoopTarget):
-        return {"type": "ClosedLoopTarget", "kp": gait.kp, "kd": gait.kd, "feedforward": gait.feedforward,
-                "reference": describe_gait(gait.reference)}
-    shift = getattr(gait, "shift", None)  # a phase-shifted gait (aerobat_mj.control.PhaseShiftedGait)
-    if isinstance(shift, (int, float)) and hasattr(gait, "base"):
-        return {"type": type(gait).__name__, "shift": float(shift), "base": describe_gait(gait.base)}
-    return {"type": type(gait).__name__}
 
 
 # ----------------------------------------------------------------------------

@@ -21,13 +21,20 @@ from typing import Protocol
 
 import numpy as np
 
-from .params import PAPER, PAPER_K1_DEG, PAPER_K2
+from .params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, PAPER, PAPER_K1_DEG, PAPER_K2, PAPER_T0, PERCH_RAMP_T
 
 __all__ = [
     "Gait",
     "FlappingGait",
     "PerchingOffset",
     "PerchingGait",
+    "PhaseShiftedGait",
+    "ClosedLoopTarget",
+    "describe_gait",
+    "max_flap_rate",
+    "plugin_fields",
+    "flapping_of",
+    "smoothstep",
     "RollTarget",
     "GaitPopulation",
     "RollTargets",
@@ -48,9 +55,69 @@ JOINT_ORDER = (
 
 
 class Gait(Protocol):
-    """Anything that maps time (s) to joint targets (θ, θ̇, θ̈) in paper order."""
+    """Anything that maps time (s) to joint targets (θ, θ̇, θ̈) in paper order.
+
+    That call is all a gait must do: an arbitrary callable runs on the Python reference loop.
+    The gait kinds of this module also implement the rest of the protocol, which is how the
+    engine, the native plugin and the controllers learn about a gait without ``isinstance``
+    switches (each of the module functions below falls back to "unknown" for a plain callable):
+
+    * ``describe() -> dict``: a JSON-serialisable description (trajectory metadata);
+    * ``max_flap_rate() -> float``: Σ_j max|θ̇_j| over one wing's four hinges, rad/s (the
+      divergence guard's speed bound);
+    * ``plugin_fields() -> dict | None``: the ``aerobat.gait_constraint`` plugin's state fields
+      that reproduce the gait (SI, radians; see :func:`aerobat_mj.constraint.gait_state`), or None
+      when the plugin cannot express it;
+    * ``flapping``: the :class:`FlappingGait` underneath (its frequency, mean pose and phase),
+      or None.
+    """
 
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def describe_gait(gait) -> dict:
+    """A JSON-serialisable description of ``gait`` (its ``describe()``, or its type's name)."""
+    describe = getattr(gait, "describe", None)
+    return describe() if callable(describe) else {"type": type(gait).__name__}
+
+
+def max_flap_rate(gait) -> float:
+    """Σ_j max|θ̇_j| of one wing of ``gait``, rad/s (its ``max_flap_rate()``), or 0 if unknown."""
+    rate = getattr(gait, "max_flap_rate", None)
+    return float(rate()) if callable(rate) else 0.0
+
+
+def plugin_fields(gait) -> dict | None:
+    """The gait plugin's state fields of ``gait`` (its ``plugin_fields()``), or None if the native
+    plugin cannot express it."""
+    fields = getattr(gait, "plugin_fields", None)
+    return fields() if callable(fields) else None
+
+
+def flapping_of(gait) -> FlappingGait | None:
+    """The :class:`FlappingGait` underneath ``gait`` (its ``flapping``), or None."""
+    return getattr(gait, "flapping", None)
+
+
+def smoothstep(u):
+    """C² smoothstep s(u) = 10u³ − 15u⁴ + 6u⁵ on [0, 1] (0 below, 1 above) and its first two
+    derivatives in u (0 outside (0, 1)); u a float or an array (dimensionless)."""
+    if isinstance(u, float):
+        if u <= 0.0:
+            return 0.0, 0.0, 0.0
+        if u >= 1.0:
+            return 1.0, 0.0, 0.0
+        u2 = u * u
+        return (u2 * u * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) ** 2,
+                60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+    u = np.asarray(u, dtype=float)
+    inside = (u > 0.0) & (u < 1.0)
+    v = np.clip(u, 0.0, 1.0)
+    v2 = v * v
+    s = v2 * v * (10.0 - 15.0 * v + 6.0 * v2)
+    sd = np.where(inside, 30.0 * v2 * (1.0 - v) ** 2, 0.0)
+    sdd = np.where(inside, 60.0 * v * (1.0 - v) * (1.0 - 2.0 * v), 0.0)
+    return s, sd, sdd
 
 
 def _finite_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
@@ -172,6 +239,27 @@ class FlappingGait:
         """One wingbeat, s."""
         return 1.0 / self.frequency_hz
 
+    # -- the gait protocol (see :class:`Gait`) --------------------------------
+    @property
+    def flapping(self) -> FlappingGait:
+        """The flapping gait itself."""
+        return self
+
+    def describe(self) -> dict:
+        """{"type", "k1_deg", "frequency_hz"}: JSON-serialisable."""
+        return {"type": "FlappingGait", "k1_deg": self.k1_degrees.tolist(), "frequency_hz": self.frequency_hz}
+
+    def max_flap_rate(self) -> float:
+        """Σ_j |A_j|·2πf over one wing's four hinges, rad/s."""
+        return float(np.sum(np.abs(self.amplitude))) * 2.0 * math.pi * self.frequency_hz
+
+    def plugin_fields(self) -> dict | None:
+        """The gait plugin's fields: k1 (rad) and the frequency (Hz); None for a subclass, whose
+        behaviour the plugin cannot know."""
+        if type(self) is not FlappingGait:
+            return None
+        return {"k1": self.k1, "frequency_hz": self.frequency_hz}
+
     # -- evaluation -------------------------------------------------------
     def _scalar(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fast path for one float time (the simulators call this every stage)."""
@@ -215,8 +303,8 @@ class PerchingOffset:
     """
 
     d: np.ndarray
-    t0: float = PAPER_K2[0]
-    T: float = 0.2
+    t0: float = PAPER_T0
+    T: float = PERCH_RAMP_T
     symmetry: str = "paper"
 
     def __post_init__(self) -> None:
@@ -229,7 +317,7 @@ class PerchingOffset:
             raise ValueError(f"symmetry must be 'paper' or 'mirror', got {self.symmetry!r}")
 
     @classmethod
-    def from_k2(cls, k2, *, degrees: bool = True, T: float = 0.2, symmetry: str = "paper") -> PerchingOffset:
+    def from_k2(cls, k2, *, degrees: bool = True, T: float = PERCH_RAMP_T, symmetry: str = "paper") -> PerchingOffset:
         """From k2 = [t0 (s), dp, dm, de, df] (angles in degrees unless ``degrees=False``)."""
         k = _finite_array("k2", k2, (5,))
         d = np.deg2rad(k[1:]) if degrees else k[1:]
@@ -267,7 +355,13 @@ class PerchingOffset:
 
 @dataclass(frozen=True)
 class PerchingGait:
-    """θ_r(t): a flapping gait with a perching offset superimposed (paper Section IV-C)."""
+    """θ_r(t): a flapping gait with a perching offset superimposed (paper Section IV-C).
+
+    Attributes:
+        base: the flapping gait (a :class:`FlappingGait`, or any gait, e.g. a
+            :class:`PhaseShiftedGait` of one).
+        offset: the :class:`PerchingOffset`.
+    """
 
     base: FlappingGait
     offset: PerchingOffset
@@ -281,6 +375,149 @@ class PerchingGait:
     def paper(cls) -> PerchingGait:
         """The paper's gait k1 with its perching offset k2."""
         return cls(FlappingGait.paper(), PerchingOffset.paper())
+
+    # -- the gait protocol ------------------------------------------------------
+    @property
+    def flapping(self) -> FlappingGait | None:
+        """The base's flapping gait."""
+        return flapping_of(self.base)
+
+    def describe(self) -> dict:
+        """The offset's t0, T, d (deg), symmetry, and the base's k1 (deg) or its description."""
+        o = self.offset
+        out = {"type": "PerchingGait", "t0": o.t0, "T": o.T, "d_deg": np.rad2deg(o.d).tolist(),
+               "symmetry": o.symmetry}
+        if isinstance(self.base, FlappingGait):
+            out["k1_deg"] = self.base.k1_degrees.tolist()
+        else:
+            out["base"] = describe_gait(self.base)
+        return out
+
+    def max_flap_rate(self) -> float:
+        """The base's rate plus the offset's Σ|d_j|/T, rad/s."""
+        return max_flap_rate(self.base) + float(np.sum(np.abs(self.offset.d))) / self.offset.T
+
+    def plugin_fields(self) -> dict | None:
+        """The base's fields with the offset's (perching on, t0 s, T s, d rad, the right wing's sign)."""
+        base = plugin_fields(self.base)
+        if base is None or base.get("perching") or type(self.offset) is not PerchingOffset:
+            return None
+        o = self.offset
+        return base | {"perching": True, "t0": o.t0, "T": o.T, "d": o.d, "right_sign": float(o.sides[4])}
+
+
+@dataclass(frozen=True)
+class PhaseShiftedGait:
+    """A gait started at another wingbeat phase: θ(t) = base(t + shift).
+
+    Attributes:
+        base: the gait (typically a :class:`FlappingGait`).
+        shift: time shift, s (a shift of k/f starts the beat k wingbeats ahead).
+    """
+
+    base: object
+    shift: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not callable(self.base):
+            raise ValueError("base must be a gait: base(t) -> (θ, θ̇, θ̈)")
+        if not (isinstance(self.shift, (int, float)) and np.isfinite(self.shift)):
+            raise ValueError(f"shift must be finite seconds, got {self.shift!r}")
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Mean joint angles of the base gait, rad."""
+        return self.base.mean
+
+    @property
+    def frequency_hz(self) -> float:
+        """Flapping frequency of the base gait, Hz."""
+        return self.base.frequency_hz
+
+    def __call__(self, t):
+        return self.base(t + self.shift)
+
+    # -- the gait protocol ------------------------------------------------------
+    @property
+    def flapping(self) -> FlappingGait | None:
+        """The base's flapping gait (unshifted)."""
+        return flapping_of(self.base)
+
+    def describe(self) -> dict:
+        """{"type", "shift" (s), "base"}."""
+        return {"type": type(self).__name__, "shift": float(self.shift), "base": describe_gait(self.base)}
+
+    def max_flap_rate(self) -> float:
+        """The base's rate (a time shift does not change it), rad/s."""
+        return max_flap_rate(self.base)
+
+    def plugin_fields(self) -> dict | None:
+        """The base's fields with its time shift (s) added."""
+        base = plugin_fields(self.base)
+        if base is None:
+            return None
+        return base | {"shift": base.get("shift", 0.0) + float(self.shift)}
+
+
+@dataclass(frozen=True)
+class ClosedLoopTarget:
+    """The closed-loop constraint of eq. ``optimization_2_constraints``.
+
+    θ̈_c = θ̈_ff − kp·(θ − θ_r) − kd·(θ̇ − θ̇_r), paper gains kp = kd = 120.
+
+    Attributes:
+        reference: a gait giving θ_r, θ̇_r, θ̈_r (paper order, rad).
+        kp: 1/s².  kd: 1/s.
+        feedforward: add θ̈_r (default).  The paper's equation has none; without
+            it the 10 Hz flapping is tracked at ≈ 0.89 of its amplitude with a
+            phase lag, which detunes the momentum-stable gait it is meant to
+            superimpose on.  θ̈_r of the triangular offset is zero almost
+            everywhere, so the offset's kinks are still smoothed either way.
+    """
+
+    reference: object
+    kp: float = CLOSED_LOOP_KP
+    kd: float = CLOSED_LOOP_KD
+    feedforward: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a non-negative gain, got {v!r}")
+
+    def acceleration(self, t: float, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """θ̈_c (8,), rad/s², at time t (s) for the current joint state."""
+        th_r, thd_r, thdd_r = self.reference(t)
+        out = -self.kp * (theta - th_r) - self.kd * (theta_dot - thd_r)
+        return out + thdd_r if self.feedforward else out
+
+    def __call__(self, t):
+        """The reference itself, so a ClosedLoopTarget can stand where a gait is expected."""
+        return self.reference(t)
+
+    # -- the gait protocol ------------------------------------------------------
+    @property
+    def flapping(self) -> FlappingGait | None:
+        """The reference's flapping gait."""
+        return flapping_of(self.reference)
+
+    def describe(self) -> dict:
+        """{"type", "kp", "kd", "feedforward", "reference"}."""
+        return {"type": "ClosedLoopTarget", "kp": self.kp, "kd": self.kd, "feedforward": self.feedforward,
+                "reference": describe_gait(self.reference)}
+
+    def max_flap_rate(self) -> float:
+        """The reference's rate, rad/s."""
+        return max_flap_rate(self.reference)
+
+    def plugin_fields(self) -> dict | None:
+        """The reference's fields with the closed loop on (kp 1/s², kd 1/s, feedforward)."""
+        ref = plugin_fields(self.reference)
+        if ref is None or ref.get("closed"):
+            return None
+        return ref | {"closed": True, "kp": float(self.kp), "kd": float(self.kd),
+                      "feedforward": bool(self.feedforward)}
 
 
 @dataclass(frozen=True)
@@ -297,8 +534,8 @@ class RollTarget:
         sign: +1 rolls towards +φ (right wing down), −1 the other way.
     """
 
-    t0: float = PAPER_K2[0]
-    T: float = 0.2
+    t0: float = PAPER_T0
+    T: float = PERCH_RAMP_T
     literal: bool = False
     sign: float = 1.0
 

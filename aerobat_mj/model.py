@@ -22,7 +22,7 @@ import numpy as np
 from . import native
 from .aero import DEFAULT_N_STRIPS
 from .gait import JOINT_ORDER
-from .params import PAPER, PAPER_K1_DEG, PAPER_K2
+from .params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, PAPER, PAPER_K1_DEG, PAPER_K2, PAPER_T0, PERCH_RAMP_T
 
 native.register()  # MuJoCo is loaded: the native plugins must be registered before any model loads
 
@@ -149,8 +149,8 @@ SERVO_STATE_OFFSET = 24
 
 
 def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool = False,
-                     t0: float = 1.0724, T: float = 0.2, d_deg=None, symmetry: str = "paper",
-                     target: str = "closed", kp: float = 120.0, kd: float = 120.0,
+                     t0: float = PAPER_T0, T: float = PERCH_RAMP_T, d_deg=None, symmetry: str = "paper",
+                     target: str = "closed", kp: float = CLOSED_LOOP_KP, kd: float = CLOSED_LOOP_KD,
                      feedforward: bool = True, air: bool = True, law: str = "exact",
                      servo_kp=None, servo_kv=None, servo_inertia=None, **aero) -> str:
     """The MJCF text of ``aerobat_flight.xml``: the robot with air whose hinges follow a gait exactly.

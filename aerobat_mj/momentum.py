@@ -20,6 +20,8 @@ __all__ = [
     "angular_momentum",
     "subtree_angular_momentum",
     "momentum_matrices",
+    "zero_momentum_free_velocity",
+    "momentum_connection",
     "INERT_MAP",
     "spatial_momentum",
 ]
@@ -87,6 +89,34 @@ def momentum_matrices(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.nd
     am = np.zeros((3, model.nv))
     mujoco.mj_angmomMat(model, data, am, torso)
     return jc, am
+
+
+def _zero_momentum_system(model: mujoco.MjModel, data: mujoco.MjData,
+                          index: AerobatIndex) -> tuple[np.ndarray, np.ndarray]:
+    """(A_free (6, 6), A_hinge (6, 8)): [CoM velocity; Π] = A_free·v_free + A_hinge·θ̇ (forwarded positions)."""
+    jc, am = momentum_matrices(model, data)
+    A = np.vstack([jc, am])
+    return A[:, index.free_dof], A[:, index.dof_adr]
+
+
+def zero_momentum_free_velocity(model: mujoco.MjModel, data: mujoco.MjData, theta_dot: np.ndarray,
+                                index: AerobatIndex | None = None) -> np.ndarray:
+    """The free joint's velocity (6,: linear m/s world, angular rad/s body) that makes the CoM velocity
+    and Π zero while the hinges move at ``theta_dot`` (8,, rad/s, paper order); needs forwarded
+    positions.  The momentum-consistent initial state of every simulator here."""
+    ix = index or AerobatIndex(model)
+    A_free, A_hinge = _zero_momentum_system(model, data, ix)
+    return np.linalg.solve(A_free, -A_hinge @ theta_dot)
+
+
+def momentum_connection(model: mujoco.MjModel, data: mujoco.MjData,
+                        index: AerobatIndex | None = None) -> np.ndarray:
+    """The "mechanical connection" (6, 8): the free joint's velocity per unit hinge rate at zero CoM
+    velocity and zero Π (the linear part m/s per rad/s, then the body rates rad/s per rad/s), at the
+    forwarded pose: :func:`zero_momentum_free_velocity` is this matrix applied to θ̇ (up to round-off)."""
+    ix = index or AerobatIndex(model)
+    A_free, A_hinge = _zero_momentum_system(model, data, ix)
+    return np.linalg.solve(A_free, -A_hinge)
 
 
 def _inert_map() -> np.ndarray:

@@ -47,9 +47,16 @@ from tqdm import tqdm
 from . import __version__, native
 from ._atomic import atomic_output, create_new, json_default, write_all
 from .batch import AERO_KERNELS, OPTIM_TIMESTEP, BatchResult, roll_rate_cost, simulate_batch
-from .constraint import ClosedLoopTarget
-from .gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
-from .params import PAPER_K1_DEG
+from .gait import ClosedLoopTarget, FlappingGait, PerchingGait, PerchingOffset, RollTarget
+from .params import (
+    CLOSED_LOOP_KD,
+    CLOSED_LOOP_KP,
+    COST_WEIGHTS,
+    PAPER_K1_DEG,
+    PAPER_K2,
+    PAPER_T0,
+    PERCH_RAMP_T,
+)
 from .sim import DEFAULT_TIMESTEP, SimulationDiverged, simulate
 
 __all__ = [
@@ -81,7 +88,7 @@ PERCH_BOUNDS = np.array([[1.0, -90.0, -45.0, -60.0, -60.0], [1.1, 90.0, 45.0, 60
 DIVERGED_COST = 1e6
 """Cost assigned to a parameter set whose simulation diverges."""
 
-Q_PAPER = (5.0, 5.0, 5.0, 1e-5)
+Q_PAPER = COST_WEIGHTS
 
 
 def _check_bounds(name: str, lower, upper, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -171,9 +178,9 @@ class PerchProblem:
     lower: tuple = tuple(PERCH_BOUNDS[0])
     upper: tuple = tuple(PERCH_BOUNDS[1])
     k1_deg: tuple = tuple(PAPER_K1_DEG)
-    T: float = 0.2
-    kp: float = 120.0
-    kd: float = 120.0
+    T: float = PERCH_RAMP_T
+    kp: float = CLOSED_LOOP_KP
+    kd: float = CLOSED_LOOP_KD
     feedforward: bool = True
     literal_rate: bool = False
     roll_sign: float = -1.0
@@ -199,7 +206,7 @@ class PerchProblem:
     @property
     def x0(self) -> np.ndarray:
         """The paper's k2 (clipped into the bounds)."""
-        return np.clip([1.0724, -55.7, 0.0, 0.0, -16.6], self.lower, self.upper)
+        return np.clip([PAPER_T0, *PAPER_K2[1]], self.lower, self.upper)
 
     def roll_target(self, t0: float):
         return RollTarget(t0=float(t0), T=self.T, literal=self.literal_rate, sign=self.roll_sign)

@@ -28,6 +28,12 @@ __all__ = [
     "PAPER",
     "PAPER_K1_DEG",
     "PAPER_K2",
+    "PAPER_T0",
+    "PERCH_RAMP_T",
+    "CLOSED_LOOP_KP",
+    "CLOSED_LOOP_KD",
+    "COST_WEIGHTS",
+    "PID_PAPER_GAINS",
     "MIRROR",
 ]
 
@@ -121,3 +127,21 @@ PAPER_K1_DEG = _vec(-75.3, -16.2, -50.7, -9.2, 45.0, 17.3, 27.2, 29.1, -91.0, -1
 PAPER_K2 = (1.0724, _vec(-55.7, 0.0, 0.0, -16.6))
 """The perching optimum of eq. ``optimized_parameters_2``: (t0 in s, d in degrees
 as [dp, dm, de, df])."""
+
+PAPER_T0 = PAPER_K2[0]
+"""t0 of the paper's perching optimum (eq. ``optimized_parameters_2``), s: when the manoeuvre starts."""
+
+PERCH_RAMP_T = 0.2
+"""T of the perching offset and of the roll target (eq. ``offset_trajectory``,
+eq. ``target_angular_velocity``), s: two wingbeats at Ω = 10 Hz."""
+
+CLOSED_LOOP_KP = 120.0
+"""Position gain of the closed-loop constraint (eq. ``optimization_2_constraints``), 1/s²."""
+CLOSED_LOOP_KD = 120.0
+"""Rate gain of the closed-loop constraint (eq. ``optimization_2_constraints``), 1/s."""
+
+COST_WEIGHTS = (5.0, 5.0, 5.0, 1e-5)
+"""Q = diag(5, 5, 5, 1e-5) of the gait cost Σ zᵀQz, z = [Π (kg·m²/s); ṗ_B,z (m/s)] (eq. ``optimizer``)."""
+
+PID_PAPER_GAINS = {"kp": 0.0012, "kd": 0.0012, "ki": 0.006}
+"""Section V's joint PID: kp = kd = 0.0012 (N·m/rad, N·m·s/rad), ki = 0.006 (N·m/(rad·s))."""

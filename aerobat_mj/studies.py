@@ -252,8 +252,7 @@ def resolve_controller(spec: str) -> Callable:
 
 
 def _shifted_gait(case: dict):
-    from .control import PhaseShiftedGait
-    from .gait import FlappingGait
+    from .gait import FlappingGait, PhaseShiftedGait
 
     base = FlappingGait.paper()
     return PhaseShiftedGait(base, case["phase_shift"] * base.period)
@@ -268,8 +267,8 @@ def _attitude(case: dict, model):
 
 
 def _pid(case: dict, model):
-    from .control import PID_PAPER_GAINS, JointPID, PhaseShiftedGait
-    from .gait import PerchingGait, PerchingOffset
+    from .control import PID_PAPER_GAINS, JointPID
+    from .gait import PerchingGait, PerchingOffset, PhaseShiftedGait
 
     class _Shifted(PhaseShiftedGait):
         # engine.describe_gait reads base.k1_degrees of a PerchingGait's base, which a

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_output, check_output_path, json_default
+from .params import COST_WEIGHTS
 
 __all__ = ["Trajectory", "euler_zyx", "euler_zyx_continuous", "quat_to_mat"]
 
@@ -132,7 +133,7 @@ class Trajectory:
         """(N, 3, 3) torso rotation R_B."""
         return quat_to_mat(self.qpos[:, 3:7])
 
-    def gait_cost(self, Q=(5.0, 5.0, 5.0, 1e-5), reference_step: float | None = None) -> float:
+    def gait_cost(self, Q=COST_WEIGHTS, reference_step: float | None = None) -> float:
         """Σ_i z_iᵀ·Q·z_i with z = [Π; ṗ_B,z] (eq. optimizer), over all samples after t = 0.
 
         The paper's cost is a sum over simulation steps, so its scale depends on

@@ -20,7 +20,7 @@ from _states import roundoff
 from aerobat_mj import engine, native
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import GAIT_STATE_SIZE, ClosedLoopTarget, gait_state
-from aerobat_mj.control import PhaseShiftedGait, simulate_controlled
+from aerobat_mj.control import simulate_controlled
 from aerobat_mj.engine import describe_gait
 from aerobat_mj.gait import (
     JOINT_ORDER,
@@ -28,6 +28,7 @@ from aerobat_mj.gait import (
     GaitPopulation,
     PerchingGait,
     PerchingOffset,
+    PhaseShiftedGait,
     RollTarget,
     RollTargets,
 )

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..gait import PerchingGait, PerchingOffset, RollTarget
 from ..gaitfile import load_gait, load_perching
+from ..params import PAPER_T0, PID_PAPER_GAINS
 from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
@@ -24,7 +25,7 @@ CONTROLLERS: dict = {}
 
 
 def _base_gait(args):
-    from ..control import PhaseShiftedGait  # lazy: the control package imports MuJoCo (see aerobat_mj.cli)
+    from ..gait import PhaseShiftedGait
 
     base = load_gait(getattr(args, "gait", None) or "paper")
     phase = getattr(args, "phase", 0.0) or 0.0
@@ -78,7 +79,7 @@ def _manoeuvre_start(ctrl) -> float:
     t0 = getattr(ctrl, "t0", None)
     if t0 is None:
         ref = getattr(ctrl, "reference", None)
-        t0 = ref.offset.t0 if hasattr(ref, "offset") else 1.0724
+        t0 = ref.offset.t0 if hasattr(ref, "offset") else PAPER_T0
     return float(t0)
 
 
@@ -137,9 +138,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--perch", default=None,
                    help="perching k2: a JSON with t0 and d_deg or an `aerobat optimize perch` result "
                         "(None: paper k2; attitude uses its t0)")
-    s.add_argument("--kp", type=positive_float, default=0.0012, help="pid: N·m/rad")
-    s.add_argument("--kd", type=nonnegative_float, default=0.0012, help="pid: N·m·s/rad")
-    s.add_argument("--ki", type=nonnegative_float, default=0.006, help="pid: N·m/(rad·s)")
+    s.add_argument("--kp", type=positive_float, default=PID_PAPER_GAINS["kp"], help="pid: N·m/rad")
+    s.add_argument("--kd", type=nonnegative_float, default=PID_PAPER_GAINS["kd"], help="pid: N·m·s/rad")
+    s.add_argument("--ki", type=nonnegative_float, default=PID_PAPER_GAINS["ki"], help="pid: N·m/(rad·s)")
     s.add_argument("--noise-attitude", type=nonnegative_float, default=0.0,
                    help="attitude: sensor noise σ, deg per axis")
     s.add_argument("--noise-rate", type=nonnegative_float, default=0.0,

@@ -8,6 +8,7 @@ import json
 import signal
 from pathlib import Path
 
+from ..params import PAPER_T0
 from .args import (
     DefaultsHelpFormatter,
     Vector3Action,
@@ -90,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="gait shifted by U(0, s) wingbeats (the phase at t0)")
     c.add_argument("--noise-attitude", type=nonnegative_float, default=1.0, help="attitude sensor noise σ, deg per axis")
     c.add_argument("--noise-rate", type=nonnegative_float, default=0.1, help="rate sensor noise σ, rad/s per axis")
-    c.add_argument("--t0", type=positive_float, default=1.0724, help="manoeuvre start, s")
+    c.add_argument("--t0", type=positive_float, default=PAPER_T0, help="manoeuvre start, s")
     c.add_argument("--t0-spread", type=nonnegative_float, default=0.0, help="t0 + U(−s, s) s")
     c.add_argument("--horizon", type=positive_float, default=1.45, help="s simulated after t0")
     c.add_argument("--hold", type=positive_float, default=1.0, help="s the inverted hold is judged over")

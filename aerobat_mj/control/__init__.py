@@ -4,7 +4,7 @@ One package, three concerns:
 
 * :mod:`.controllers`: :class:`JointPID` (the paper's PID, through the servos),
   :class:`PerchingAttitudeController` (stop, flip and hold) with
-  :class:`AttitudeParams`, :data:`PHASE_TABLE`, and :class:`PhaseShiftedGait`;
+  :class:`AttitudeParams`, :data:`PHASE_TABLE` (``PhaseShiftedGait`` now lives in :mod:`aerobat_mj.gait`);
 * :mod:`.criterion`: the flip-and-hold success criterion,
   :func:`perching_outcome` / :class:`PerchingOutcome`, :func:`relative_attitude`
   (numpy on a trajectory, no simulator);
@@ -15,13 +15,13 @@ Every public name is importable from ``aerobat_mj.control`` as before the split.
 
 from __future__ import annotations
 
+from ..gait import PhaseShiftedGait  # noqa: F401 - its former home; import it from aerobat_mj.gait
 from .controllers import (
     PHASE_TABLE,
     PID_PAPER_GAINS,
     AttitudeParams,
     JointPID,
     PerchingAttitudeController,
-    PhaseShiftedGait,
     anti,
     sym,
 )
@@ -38,7 +38,6 @@ __all__ = [
     "PerchingAttitudeController",
     "AttitudeParams",
     "PHASE_TABLE",
-    "PhaseShiftedGait",
     "sym",
     "anti",
 ]

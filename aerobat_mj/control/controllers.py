@@ -41,8 +41,10 @@ import mujoco
 import numpy as np
 
 from ..constraint import pd_command, pd_gains
+from ..gait import PhaseShiftedGait, smoothstep  # noqa: F401 - PhaseShiftedGait: its former home
 from ..model import AerobatIndex, load_model
-from ..momentum import momentum_matrices
+from ..momentum import momentum_connection
+from ..params import PAPER_T0, PID_PAPER_GAINS
 
 __all__ = [
     "JointPID",
@@ -50,13 +52,10 @@ __all__ = [
     "PerchingAttitudeController",
     "AttitudeParams",
     "PHASE_TABLE",
-    "PhaseShiftedGait",
     "sym",
     "anti",
 ]
 
-PID_PAPER_GAINS = {"kp": 0.0012, "kd": 0.0012, "ki": 0.006}
-"""Section V: kp = kd = 0.0012 (N·m/rad, N·m·s/rad), ki = 0.006 (N·m/(rad·s))."""
 
 
 @dataclass
@@ -104,16 +103,6 @@ class JointPID:
 # --------------------------------------------------------------------------
 # The attitude controller: stop flapping, flip, catch and hold
 # --------------------------------------------------------------------------
-
-def _smoothstep(u: float) -> tuple[float, float, float]:
-    """C² smoothstep s(u) = 10u³ − 15u⁴ + 6u⁵ on [0, 1] and its first two derivatives in u."""
-    if u <= 0.0:
-        return 0.0, 0.0, 0.0
-    if u >= 1.0:
-        return 1.0, 0.0, 0.0
-    u2 = u * u
-    return u2 * u * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) ** 2, 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
-
 
 def sym(v4) -> np.ndarray:
     """(8,) joint vector with the same (mirror-symmetric) value on both wings, paper order."""
@@ -217,38 +206,6 @@ class AttitudeParams:
             raise ValueError("AttitudeParams.phase_table phases must increase strictly within [0, 1)")
 
 
-@dataclass(frozen=True)
-class PhaseShiftedGait:
-    """A gait started at another wingbeat phase: θ(t) = base(t + shift).
-
-    Attributes:
-        base: the gait (a :class:`~aerobat_mj.gait.FlappingGait`).
-        shift: time shift, s (a shift of k/f starts the beat k wingbeats ahead).
-    """
-
-    base: object
-    shift: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not callable(self.base):
-            raise ValueError("base must be a gait: base(t) -> (θ, θ̇, θ̈)")
-        if not (isinstance(self.shift, (int, float)) and np.isfinite(self.shift)):
-            raise ValueError(f"shift must be finite seconds, got {self.shift!r}")
-
-    @property
-    def mean(self) -> np.ndarray:
-        """Mean joint angles of the base gait, rad."""
-        return self.base.mean
-
-    @property
-    def frequency_hz(self) -> float:
-        """Flapping frequency of the base gait, Hz."""
-        return self.base.frequency_hz
-
-    def __call__(self, t):
-        return self.base(t + self.shift)
-
-
 def _quat_to_mat1(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.sqrt(q @ q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -312,7 +269,7 @@ class PerchingAttitudeController:
 
     ki = 0.0
 
-    def __init__(self, reference, t0: float = 1.0724, params: AttitudeParams | None = None, *,
+    def __init__(self, reference, t0: float = PAPER_T0, params: AttitudeParams | None = None, *,
                  model: mujoco.MjModel | None = None, noise_attitude: float = 0.0, noise_rate: float = 0.0,
                  seed: int = 0, update_every: int = 5) -> None:
         if not callable(reference):
@@ -434,9 +391,9 @@ class PerchingAttitudeController:
             return th, thd, thdd
         p = self.params
         osc, oscd, oscdd = th - self._mean, thd, thdd
-        s, sd, sdd = _smoothstep((t - self.t0) / p.t_stop)
+        s, sd, sdd = smoothstep((t - self.t0) / p.t_stop)
         sd, sdd = sd / p.t_stop, sdd / p.t_stop ** 2
-        s2, s2d, s2dd = _smoothstep((t - self.t0 - p.t_hold) / p.t_blend)
+        s2, s2d, s2dd = smoothstep((t - self.t0 - p.t_hold) / p.t_blend)
         s2d, s2dd = s2d / p.t_blend, s2dd / p.t_blend ** 2
         dh = self._hold - self._flip
         fb, fbd, fbdd = self.u @ _CHANNELS, self.ud @ _CHANNELS, self.udd @ _CHANNELS
@@ -504,6 +461,4 @@ def _connection(model: mujoco.MjModel, theta: np.ndarray) -> np.ndarray:
     d.qpos[3:7] = [1.0, 0.0, 0.0, 0.0]
     ix.set_joints(d.qpos, theta)
     mujoco.mj_fwdPosition(model, d)
-    jc, am = momentum_matrices(model, d)
-    A = np.vstack([jc, am])
-    return np.linalg.solve(A[:, ix.free_dof], -A[:, ix.dof_adr])[3:6]
+    return momentum_connection(model, d, ix)[3:6]

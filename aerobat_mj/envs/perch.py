@@ -108,7 +108,7 @@ from gymnasium import spaces
 
 from ..constraint import pd_gains, set_pd_gains
 from ..control import AttitudeParams, PerchingOutcome, perching_outcome
-from ..gait import FlappingGait, RollTarget
+from ..gait import FlappingGait, RollTarget, smoothstep
 from ..model import BODY_NAMES, AerobatIndex, aero_instance, load_aero_model, load_model
 from ..params import PAPER_K2
 from ..sim import DEFAULT_PD_TIMESTEP, initial_state
@@ -369,17 +369,6 @@ def _distribution(randomize, t0: float) -> Distribution:
     return randomize
 
 
-def _smoothstep(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """C² smoothstep s = 10u³ − 15u⁴ + 6u⁵ clipped to [0, 1], with ds/du and d²s/du² (0 outside)."""
-    inside = (u > 0.0) & (u < 1.0)
-    v = np.clip(u, 0.0, 1.0)
-    v2 = v * v
-    s = v2 * v * (10.0 - 15.0 * v + 6.0 * v2)
-    sd = np.where(inside, 30.0 * v2 * (1.0 - v) ** 2, 0.0)
-    sdd = np.where(inside, 60.0 * v * (1.0 - v) * (1.0 - 2.0 * v), 0.0)
-    return s, sd, sdd
-
-
 def base_target(gait: FlappingGait, t, shift, cfg: PerchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The base joint target (θ_b, θ̇_b, θ̈_b) on which the actions are offsets, each t.shape + (8,).
 
@@ -392,7 +381,7 @@ def base_target(gait: FlappingGait, t, shift, cfg: PerchConfig) -> tuple[np.ndar
     th, thd, thdd = gait(t + shift)
     if cfg.after_t0 == "flap":
         return th, thd, thdd
-    s, sd, sdd = _smoothstep((t - cfg.t0) / cfg.t_stop)
+    s, sd, sdd = smoothstep((t - cfg.t0) / cfg.t_stop)
     sd, sdd = (sd / cfg.t_stop)[..., None], (sdd / cfg.t_stop ** 2)[..., None]
     s = s[..., None]
     mean = np.concatenate([gait.mean, gait.mean])
@@ -454,7 +443,7 @@ class _BaseCommand:
         thd = self.amp_w * np.sin(arg)
         thdd = self.amp_ww * c
         if self.stop:
-            s, sd, sdd = _smoothstep(u)
+            s, sd, sdd = smoothstep(u)
             sd, sdd = (sd / cfg.t_stop)[..., None], (sdd / cfg.t_stop ** 2)[..., None]
             one_s = (1.0 - s)[..., None]
             osc = th - self.mean

@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 
 from ..constraint import pd_command
-from ..control import AttitudeParams, PerchingAttitudeController, PhaseShiftedGait
-from ..gait import FlappingGait
+from ..control import AttitudeParams, PerchingAttitudeController
+from ..gait import FlappingGait, PhaseShiftedGait
 from ..model import AerobatIndex
 from .perch import PerchConfig, _Shifted, base_target, check_action, nominal_gains, observation, ramp_command
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ..params import PAPER, AerobatParams
+from ..params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, COST_WEIGHTS, PAPER, AerobatParams
 from .aero import AERO_READINGS, DEFAULT_STRIPS, _generalized_from_wrench, _wing_wrenches
 from .dynamics import _constrained_acceleration, _momenta, _terms, momentum_consistent_velocity
 from .integrator import rkmk4_step
@@ -85,7 +85,7 @@ class ReferenceTrajectory:
         """Velocity q_d (14,) of sample i."""
         return np.concatenate([self.omega_body[i], self.pdot[i], self.theta_dot[i]])
 
-    def gait_cost(self, Q=(5.0, 5.0, 5.0, 1e-5)) -> float:
+    def gait_cost(self, Q=COST_WEIGHTS) -> float:
         """Σ_{i≥1} z_iᵀ·diag(Q)·z_i with z = [Π; ṗ_B,z] (eq. ``optimizer``), over all samples after t = 0."""
         q = np.asarray(Q, dtype=float)
         if q.shape != (4,) or not np.all(np.isfinite(q)):
@@ -186,7 +186,7 @@ class _GaitTable:
 
 def simulate_reference(gait, duration: float, *, timestep: float = 2e-4, aero: str | None = "quasi-steady",
                        wind=(-2.0, 0.0, 0.0), n_strips: int = DEFAULT_STRIPS, gravity: bool = True,
-                       initial=None, constraint: str = "exact", kp: float = 120.0, kd: float = 120.0,
+                       initial=None, constraint: str = "exact", kp: float = CLOSED_LOOP_KP, kd: float = CLOSED_LOOP_KD,
                        feedforward: bool = False, params: AerobatParams = PAPER) -> ReferenceTrajectory:
     """Simulate the paper's model from t = 0 to ``duration`` (s) with the reference dynamics.
 
