@@ -44,6 +44,8 @@ from .params import PAPER, AerobatParams
 __all__ = [
     "AERO_MODELS",
     "DEFAULT_N_STRIPS",
+    "MAX_N_STRIPS",
+    "check_strips",
     "lift_coefficient",
     "drag_coefficient",
     "wing_wrench",
@@ -57,8 +59,12 @@ __all__ = [
 ]
 
 AERO_MODELS = ("quasi-steady", "paper")
+"""The two readings of the paper's aerodynamics (see the module docstring): the registry the
+CLI's ``--aero`` choices and the native plugin's ``model`` config come from."""
 DEFAULT_N_STRIPS = 16
 """Default strip count, from the convergence study in docs/REPRODUCTION.md."""
+MAX_N_STRIPS = 4096
+"""The largest strip count, per wing (the native plugin's bound, ``aerobat.strip_aero``)."""
 
 _DEG = 180.0 / np.pi
 
@@ -68,11 +74,16 @@ def _check_model(model: str) -> None:
         raise ValueError(f"aero model must be one of {AERO_MODELS}, got {model!r}")
 
 
-def _check_strips(n_strips) -> int:
+def check_strips(n_strips) -> int:
+    """``n_strips`` as an int in [1, :data:`MAX_N_STRIPS`] (None: :data:`DEFAULT_N_STRIPS`); a one-line
+    ValueError naming the value and the range otherwise."""
     n = DEFAULT_N_STRIPS if n_strips is None else n_strips
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n_strips must be a positive integer, got {n_strips!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_N_STRIPS:
+        raise ValueError(f"n_strips must be an integer in [1, {MAX_N_STRIPS}] (strips per wing), got {n_strips!r}")
     return int(n)
+
+
+_check_strips = check_strips
 
 
 def _finite(name: str, value, shape_tail: tuple[int, ...]) -> np.ndarray:
@@ -246,121 +257,6 @@ def wing_wrench(rotation, origin, velocity, angular_velocity, side, *, wind=PAPE
 # MuJoCo glue: wing wrenches from MjData fields, written into xfrc_applied.
 # ----------------------------------------------------------------------------
 
-def _make_fast_kernel():
-    """Compile the scalar-loop form of :func:`_wrench_kernel` for one MjData (numba).
-
-    Same mathematics as the numpy kernel, one strip at a time, writing the two
-    wings' xfrc rows in place: a Python callback per RK4 stage can then afford
-    the aerodynamics.  Returns None when numba is unavailable.
-    """
-    try:
-        import numba
-    except ImportError:  # pragma: no cover - numba is a declared dependency
-        return None
-
-    @numba.njit(cache=True, fastmath=False)
-    def kernel(xmat, xpos, xipos, cvel, subtree_com, ids, root, wind, r, c, q, paper,
-               xfrc, force_out, torque_out):
-        for k in range(2):
-            bid = ids[k]
-            s = 1.0 if k == 0 else -1.0
-            # columns of R (xmat is row-major 3x3)
-            ec0, ec1, ec2 = xmat[bid, 0], xmat[bid, 3], xmat[bid, 6]
-            ey0, ey1, ey2 = xmat[bid, 1], xmat[bid, 4], xmat[bid, 7]
-            er0, er1, er2 = xmat[bid, 2], xmat[bid, 5], xmat[bid, 8]
-            en0, en1, en2 = -s * ey0, -s * ey1, -s * ey2
-            w0, w1, w2 = cvel[bid, 0], cvel[bid, 1], cvel[bid, 2]
-            d0 = xpos[bid, 0] - subtree_com[root, 0]
-            d1 = xpos[bid, 1] - subtree_com[root, 1]
-            d2 = xpos[bid, 2] - subtree_com[root, 2]
-            v0 = cvel[bid, 3] + w1 * d2 - w2 * d1
-            v1 = cvel[bid, 4] + w2 * d0 - w0 * d2
-            v2 = cvel[bid, 5] + w0 * d1 - w1 * d0
-            A0 = v0 + c * (w1 * ec2 - w2 * ec1) - wind[0]
-            A1 = v1 + c * (w2 * ec0 - w0 * ec2) - wind[1]
-            A2 = v2 + c * (w0 * ec1 - w1 * ec0) - wind[2]
-            B0 = w1 * er2 - w2 * er1
-            B1 = w2 * er0 - w0 * er2
-            B2 = w0 * er1 - w1 * er0
-            Aa = A0 * ec0 + A1 * ec1 + A2 * ec2
-            Ab = A0 * en0 + A1 * en1 + A2 * en2
-            Ba = B0 * ec0 + B1 * ec1 + B2 * ec2
-            Bb = B0 * en0 + B1 * en1 + B2 * en2
-            AA = A0 * A0 + A1 * A1 + A2 * A2
-            AB = A0 * B0 + A1 * B1 + A2 * B2
-            BB = B0 * B0 + B1 * B1 + B2 * B2
-            Fa = 0.0
-            Fb = 0.0
-            Ma = 0.0
-            Mb = 0.0
-            for j in range(r.shape[0]):
-                rj = r[j]
-                a = Aa + rj * Ba
-                b = Ab + rj * Bb
-                if paper:
-                    vv = AA + 2.0 * rj * AB + rj * rj * BB
-                    al = np.arctan2(b, a) * _DEG
-                    cl = 0.225 + 1.58 * np.sin(np.deg2rad(2.13 * al - 7.2))
-                    cd = 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * al - 9.82))
-                    fa = -q * vv * cd * np.sign(a)
-                    fb = q * vv * cl
-                else:
-                    vv = a * a + b * b
-                    if vv <= 0.0:
-                        continue
-                    al = np.arctan2(abs(b), abs(a)) * _DEG
-                    cl = 0.225 + 1.58 * np.sin(np.deg2rad(2.13 * al - 7.2))
-                    cd = 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * al - 9.82))
-                    L = q * vv * cl
-                    D = q * vv * cd
-                    sp = np.sqrt(vv)
-                    ua = a / sp
-                    ub = b / sp
-                    sab = np.sign(b) * (1.0 if ua >= 0.0 else -1.0)
-                    fa = L * sab * ub - D * ua
-                    fb = -L * sab * ua - D * ub
-                Fa += fa
-                Fb += fb
-                Ma += fa * rj
-                Mb += fb * rj
-            f0 = Fa * ec0 + Fb * en0
-            f1 = Fa * ec1 + Fb * en1
-            f2 = Fa * ec2 + Fb * en2
-            t0 = -s * c * Fb * er0 + Ma * ey0 + s * Mb * ec0
-            t1 = -s * c * Fb * er1 + Ma * ey1 + s * Mb * ec1
-            t2 = -s * c * Fb * er2 + Ma * ey2 + s * Mb * ec2
-            force_out[k, 0] = f0
-            force_out[k, 1] = f1
-            force_out[k, 2] = f2
-            torque_out[k, 0] = t0
-            torque_out[k, 1] = t1
-            torque_out[k, 2] = t2
-            # refer the torque to the wing's CoM: τ_com = τ_o + (o − c)×F
-            g0 = xpos[bid, 0] - xipos[bid, 0]
-            g1 = xpos[bid, 1] - xipos[bid, 1]
-            g2 = xpos[bid, 2] - xipos[bid, 2]
-            xfrc[bid, 0] = f0
-            xfrc[bid, 1] = f1
-            xfrc[bid, 2] = f2
-            xfrc[bid, 3] = t0 + g1 * f2 - g2 * f1
-            xfrc[bid, 4] = t1 + g2 * f0 - g0 * f2
-            xfrc[bid, 5] = t2 + g0 * f1 - g1 * f0
-
-    return kernel
-
-
-_FAST_KERNEL = None
-_FAST_TRIED = False
-
-
-def _fast_kernel():
-    global _FAST_KERNEL, _FAST_TRIED
-    if not _FAST_TRIED:
-        _FAST_TRIED = True
-        _FAST_KERNEL = _make_fast_kernel()
-    return _FAST_KERNEL
-
-
 def _address(obj) -> int:
     """The address of the C struct behind a MuJoCo ``MjModel``/``MjData`` wrapper (``id`` if it has none)."""
     return int(getattr(obj, "_address", id(obj)))
@@ -387,7 +283,9 @@ def _check_data(model: mujoco.MjModel, data: mujoco.MjData) -> None:
 
 
 class AeroForce:
-    """The aerodynamic load of both wings, as a MuJoCo control-stage hook.
+    """The aerodynamic load of both wings, as a MuJoCo control-stage hook: the readable reference
+    of the native plugin ``aerobat.strip_aero``, which matches it to round-off
+    (tests/test_plugin.py).
 
     Called with ``(model, data)`` it reads the wings' poses and velocities
     (``xmat``, ``xpos``, ``xipos``, ``cvel``, ``subtree_com``: all valid in
@@ -402,14 +300,12 @@ class AeroForce:
         aero_model: 'quasi-steady' or 'paper'.
         n_strips: spanwise strips per wing.
         params: the plate geometry and air density.
-        fast: use the compiled (numba) kernel in the callback; ``False`` uses the
-            numpy kernel (the two agree to round-off; see tests/test_aero.py).
     """
 
     def __init__(self, model: mujoco.MjModel, *, wind=PAPER.wind, aero_model: str = "quasi-steady",
-                 n_strips: int | None = None, params: AerobatParams = PAPER, fast: bool = True) -> None:
+                 n_strips: int | None = None, params: AerobatParams = PAPER) -> None:
         _check_model(aero_model)
-        self.n_strips = _check_strips(n_strips)
+        self.n_strips = check_strips(n_strips)
         self.aero_model = aero_model
         self.wind = _finite("wind", wind, (3,)).reshape(3).copy()
         self.params = params
@@ -424,12 +320,6 @@ class AeroForce:
         self.q = 0.5 * params.air_density * params.wing_area / self.n_strips
         self.force = np.zeros((2, 3))
         self.torque = np.zeros((2, 3))
-        self._kernel = _fast_kernel() if fast else None
-        self._paper = aero_model == "paper"
-        self._ids32 = self.body_ids.astype(np.int64)
-        self._scratch = np.zeros((model.nbody, 6))  # measure()'s throw-away xfrc rows
-        # The compiled kernel indexes xmat/xpos/xipos/cvel/subtree_com/xfrc_applied by these fixed
-        # ids with no bounds check: prove them in range once, and guard every call by identity.
         _check_body_ids(model, self.body_ids, self.root)
         self._model_addr = _address(model)
         self._nbody = int(model.nbody)
@@ -464,18 +354,13 @@ class AeroForce:
         other model's ``mj_forward`` in the process; the hook acts only on the
         model it was made for (compared by the address of the underlying
         ``mjModel``), and only on data whose ``xfrc_applied`` has that model's
-        row count (the compiled kernel writes by fixed body ids).
+        row count.
         """
         return _address(model) == self._model_addr and data.xfrc_applied.shape[0] == self._nbody
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Write both wings' wrenches into ``data.xfrc_applied``; foreign (model, data) are left alone."""
         if not self.owns(model, data):
-            return
-        if self._kernel is not None:
-            self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
-                         self.root, self.wind, self.r, self.c, self.q, self._paper,
-                         data.xfrc_applied, self.force, self.torque)
             return
         f, t, xfrc = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
         data.xfrc_applied[self.body_ids] = xfrc
@@ -488,15 +373,8 @@ class AeroForce:
         state); ``data.xfrc_applied`` is not touched.  Returns views of ``force`` and ``torque``
         (2, 3): world frame, N and N·m about the elbows.
         """
-        if self._kernel is not None:
-            if self._scratch.shape != data.xfrc_applied.shape:
-                self._scratch = np.zeros_like(data.xfrc_applied)
-            self._kernel(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com, self._ids32,
-                         self.root, self.wind, self.r, self.c, self.q, self._paper,
-                         self._scratch, self.force, self.torque)
-        else:
-            f, t, _ = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
-            self.force[:], self.torque[:] = f, t
+        f, t, _ = self.wrench_from_fields(data.xmat, data.xpos, data.xipos, data.cvel, data.subtree_com)
+        self.force[:], self.torque[:] = f, t
         return self.force, self.torque
 
 

@@ -1,65 +1,23 @@
-"""``simulate_batch()``: many rollouts at once, natively where the plugins serve them.
+"""``simulate_batch()``: many rollouts at once, natively wherever the plan allows.
 
 Units: s, m, rad, N, N·m, kg·m²/s (see :mod:`aerobat_mj.params`).
 
-The native engine (the default wherever the plugins are built) runs every member in one
-``mujoco.rollout`` of the flight model (:func:`aerobat_mj.engine.run_native`): the gait
-plugin's exact constraint (``constraint="exact"``), or its servo law (``constraint="pd"``
-with implicitfast or implicit: position servos on the gait, the command taken at mid-step,
-the servos' damping as joint damping), the air in the aero plugin, and no Python inside a
-chunk of steps.  ``simulate()`` runs the same function as a batch of one, so a member
-equals its single run bit for bit by construction.
+This module checks the arguments, defines the costs, and follows the run plan
+(:func:`aerobat_mj.engine.plan_run`), the same one :func:`aerobat_mj.simulate` follows, with the
+same defaults, so a batch of one equals ``simulate()`` bit for bit with no extra arguments:
 
-The Python PD loop below (``backend="python"``, and whatever the native engine cannot
-serve: per-member models, Euler or RK4, arbitrary callable gaits) is the readable
-reference; it agrees with the native servo law to round-off (tests/test_engine.py).
+* the native engine (:func:`aerobat_mj.engine.run_native`) runs every member in one
+  ``mujoco.rollout`` of the flight model: the gait plugin's exact constraint (``constraint="exact"``,
+  the default) or its servo law (``constraint="pd"``, implicitfast or implicit: position servos on
+  the gait, the command taken at mid-step, the servos' damping as joint damping), the air in the
+  aero plugin, each member's gait, wind and servo gains as plugin state, and per-member models
+  (``models=``: the bundled robot with other body masses and inertias) as one model per member;
+* the reference engine (:func:`aerobat_mj.engine.run_reference`) runs each member in the readable
+  Python loop, for what the native engine cannot express (the plan's ``reasons`` say what).
 
-In the Python PD loop every member follows exactly the scheme of
-``aerobat_mj.sim.simulate(gait, constraint="pd", aero_update="step", ...)``:
-same model preparation (:func:`aerobat_mj.sim.prepare_model`: timestep,
-integrator, servo gains from :func:`aerobat_mj.constraint.pd_gains`), same
-initial state (:func:`aerobat_mj.sim.initial_state`), and per step
-
-1. ``ctrl = pd_command(gait(t + dt/2))`` (velocity and acceleration
-   feed-forward, held over the step);
-2. the wing wrenches from the position and velocity stages at the current
-   state (``xmat``, ``xpos``, ``xipos``, ``cvel``, ``subtree_com``) written to
-   ``xfrc_applied`` and held over the step;
-3. ``mj_forward``, the sample, and the integrator step.
-
-The batch is stepped with ``Batch.step(stage=mjSTAGE_VEL)``: each call runs
-``mj_step`` (``mj_forward`` + the integrator) and then the position and
-velocity stages at the new state, which are the fields that step 2 needs.  A
-persistent batch (the default) continues its next step from those stages, so
-they cost only ≈5 % of a step.  There is no Python callback inside the batch: the
-gaits, the servo commands and the aerodynamics are evaluated in numpy, once per
-step, vectorised over all members and both wings
-(:meth:`aerobat_mj.aero.AeroForce.wrench_from_fields` on ``(nsim, nbody, …)``
-arrays) with ``aero_kernel="numpy"``; the default ``aero_kernel="numba"``
-loops the compiled per-wing kernel of :mod:`aerobat_mj.aero` over the members
-(the one ``simulate()`` uses), which makes every member bit-identical to its
-single simulation; the numpy kernel agrees with it to round-off (≤ 3e-14 in qpos, ≤ 3e-12 in qvel after 0.2 s; docs/BATCH.md).
-
-The angular momentum Π about the system CoM and the CoM velocity are
-MuJoCo's spatial momenta Σ_b cinert_b·cvel_b of the torso's tree (they agree
-with ``mj_subtreeVel``, which ``simulate()`` records, to ≈1e-17 kg·m²/s).
-
-A member whose state becomes NaN/inf, or for which MuJoCo raises
-(:class:`mujoco.batch.SimulationError`), is frozen (no longer stepped) and
-reported in :attr:`BatchResult.failed` with the simulated time; the other
+A member whose state becomes NaN/inf, which MuJoCo stops, or which leaves the divergence guard's
+physical bounds is reported in :attr:`BatchResult.failed` with the simulated time; the other
 members run on unaffected.
-
-The loop is :func:`aerobat_mj.engine.run_pd` (this module validates the
-arguments, defines the costs and assembles the result; :class:`BatchResult`,
-:class:`BatchDiverged` and :class:`GaitStack` are the engine's, named here too).
-``constraint="exact"`` runs :func:`aerobat_mj.engine.run_native` instead (one
-``mujoco.rollout`` of the flight model for all members, the function
-``simulate()`` runs as a batch of one), and ``aero_update="stage"`` puts PD
-mode's air in the native aero plugin (evaluated at every stage) instead of the
-kernel held over each step (see :func:`simulate_batch`).
-
-:class:`aerobat_mj.optimize.BatchEvaluator` adapts :func:`simulate_batch` to the optimisers'
-evaluator protocol (``aerobat_mj.batch.BatchEvaluator`` still names it).
 """
 
 from __future__ import annotations
@@ -74,42 +32,25 @@ import numpy as np
 from tqdm import tqdm
 
 from . import aero as _aero
-from . import native
-from .constraint import DEFAULT_BANDWIDTH_HZ, gait_state
-from .engine import (  # noqa: F401 - the PD engine's pieces keep their historical names here
-    EXACT_CHUNK_STEPS,
-    NATIVE_PD_INTEGRATORS,
+from .constraint import DEFAULT_BANDWIDTH_HZ
+from .engine import (
     BatchDiverged,
     BatchResult,
-    GaitStack,
     SimConfig,
-    _numba_batch_kernel,
-    _Recorder,
-    _sample_kernel,
-    _sample_numpy,
-    _unwrap,
-    aero_base_model,
-    describe_gait,
     divergence_hint,
-    initial_state,
-    make_trajectory,
-    prepare_model,
+    meta_record,
+    plan_run,
     run_native,
-    run_pd,
+    run_reference,
 )
 from .gait import FlappingGait, RollTarget, RollTargets
-from .model import aero_instance
-from .momentum import INERT_MAP, spatial_momentum
 from .params import COST_WEIGHTS, PAPER
 
 __all__ = [
     "DEFAULT_COST_WEIGHTS",
-    "AERO_KERNELS",
     "OPTIM_TIMESTEP",
     "BatchDiverged",
     "BatchResult",
-    "BatchEvaluator",  # noqa: F822 - re-exported from aerobat_mj.optimize by __getattr__
-    "GaitStack",
     "CostFn",
     "roll_rate_cost",
     "simulate_batch",
@@ -121,12 +62,8 @@ DEFAULT_COST_WEIGHTS = COST_WEIGHTS
 OPTIM_TIMESTEP = 1e-4
 """PD step for optimisation, s: ranks gaits like the exact path (docs/BATCH.md); 2e-4 does not."""
 
-AERO_KERNELS = ("numpy", "numba")
-"""Aerodynamics kernels: vectorised numpy (default) or the compiled per-wing kernel of ``simulate()``."""
-
 CostFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``cost_fn(time (nsim,) s, qpos (nsim, nq), qvel (nsim, nv), angmom (nsim, 3) kg·m²/s) -> (nsim,)``."""
-
 
 
 # ----------------------------------------------------------------------------
@@ -163,14 +100,6 @@ def roll_rate_cost(target: RollTarget | Sequence[RollTarget] | None = None) -> C
 
     return cost_many
 
-
-_INERT_MAP = INERT_MAP        # historical names: Π is computed in aerobat_mj.momentum
-_momentum = spatial_momentum
-
-
-# ----------------------------------------------------------------------------
-# simulate_batch
-# ----------------------------------------------------------------------------
 
 def _check_gaits(gaits) -> list:
     if callable(gaits) or not isinstance(gaits, Sequence) or isinstance(gaits, (str, bytes)):
@@ -255,7 +184,7 @@ def _check_durations(duration, nsim: int) -> np.ndarray:
 
 
 def _check_outputs(returns, cost_fn, cost_weights, progress) -> np.ndarray:
-    """The arguments about what a batch returns, checked once for every engine; returns Q (4,)."""
+    """The arguments about what a batch returns, checked once for both engines; returns Q (4,)."""
     if returns not in ("trajectories", "costs"):
         raise ValueError(f"returns must be 'trajectories' or 'costs', got {returns!r}")
     if cost_fn is not None and not callable(cost_fn):
@@ -272,114 +201,53 @@ def _nthread(nthread, nsim: int) -> int:
     if nthread is None:
         return max(1, min(nsim, os.cpu_count() or 1))
     if isinstance(nthread, bool) or not isinstance(nthread, (int, np.integer)) or nthread < 0:
-        raise ValueError(f"nthread must be a non-negative integer (0: all CPUs), got {nthread!r}")
+        raise ValueError(f"nthread must be a non-negative integer (0: the calling thread only), got {nthread!r}")
     return int(nthread)
 
 
-def _check_air(mlist: list, cfg: SimConfig) -> bool:
-    """Whether PD mode's air is the aero plugin (``aero_update="stage"``) rather than the kernel held
-    over each step ("step"); refuses models that would apply the air twice or not at all."""
-    for k, mk in enumerate(mlist):
-        if mk is None:
-            continue
-        carries = aero_instance(mk) >= 0
-        if carries and (cfg.aero is None or cfg.aero_update == "step"):
-            raise ValueError(f"model {k} carries the aerobat.strip_aero plugin, which applies the air at every "
-                             f"stage: pass aero_update='stage' (and an aero model), or the plain model "
-                             f"(models/aerobat.xml) for aero_update={cfg.aero_update!r}")
-        if not carries and cfg.aero is not None and cfg.aero_update == "stage":
-            raise ValueError(f"aero_update='stage' runs the air in the aerobat.strip_aero plugin, but model {k} "
-                             "does not carry it: pass models/aerobat_aero.xml, no model, or aero_update='step'")
-    if cfg.aero is not None and cfg.aero_update == "stage":
-        native.require()
-        return True
-    return False
-
-
-def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-steady",
+def simulate_batch(gaits, duration: float = 2.0, *, constraint: str = "exact", aero: str | None = "quasi-steady",
                    wind=tuple(PAPER.wind), timestep: float | None = None, integrator: str | None = None,
-                   initial=None, n_strips: int | None = None, bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ,
-                   model: mujoco.MjModel | None = None, models: Sequence[mujoco.MjModel] | None = None,
-                   nthread: int | None = None, returns: str = "trajectories", cost_fn: CostFn | None = None,
-                   cost_weights=DEFAULT_COST_WEIGHTS, aero_kernel: str = "numba",
-                   failed_cost: float = math.nan, persistent: bool = True,
-                   progress: bool | Callable[[float], None] = False,
-                   allow_unvalidated_timestep: bool = False, constraint: str = "pd",
-                   aero_update: str = "step", backend: str | None = None) -> BatchResult:
-    """Simulate one Aerobat per gait in PD mode, all at once, and return a :class:`BatchResult`.
+                   initial=None, n_strips: int | None = None, aero_update: str = "stage",
+                   bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ, model: mujoco.MjModel | None = None,
+                   models: Sequence[mujoco.MjModel] | None = None, nthread: int | None = None,
+                   returns: str = "trajectories", cost_fn: CostFn | None = None,
+                   cost_weights=DEFAULT_COST_WEIGHTS, failed_cost: float = math.nan,
+                   progress: bool | Callable[[float], None] = False, allow_unvalidated_timestep: bool = False,
+                   aero_backend: str | None = None, backend: str | None = None) -> BatchResult:
+    """Simulate one Aerobat per gait, all at once, and return a :class:`BatchResult`.
 
-    Each member equals ``simulate(gait, duration, constraint="pd",
-    aero_update="step", aero=…, wind=…, timestep=…, integrator=…, initial=…,
-    n_strips=…, bandwidth_hz=…, model=…)`` (see the module docstring).
+    Each member equals ``simulate(gait, duration, ...)`` with the same settings; the arguments
+    shared with :func:`aerobat_mj.simulate` have its defaults and meanings.
 
     Args:
         gaits: a non-empty list of gaits, ``gait(t) -> (θ, θ̇, θ̈)`` (paper
-            order, rad); None entries mean the paper's gait.  All
-            FlappingGait/PerchingGait members are evaluated vectorised.
+            order, rad); None entries mean the paper's gait.
         duration: simulated time, s: one for all members, or (nsim,), one each
             (a member stops after its own duration).
+        constraint: ``"exact"`` (default, the Lagrange multiplier) or ``"pd"`` (servos).
         aero: ``"quasi-steady"`` (default), ``"paper"`` or None (no air).
         wind: air velocity, world frame, m/s: (3,) for all members or (nsim, 3).
-        timestep: s (default :data:`aerobat_mj.sim.DEFAULT_PD_TIMESTEP`, 0.1 ms).
-        integrator: default ``"implicitfast"`` (``"RK4"`` is unstable with the
-            stiff servos; ``"euler"``, ``"implicit"``).
+        timestep, integrator, n_strips, aero_update, bandwidth_hz, allow_unvalidated_timestep,
+            aero_backend, backend: as in :func:`aerobat_mj.simulate`.
         initial: ``"momentum"`` (default), ``"rest"``, ``{"qpos", "qvel"}``, or
-            a list of those, one per member (see :func:`aerobat_mj.sim.initial_state`).
-        n_strips: aero strips per wing (default :data:`aerobat_mj.aero.DEFAULT_N_STRIPS`).
-        bandwidth_hz: PD servo bandwidth, Hz.
+            a list of those, one per member (see :func:`aerobat_mj.engine.initial_state`).
         model: one Aerobat ``MjModel`` for all members (default: the bundled
             one; copied, never modified).
         models: one ``MjModel`` per member instead (e.g. perturbed masses); all
-            must share one structure.  Each gets its own servo gains.
-        nthread: batch threads (default min(nsim, CPUs); 0: all CPUs).
-        returns: ``"trajectories"`` (a :class:`Trajectory` per member, ≈0.7 kB
-            per sample and member) or ``"costs"`` (the gait costs only; nothing
-            per sample is stored).
+            must share one structure.  The bundled robot with other body masses and
+            inertias (:data:`aerobat_mj.engine.INERTIAL_FIELDS`) runs natively, each
+            member with its own model (and, in PD mode, its own servo gains).
+        nthread: threads (default min(nsim, CPUs); 0: the calling thread only).
+        returns: ``"trajectories"`` (a :class:`Trajectory` per member) or
+            ``"costs"`` (the gait costs only; nothing per sample is kept natively).
         cost_fn: optional ``cost_fn(time, qpos, qvel, angmom) -> (nsim,)``,
-            called at every sample (t = 0 included) with the members' time (s),
-            qpos, qvel and Π (kg·m²/s, world frame), read-only; its values are
-            summed per member into ``BatchResult.user_costs`` (e.g.
-            :func:`roll_rate_cost`).
+            called with all members' time (s), qpos, qvel and Π (kg·m²/s, world
+            frame) and summed over samples 1 … steps into ``BatchResult.user_costs``
+            (e.g. :func:`roll_rate_cost`).
         cost_weights: the diagonal Q of the gait cost.
-        aero_kernel: ``"numba"`` (default: the compiled kernel of ``simulate()``,
-            looped over the members; bit-identical to it, and ~2× faster) or
-            ``"numpy"`` (the vectorised reference kernel).
         failed_cost: the cost reported for failed members.
-        persistent: keep one MjData per member (≈0.2 MB each), which lets each
-            step continue from the previous call's position/velocity stages.
         progress: True for a tqdm bar, or a callable given the simulated time (s)
-            after each chunk of steps (:data:`aerobat_mj.engine.CHUNK_BYTES`) on the
-            native engine, after each step on the Python loop.
-        allow_unvalidated_timestep: run a step beyond
-            :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP` (PD mode) with a
-            ``UserWarning`` instead of refusing it.
-        constraint: ``"pd"`` (default: the servos) or ``"exact"`` (the native
-            constraint for every member; see :func:`aerobat_mj.engine.run_native`).
-        aero_update: PD mode's air.  ``"step"`` (default, the results every
-            existing study used): the kernel's wrench from the state at the start
-            of each step, written to ``xfrc_applied`` and held over the step (a
-            zero-order hold; each member equals ``simulate(constraint="pd",
-            aero_update="step")``).  ``"stage"``: the native aero plugin inside the
-            model evaluates the air at every integrator stage, with each member's
-            wind as plugin state (each member equals ``simulate(constraint="pd")``
-            on the plugin); ``model``/``models`` must then carry the plugin
-            (models/aerobat_aero.xml) or be omitted.  The two differ by the hold's
-            first-order error, so they are never silently swapped.  With one
-            stage per step (implicitfast, implicit) the two are the same physics.
-        backend: ``"native"``, ``"python"`` or None (native wherever it can
-            serve the batch).  Native PD mode is the gait plugin's servo law
-            (:func:`aerobat_mj.engine.native_servo_model`) stepped by the same
-            ``mujoco.rollout`` engine as the exact constraint: the gait, the
-            servo command (the gait at mid-step, as in the Python loop) and the
-            air all inside MuJoCo, and the divergence guard on every member.  It
-            serves the bundled model (no ``model``/``models``), expressible gaits
-            (FlappingGait, PerchingGait, ClosedLoopTarget) and the integrators of
-            :data:`aerobat_mj.engine.NATIVE_PD_INTEGRATORS`; ``aero_kernel`` and
-            ``persistent`` do not apply to it.  Everything else, or
-            ``backend="python"``, runs the Python PD loop
-            (:func:`aerobat_mj.engine.run_pd`, servo commands from numpy every
-            step), which agrees with the native one to round-off
-            (tests/test_engine.py).
+            after each chunk of steps (native) or each member (reference loop).
 
     Returns:
         A :class:`BatchResult`; failed members are listed in ``result.failed``
@@ -388,8 +256,8 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
     Raises:
         ValueError: a bad argument (the message names it), including a
             timestep beyond the validated one.
-        aerobat_mj.aero.CallbackBusyError: a Python MuJoCo control callback is
-            installed (``mujoco.batch`` refuses them); raised before any set-up.
+        aerobat_mj.aero.CallbackBusyError: a Python MuJoCo control callback is installed;
+            raised before any set-up.
     """
     _aero.ensure_callback_free(batch=True)
     gl = _check_gaits(gaits)
@@ -397,126 +265,108 @@ def simulate_batch(gaits, duration: float = 2.0, *, aero: str | None = "quasi-st
     winds = _check_wind(wind, nsim)
     durations = _check_durations(duration, nsim)
     Q = _check_outputs(returns, cost_fn, cost_weights, progress)
-    if constraint == "exact":
-        return _simulate_batch_exact(gl, durations, winds, aero=aero, timestep=timestep, integrator=integrator,
-                                     initial=initial, n_strips=n_strips, model=model, models=models,
-                                     nthread=nthread, returns=returns, cost_fn=cost_fn, Q=Q,
-                                     failed_cost=failed_cost, progress=progress,
-                                     allow_unvalidated_timestep=allow_unvalidated_timestep)
-    if constraint != "pd":
-        raise ValueError(f"constraint must be 'pd' or 'exact', got {constraint!r}")
-    if backend not in (None, "native", "python"):
-        raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
-    cfg = SimConfig.make(float(durations.max()), "pd", aero, winds[0], timestep, integrator, n_strips,
-                         aero_update, bandwidth_hz, allow_unvalidated_timestep)
-    if _native_pd_possible(backend, gl, cfg, model, models):
-        return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread,
-                                      returns=returns, cost_fn=cost_fn, Q=Q, failed_cost=failed_cost,
-                                      progress=progress)
-    if aero_kernel not in AERO_KERNELS:
-        raise ValueError(f"aero_kernel must be one of {AERO_KERNELS}, got {aero_kernel!r}")
     mlist = _check_models(model, models, nsim)
-    plugin_air = _check_air(mlist, cfg)
     inits = _check_initial(initial, nsim)
     nth = _nthread(nthread, nsim)
-
-    return run_pd(cfg, gl, durations, winds, mlist, inits, nthread=nth, returns=returns, cost_fn=cost_fn,
-                  cost_weights=Q, aero_kernel=aero_kernel, failed_cost=failed_cost, persistent=persistent,
-                  progress=progress, plugin_air=plugin_air)
-
-
-# ----------------------------------------------------------------------------
-# The native engine's batches
-# ----------------------------------------------------------------------------
-
-def _native_pd_possible(backend: str | None, gl: list, cfg: SimConfig, model, models) -> bool:
-    """Whether a PD batch runs natively (the servo law); ``backend="native"`` refuses what it cannot serve."""
-    if backend == "python":
-        return False
-    why = None
-    if model is not None or models is not None:
-        why = "per-member or given models (model=, models=) run on the Python PD loop"
-    elif cfg.integrator not in NATIVE_PD_INTEGRATORS:
-        why = f"integrator {cfg.integrator!r} runs on the Python PD loop (native: {NATIVE_PD_INTEGRATORS})"
-    elif any(gait_state(g) is None for g in gl):
-        why = "a gait that is not a FlappingGait, PerchingGait or ClosedLoopTarget runs on the Python PD loop"
-    elif not native.available():
-        if backend == "native":
-            native.require()
-        return False
-    if why is not None:
-        if backend == "native":
-            raise ValueError(f"backend='native': {why}; pass backend='python' or None")
-        return False
-    return True
-
-
-def _simulate_batch_exact(gl, durations, winds, *, aero, timestep, integrator, initial, n_strips, model, models,
-                          nthread, returns, cost_fn, Q, failed_cost, progress,
-                          allow_unvalidated_timestep) -> BatchResult:
-    """The exact constraint for every member, natively: :func:`aerobat_mj.engine.run_native`, the
-    function ``simulate(gait, constraint="exact")`` runs as a batch of one, so each member equals
-    its single run bit for bit by construction."""
-    if model is not None or models is not None:
-        raise ValueError("constraint='exact' in the batch runs the bundled model (its plugins carry the "
-                         "physics); per-member models are for constraint='pd'")
-    bad = [k for k, g in enumerate(gl) if gait_state(g) is None]
-    if bad:
-        raise ValueError(f"constraint='exact': members {bad[:5]} are not FlappingGait, PerchingGait or "
-                         "ClosedLoopTarget gaits, which the native constraint cannot express; use simulate() "
-                         "with backend='python' for them")
-    cfg = SimConfig.make(float(durations.max()), "exact", aero, winds[0], timestep, integrator, n_strips,
-                         "stage", DEFAULT_BANDWIDTH_HZ, allow_unvalidated_timestep)
-    return _simulate_batch_native(gl, durations, winds, cfg, initial=initial, nthread=nthread, returns=returns,
-                                  cost_fn=cost_fn, Q=Q, failed_cost=failed_cost, progress=progress)
-
-
-def _simulate_batch_native(gl, durations, winds, cfg: SimConfig, *, initial, nthread, returns, cost_fn,
-                           Q: np.ndarray, failed_cost, progress) -> BatchResult:
-    """Every member on the native engine (:func:`aerobat_mj.engine.run_native`, exact or PD by
-    ``cfg.constraint``), the function ``simulate()`` runs as a batch of one."""
-    nsim = len(gl)
-    inits = _check_initial(initial, nsim)
-    nth = _nthread(nthread, nsim)
-    n_steps = int(np.rint(durations / cfg.timestep).astype(int).max())
-    bar = tqdm(total=n_steps, unit="step", desc=f"{cfg.constraint} batch of {nsim}") if progress is True else None
-    if bar is not None:
-        report = lambda done, k: bar.update(k)  # noqa: E731
-    elif callable(progress):
-        report = lambda done, k: progress(done * cfg.timestep)  # noqa: E731
-    else:
-        report = None
-    try:
-        run = run_native(cfg, gl, durations, winds, inits, nthread=nth, keep=returns == "trajectories",
-                         cost_weights=Q, cost_fn=cost_fn, progress=report, hint=divergence_hint(cfg))
-    finally:
-        if bar is not None:
-            bar.close()
-    costs, user = run.costs, run.user
-    failed = {j: f.time for j, f in sorted(run.failures.items())}
-    messages = {j: f.message for j, f in sorted(run.failures.items())}
+    cfg = SimConfig.make(float(durations.max()), constraint, aero, winds[0], timestep, integrator, n_strips,
+                         aero_update, bandwidth_hz, allow_unvalidated_timestep)
+    plan = plan_run(cfg, gl, backend=backend, aero_backend=aero_backend, models=mlist)
+    run = _run_native if plan.native else _run_reference
+    wall0 = time.perf_counter()
+    res = run(cfg, plan, gl, durations, winds, inits, mlist, nth, returns=returns, cost_fn=cost_fn, Q=Q,
+              progress=progress)
+    costs, user, failed, messages, trajs = res
     for j in failed:
         costs[j] = failed_cost
         if user is not None:
             user[j] = failed_cost
-    meta = {"constraint": cfg.constraint, "backend": "native", "aero": cfg.aero, "timestep": cfg.timestep,
-            "integrator": cfg.integrator, "n_strips": cfg.n_strips, "nthread": nth, "nsim": nsim,
-            "timestep_validated": cfg.timestep_validated, "mujoco": mujoco.__version__}
-    if cfg.constraint == "pd":
-        meta.update(aero_update=cfg.aero_update, bandwidth_hz=cfg.bandwidth_hz,
-                    aero_backend="plugin" if cfg.aero else "none")
+    meta = meta_record(cfg, plan, wall0, nthread=nth, nsim=nsim)
+    if not np.all(durations == durations[0]):
+        meta["duration"] = durations.tolist()
+    meta.pop("wall_time_s")
+    wall = time.perf_counter() - wall0
+    return BatchResult(returns=returns, trajectories=trajs, costs=costs, user_costs=user, failed=failed,
+                       messages=messages, n_steps=int(np.rint(durations / cfg.timestep).astype(int).max()),
+                       wall_time_s=wall, meta=meta | {"wall_time_s": wall})
+
+
+def _bar(progress, total: int, desc: str, unit: str):
+    """(tqdm bar or None, report(done, k) or None) of a ``progress`` argument."""
+    if progress is True:
+        bar = tqdm(total=total, unit=unit, desc=desc)
+        return bar, (lambda done, k: bar.update(k))
+    return None, None
+
+
+def _run_native(cfg, plan, gl, durations, winds, inits, mlist, nth, *, returns, cost_fn, Q, progress):
+    """Every member on the native engine, the function ``simulate()`` runs as a batch of one."""
+    nsim = len(gl)
+    n_steps = int(np.rint(durations / cfg.timestep).astype(int).max())
+    bar, report = _bar(progress, n_steps, f"{cfg.constraint} batch of {nsim}", "step")
+    if bar is None and callable(progress):
+        report = lambda done, k: progress(done * cfg.timestep)  # noqa: E731
+    try:
+        run = run_native(cfg, gl, durations, winds, inits, plan=plan, models=mlist, nthread=nth,
+                         keep=returns == "trajectories", cost_weights=Q, cost_fn=cost_fn, progress=report,
+                         hint=divergence_hint(cfg))
+    finally:
+        if bar is not None:
+            bar.close()
+    failed = {j: f.time for j, f in sorted(run.failures.items())}
+    messages = {j: f.message for j, f in sorted(run.failures.items())}
     trajs = None
     if returns == "trajectories":
         trajs = [run.trajectory(j, nthread=nth, nsim=nsim, member=j) for j in range(nsim)]
-    return BatchResult(returns=returns, trajectories=trajs, costs=costs, user_costs=user, failed=failed,
-                       messages=messages, n_steps=n_steps, wall_time_s=time.perf_counter() - run.wall0, meta=meta)
+    return run.costs, run.user, failed, messages, trajs
 
 
-def __getattr__(name: str):
-    """``BatchEvaluator`` moved to :mod:`aerobat_mj.optimize` (a study uses the engine, not the other
-    way round); ``from aerobat_mj.batch import BatchEvaluator`` keeps working through this re-export."""
-    if name == "BatchEvaluator":
-        from . import optimize  # the one upward reference: resolved on use, after both modules exist
+def _run_reference(cfg, plan, gl, durations, winds, inits, mlist, nth, *, returns, cost_fn, Q, progress):
+    """Every member on the reference loop, one after the other, then the costs over its samples."""
+    nsim = len(gl)
+    bar, _ = _bar(progress, nsim, f"{cfg.constraint} batch of {nsim} (reference loop)", "member")
+    trajs, failed, messages = [], {}, {}
+    try:
+        for k, g in enumerate(gl):
+            tr, failure = run_reference(cfg, plan, g, initial=inits[k], model=mlist[k], wind=winds[k],
+                                        duration=float(durations[k]), stop_on_failure=False, nthread=nth,
+                                        nsim=nsim, member=k)
+            trajs.append(tr)
+            if failure is not None:
+                failed[k], messages[k] = failure.time, failure.message
+            if bar is not None:
+                bar.update(1)
+            elif callable(progress):
+                progress(float(tr.time[-1]))
+    finally:
+        if bar is not None:
+            bar.close()
+    steps = np.rint(durations / cfg.timestep).astype(int)
+    costs = np.array([float(np.sum(_z2(tr, Q)[1:steps[k] + 1])) for k, tr in enumerate(trajs)])
+    user = None if cost_fn is None else _user_costs(cost_fn, trajs, steps, failed)
+    return costs, user, failed, messages, trajs if returns == "trajectories" else None
 
-        return optimize.BatchEvaluator
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+def _z2(tr, Q: np.ndarray) -> np.ndarray:
+    """Per sample zᵀQz, z = [Π (kg·m²/s); the torso's vertical velocity v_z (m/s)]."""
+    z = np.concatenate([tr.angular_momentum, tr.qvel[:, 2:3]], axis=1)
+    return (z * z * Q).sum(axis=1)
+
+
+def _user_costs(cost_fn, trajs: list, steps: np.ndarray, failed: dict) -> np.ndarray:
+    """Σ over samples 1 … steps of ``cost_fn`` called with every member's sample i at once (members
+    that ended or failed hold their last sample, masked out)."""
+    nsim = len(trajs)
+    user = np.zeros(nsim)
+    live = np.array([k not in failed for k in range(nsim)])
+    for i in range(1, int(steps.max()) + 1):
+        idx = [min(i, len(tr) - 1) for tr in trajs]
+        use = live & (i <= steps)
+        if not use.any():
+            continue
+        val = np.asarray(cost_fn(np.array([tr.time[j] for tr, j in zip(trajs, idx, strict=True)]),
+                                 np.array([tr.qpos[j] for tr, j in zip(trajs, idx, strict=True)]),
+                                 np.array([tr.qvel[j] for tr, j in zip(trajs, idx, strict=True)]),
+                                 np.array([tr.angular_momentum[j] for tr, j in zip(trajs, idx, strict=True)])),
+                         dtype=float)
+        user += np.where(use, val, 0.0)
+    return user

@@ -31,6 +31,7 @@ import copy
 
 import mujoco
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from .gait import ClosedLoopTarget, plugin_fields
 from .model import AerobatIndex
@@ -48,6 +49,7 @@ __all__ = [
     "GAIT_STATE_SIZE",
     "gait_state",
     "lagrange_multiplier",
+    "schur_multiplier",
     "inert_actuators",
 ]
 
@@ -145,64 +147,17 @@ def lagrange_multiplier(M: np.ndarray, f: np.ndarray, theta_ddot_c: np.ndarray, 
     return np.linalg.solve(A, theta_ddot_c - (Minv @ f)[dof])
 
 
-def _make_lambda_kernel():
-    import numba
-
-    @numba.njit(cache=True)
-    def kernel(M, f, thdd, bdof, jdof, lam):  # pragma: no cover - compiled
-        """λ = S·θ̈_c − f_j + M_jb·M_bb⁻¹·f_b (the Schur form of eq. lagrangian_multiplier)."""
-        nb = bdof.shape[0]
-        nj = jdof.shape[0]
-        # rhs_b = f_b − M_bj θ̈_c
-        L = np.empty((nb, nb))
-        y = np.empty(nb)
-        for i in range(nb):
-            acc = f[bdof[i]]
-            for k in range(nj):
-                acc -= M[bdof[i], jdof[k]] * thdd[k]
-            y[i] = acc
-            for j in range(nb):
-                L[i, j] = M[bdof[i], bdof[j]]
-        # Cholesky of M_bb, in place (lower)
-        for j in range(nb):
-            s = L[j, j]
-            for k in range(j):
-                s -= L[j, k] * L[j, k]
-            L[j, j] = np.sqrt(s)
-            for i in range(j + 1, nb):
-                s = L[i, j]
-                for k in range(j):
-                    s -= L[i, k] * L[j, k]
-                L[i, j] = s / L[j, j]
-        for i in range(nb):  # forward
-            s = y[i]
-            for k in range(i):
-                s -= L[i, k] * y[k]
-            y[i] = s / L[i, i]
-        for i in range(nb - 1, -1, -1):  # backward: y ← q̈_b
-            s = y[i]
-            for k in range(i + 1, nb):
-                s -= L[k, i] * y[k]
-            y[i] = s / L[i, i]
-        for r in range(nj):
-            acc = -f[jdof[r]]
-            for k in range(nb):
-                acc += M[jdof[r], bdof[k]] * y[k]
-            for k in range(nj):
-                acc += M[jdof[r], jdof[k]] * thdd[k]
-            lam[r] = acc
-
-    return kernel
-
-
-_LAMBDA_KERNEL = None
-
-
-def _lambda_kernel():
-    global _LAMBDA_KERNEL
-    if _LAMBDA_KERNEL is None:
-        _LAMBDA_KERNEL = _make_lambda_kernel()
-    return _LAMBDA_KERNEL
+def schur_multiplier(M: np.ndarray, f: np.ndarray, theta_ddot_c: np.ndarray, bdof: np.ndarray,
+                     jdof: np.ndarray) -> np.ndarray:
+    """λ = M_jb·q̈_b + M_jj·θ̈_c − f_j with M_bb·q̈_b = f_b − M_bj·θ̈_c (the Schur form of eq.
+    ``lagrangian_multiplier``, equal to :func:`lagrange_multiplier` up to round-off): one 6×6
+    Cholesky solve on the free joint's block of the dense M (nv × nv), f = u − h (nv,), θ̈_c (8,)
+    rad/s², ``bdof`` the free joint's six dofs and ``jdof`` the eight hinge dofs (paper order).
+    The native plugin ``aerobat.gait_constraint`` solves the same system."""
+    Mbb = M[np.ix_(bdof, bdof)]
+    y = f[bdof] - M[np.ix_(bdof, jdof)] @ theta_ddot_c
+    qb = cho_solve(cho_factor(Mbb, lower=True), y)
+    return M[np.ix_(jdof, bdof)] @ qb + M[np.ix_(jdof, jdof)] @ theta_ddot_c - f[jdof]
 
 
 class ExactConstraint:
@@ -213,9 +168,9 @@ class ExactConstraint:
     solves eq. ``lagrangian_multiplier`` for λ, and writes λ into
     ``qfrc_applied`` at the hinge dofs.  It evaluates λ in the equivalent
     Schur-complement form λ = S·θ̈_c − f_j + M_jb·M_bb⁻¹·f_b
-    (S = M_jj − M_jb·M_bb⁻¹·M_bj = (J_c M⁻¹ J_cᵀ)⁻¹), with a compiled 6×6
-    Cholesky solve; :func:`lagrange_multiplier` is the paper's form, and the
-    tests check that the two agree.  The model's
+    (S = M_jj − M_jb·M_bb⁻¹·M_bj = (J_c M⁻¹ J_cᵀ)⁻¹), with one 6×6
+    Cholesky solve (:func:`schur_multiplier`); :func:`lagrange_multiplier` is
+    the paper's form, and the tests check that the two agree.  The model's
     actuators must be inert and its hinges undamped (see :func:`inert_actuators`).
 
     Args:
@@ -239,8 +194,6 @@ class ExactConstraint:
         self._M = np.zeros((nv, nv))
         self._bdof = np.array([i for i in range(nv) if i not in set(self.dof.tolist())], dtype=np.int64)
         self._jdof = self.dof.astype(np.int64)
-        self._kernel = _lambda_kernel()
-        # the compiled λ kernel indexes M and f by these dof ids with no bounds check
         if not (np.all((self.dof >= 0) & (self.dof < nv)) and np.all((self.qadr >= 0) & (self.qadr < model.nq))
                 and self._bdof.size == nv - self.dof.size == 6):
             raise ValueError(f"model (nq = {model.nq}, nv = {nv}) does not have the Aerobat's free joint and "
@@ -285,8 +238,7 @@ class ExactConstraint:
             thdd = self.target(t)[2]
         f = self.generalized_force(model, data)
         mujoco.mj_fullM(model, data, self._M)
-        lam = np.empty(8)
-        self._kernel(self._M, f, np.ascontiguousarray(thdd, dtype=float), self._bdof, self._jdof, lam)
+        lam = schur_multiplier(self._M, f, np.asarray(thdd, dtype=float), self._bdof, self._jdof)
         qa = data.qfrc_applied
         qa[:] = 0.0
         qa[self.dof] = lam

@@ -36,7 +36,6 @@ __all__ = [
     "flapping_of",
     "smoothstep",
     "RollTarget",
-    "GaitPopulation",
     "RollTargets",
     "JOINT_ORDER",
 ]
@@ -568,54 +567,6 @@ class RollTarget:
         """Mask of the samples inside [t0, t0 + 2T] (the cost window of eq. ``optimizer_2``)."""
         tt = _time(t)
         return (tt >= self.t0) & (tt <= self.t0 + 2.0 * self.T)
-
-
-class GaitPopulation:
-    """n :class:`FlappingGait` / :class:`PerchingGait` evaluated together, each at its own time.
-
-    ``population(t)`` with t (n,) s gives (θ, θ̇, θ̈), each (n, 8), paper order, computed by the same
-    functions and operations as each gait's own ``gait(float(t))`` (so bit-identical to it), on the
-    gaits' stacked parameters.  Plain flapping members of a population with perching members carry a
-    zero offset.
-
-    Args:
-        gaits: FlappingGait or PerchingGait instances (anything else raises ValueError).
-    """
-
-    def __init__(self, gaits) -> None:
-        gl = list(gaits)
-        bad = [k for k, g in enumerate(gl) if not isinstance(g, (FlappingGait, PerchingGait))]
-        if not gl or bad:
-            raise ValueError(f"GaitPopulation needs FlappingGait or PerchingGait members; members {bad[:5]} "
-                             "are not (evaluate other gaits one by one)")
-        self.n = len(gl)
-        base = [g.base if isinstance(g, PerchingGait) else g for g in gl]
-        self.omega = np.array([[b.omega] for b in base])
-        self._phase8 = np.array([b._phase8 for b in base])
-        self._amp8 = np.array([b._amp8 for b in base])
-        self._mean8 = np.array([b._mean8 for b in base])
-        self._amp8w = np.array([b._amp8w for b in base])
-        self._amp8ww = np.array([b._amp8ww for b in base])
-        offs = [g.offset if isinstance(g, PerchingGait) else None for g in gl]
-        self.perching = any(o is not None for o in offs)
-        if self.perching:
-            self._t0 = np.array([[o.t0 if o is not None else 0.0] for o in offs])
-            self._T = np.array([[o.T if o is not None else 1.0] for o in offs])
-            self._d8 = np.array([o.d8 if o is not None else np.zeros(8) for o in offs])
-
-    def __len__(self) -> int:
-        return self.n
-
-    def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(θ, θ̇, θ̈) at per-member times t ((n,) or a scalar, s), each (n, 8): rad, rad/s, rad/s²."""
-        tc = np.broadcast_to(np.asarray(t, dtype=float), (self.n,))[:, None]
-        th, thd, thdd = _flapping(self.omega, self._phase8, self._amp8, self._mean8, self._amp8w, self._amp8ww, tc)
-        if self.perching:
-            s, sd = _triangle(tc, self._t0, self._T)
-            th = th + s * self._d8
-            thd = thd + sd * self._d8
-            thdd = thdd + np.zeros_like(thdd)
-        return th, thd, thdd
 
 
 class RollTargets:

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from . import __version__, native
 from ._atomic import atomic_output, create_new, json_default, write_all
-from .batch import AERO_KERNELS, OPTIM_TIMESTEP, BatchResult, roll_rate_cost, simulate_batch
+from .batch import OPTIM_TIMESTEP, BatchResult, roll_rate_cost, simulate_batch
 from .gait import ClosedLoopTarget, FlappingGait, PerchingGait, PerchingOffset, RollTarget
 from .params import (
     CLOSED_LOOP_KD,
@@ -497,20 +497,17 @@ class BatchEvaluator:
         nthread: batch threads (default: CPUs).
         timestep: s; default ``problem.timestep`` if set, else :data:`OPTIM_TIMESTEP` (PD) or
             :data:`aerobat_mj.sim.DEFAULT_TIMESTEP` (exact).
-        aero_kernel: "numba" (default: faster, and bit-identical to ``simulate``) or "numpy" (PD only).
         constraint: "exact", "pd", or None (exact if the problem's is and the plugins are built).
         backend: :func:`simulate_batch`'s ``backend``: None (native wherever it serves the batch:
             PD mode then runs the gait plugin's servo law), "native" or "python" (the Python PD loop).
     """
 
     def __init__(self, problem, *, nthread: int | None = None, timestep: float | None = None,
-                 aero_kernel: str = "numba", constraint: str | None = None, backend: str | None = None) -> None:
+                 constraint: str | None = None, backend: str | None = None) -> None:
         kind = getattr(problem, "kind", None)
         if kind not in ("gait", "perch"):
             raise ValueError(f"BatchEvaluator needs a GaitProblem or PerchProblem (kind 'gait'/'perch'), "
                              f"got {type(problem).__name__}")
-        if aero_kernel not in AERO_KERNELS:
-            raise ValueError(f"aero_kernel must be one of {AERO_KERNELS}, got {aero_kernel!r}")
         self.problem = problem
         self.nthread = nthread
         if constraint is None:
@@ -521,7 +518,6 @@ class BatchEvaluator:
         ts = timestep if timestep is not None else getattr(problem, "timestep", None)
         dflt = DEFAULT_TIMESTEP if constraint == "exact" else OPTIM_TIMESTEP
         self.timestep = float(ts) if ts is not None else dflt
-        self.aero_kernel = aero_kernel
         if backend not in (None, "native", "python"):
             raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
         self.backend = backend
@@ -535,7 +531,7 @@ class BatchEvaluator:
         gaits = [p.gait(x) for x in pts]
         common = {"aero": p.aero, "wind": p.wind, "timestep": self.timestep, "initial": p.initial,
                   "n_strips": p.n_strips, "nthread": self.nthread, "returns": "costs",
-                  "aero_kernel": self.aero_kernel, "constraint": self.constraint, "backend": self.backend}
+                  "constraint": self.constraint, "backend": self.backend}
         if p.kind == "gait":
             res = simulate_batch(gaits, p.duration, cost_weights=p.Q, **common)
             costs = res.costs.copy()

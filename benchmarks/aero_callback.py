@@ -3,7 +3,8 @@
     python benchmarks/aero_callback.py [--repeats 7]
 
 All timings are measured in this run on this machine; medians over repeats.
-Target (issue 3): the callback path costs at most 3× the bare RK4 step.
+The callback is the readable numpy reference of the native plugin (benchmarks/plugin.py times the
+plugin itself).
 """
 
 from __future__ import annotations
@@ -41,9 +42,7 @@ def main() -> None:
     m.opt.timestep = 2e-4
     qpos, qvel = initial_state(m, FlappingGait.paper())
     rows = []
-    for label, hook in (("bare RK4 step", None),
-                        ("aero callback (numba kernel)", aero.AeroForce(m)),
-                        ("aero callback (numpy kernel)", aero.AeroForce(m, fast=False))):
+    for label, hook in (("bare RK4 step", None), ("aero callback (numpy reference)", aero.AeroForce(m))):
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:] = qpos, qvel
         if hook is None:
@@ -59,8 +58,6 @@ def main() -> None:
     print(f"{'path':32s} {'µs/step':>9s} {'s per sim-s':>12s} {'ratio':>7s}")
     for label, dt in rows:
         print(f"{label:32s} {dt * 1e6:9.1f} {dt * steps_per_s:12.3f} {dt / base:7.2f}")
-    ratio = rows[1][1] / base
-    print(f"target ≤ 3.0×: {'met' if ratio <= 3.0 else 'NOT met'} ({ratio:.2f}×)")
 
 
 if __name__ == "__main__":

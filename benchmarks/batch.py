@@ -1,8 +1,8 @@
-"""Cost of batched PD rollouts (simulate_batch) against a bare mujoco.batch step, in one run.
+"""Cost of batched rollouts (simulate_batch, native engine) against a bare mujoco.batch step, in one run.
 
-The rows "numpy aero" and "numba aero" are the Python PD loop (``backend="python"``, whose air
-kernels they name); "native" is the default engine (the gait plugin's servo law and the aero
-plugin, one ``mujoco.rollout``).  "bare" steps the plain PD model without air.
+The rows "pd" and "exact" are the native engine in PD mode (the gait plugin's servo law, implicitfast
+0.1 ms) and with the exact constraint (RK4 0.2 ms), each against "bare": ``Batch.step`` of the same
+flight model (both plugins) with no recording and no checks.
 
     python benchmarks/batch.py --quick          # 2-3 minutes
     python benchmarks/batch.py                  # longer runs, more repeats, nsim up to 512
@@ -36,33 +36,34 @@ import mujoco.batch
 import numpy as np
 
 from aerobat_mj.batch import simulate_batch
-from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
+from aerobat_mj.engine import SimConfig, native_initial_states, native_variant
 from aerobat_mj.gait import FlappingGait
-from aerobat_mj.sim import SimConfig, initial_state, prepare_model, simulate
+from aerobat_mj.sim import simulate
 
 G = FlappingGait.paper()
 
 
-def _bare(m, q0, v0, nsim: int, nsteps: int, nthread: int, persistent: bool, stage: int) -> float:
-    """Seconds per member-step of Batch.step() alone."""
-    b = mujoco.batch.Batch(m, nsim, nthread, persistent=persistent)
-    b.qpos[:] = q0
-    b.qvel[:] = v0
+def _bare(m, x0, nsim: int, nsteps: int, nthread: int) -> float:
+    """Seconds per member-step of Batch.step() alone, from the full physics state x0."""
+    b = mujoco.batch.Batch(m, nsim, nthread)
+    d = mujoco.MjData(m)
+    mujoco.mj_setState(m, d, x0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    for name in ("qpos", "qvel", "plugin_state"):
+        b.bind(name)[:] = getattr(d, name)
     b.forward()
-    b.step(nstep=1, stage=stage)  # warm-up
+    b.step(nstep=1)  # warm-up
     t = time.perf_counter()
-    for _ in range(nsteps):
-        b.step(stage=stage)
+    b.step(nstep=nsteps)
     return (time.perf_counter() - t) / (nsteps * nsim)
 
 
 def _kw(kernel: str) -> dict:
-    """simulate_batch's arguments for a row: "native", or the Python PD loop with that air kernel."""
-    return {"backend": "native"} if kernel == "native" else {"backend": "python", "aero_kernel": kernel}
+    """simulate_batch's arguments for a row: the constraint ("pd" or "exact")."""
+    return {"constraint": kernel}
 
 
 def _batched(nsim: int, duration: float, nthread: int, kernel: str, returns: str = "costs"):
-    """(seconds per member-step of the stepping loop, total wall s of the call)."""
+    """(seconds per member-step of the call, total wall s of the call)."""
     t = time.perf_counter()
     r = simulate_batch([G] * nsim, duration, nthread=nthread, returns=returns, **_kw(kernel))
     total = time.perf_counter() - t
@@ -133,25 +134,22 @@ def main() -> None:
     repeats = args.repeats or (3 if args.quick else 5)
     duration = 0.1 if args.quick else 0.4
     sizes = (1, 16, 128) if args.quick else (1, 16, 128, 512)
-    cfg = SimConfig.make(duration, "pd", "quasi-steady", (-2.0, 0.0, 0.0), None, None, None, "step",
-                         DEFAULT_BANDWIDTH_HZ)
-    m, *_ = prepare_model(None, cfg)
-    q0, v0 = initial_state(m, G)
-    nsteps = int(round(duration / cfg.timestep))
-    print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} CPUs, nthread = {nthread}, "
-          f"{nsteps} steps of {cfg.timestep * 1e3:g} ms per run, {repeats} repeats (medians)")
-
-    simulate_batch([G], 0.002, **_kw("numba"))  # compile the numba loop once, outside the timings
-    simulate_batch([G], 0.002, **_kw("native"))  # compile the servo-law model once
-    none, vel = int(mujoco.mjtStage.mjSTAGE_NONE), int(mujoco.mjtStage.mjSTAGE_VEL)
-    configs = {
-        "bare Batch.step": lambda n: _bare(m, q0, v0, n, nsteps, nthread, False, none),
-        "bare Batch.step(persistent, stage=VEL)": lambda n: _bare(m, q0, v0, n, nsteps, nthread, True, vel),
-        "simulate_batch numpy aero": lambda n: _batched(n, duration, nthread, "numpy")[0],
-        "simulate_batch numba aero": lambda n: _batched(n, duration, nthread, "numba")[0],
-        "simulate_batch native": lambda n: _batched(n, duration, nthread, "native")[0],
-    }
-    print("\nper-member-step cost, µs (ratio to bare Batch.step)")
+    models, x0s, steps = {}, {}, {}
+    for kernel in ("pd", "exact"):
+        cfg = SimConfig.make(duration, kernel)
+        m = models[kernel] = native_variant(cfg)
+        x0s[kernel] = native_initial_states([m], [G], np.array([cfg.wind]), [None], aero=True)[0]
+        steps[kernel] = cfg.n_steps
+    print(f"MuJoCo {mujoco.__version__}, {os.cpu_count()} CPUs, nthread = {nthread}, {duration:g} s per run "
+          f"(pd: {steps['pd']} steps, exact: {steps['exact']}), {repeats} repeats (medians)")
+    for kernel in ("pd", "exact"):
+        simulate_batch([G], 0.002, **_kw(kernel))  # compile the variants once, outside the timings
+    configs = {}
+    for kernel in ("pd", "exact"):
+        configs[f"bare Batch.step ({kernel} model)"] = \
+            lambda n, k=kernel: _bare(models[k], x0s[k], n, steps[k], nthread)
+        configs[f"simulate_batch {kernel}"] = lambda n, k=kernel: _batched(n, duration, nthread, k)[0]
+    print("\nper-member-step cost, µs (ratio to the bare Batch.step of the same model)")
     print(f"{'':42s}" + "".join(f"{'nsim=' + str(n):>18s}" for n in sizes))
     table = {}
     for n in sizes:
@@ -161,9 +159,10 @@ def main() -> None:
                 samples[k].append(f(n))
         table[n] = {k: statistics.median(v) for k, v in samples.items()}
     for k in configs:
+        base = f"bare Batch.step ({'pd' if ' pd' in k or '(pd' in k else 'exact'} model)"
         cells = []
         for n in sizes:
-            us, ratio = table[n][k] * 1e6, table[n][k] / table[n]["bare Batch.step"]
+            us, ratio = table[n][k] * 1e6, table[n][k] / table[n][base]
             cells.append(f"{us:8.2f} ({ratio:4.2f}×)")
         print(f"{k:42s}" + "".join(f"{c:>18s}" for c in cells))
 
@@ -171,17 +170,15 @@ def main() -> None:
     walls = []
     for _ in range(repeats):
         t = time.perf_counter()
-        simulate(G, duration, constraint="pd", aero_update="step", backend="python")
+        simulate(G, duration, constraint="pd")
         walls.append(time.perf_counter() - t)
     single = duration / statistics.median(walls)
-    print(f"  simulate(constraint='pd', aero_update='step', backend='python'), one run: {single:8.2f}")
+    print(f"  simulate(constraint='pd'), one run: {single:8.2f}")
     for n in (1, 16, 128):
-        for kernel in ("numpy", "numba", "native"):
+        for kernel in ("pd", "exact"):
             walls = [_batched(n, duration, nthread, kernel)[1] for _ in range(repeats)]
             thr = n * duration / statistics.median(walls)
-            print(f"  simulate_batch nsim={n:<4d} {kernel:6s}: {thr:8.2f}  ({thr / single:5.1f}× simulate)")
-    walls = [_batched(16, duration, nthread, "numpy", "trajectories")[1] for _ in range(repeats)]
-    print(f"  simulate_batch nsim=16   numpy aero, returns='trajectories': {16 * duration / statistics.median(walls):8.2f}")
+            print(f"  simulate_batch nsim={n:<4d} {kernel:6s}: {thr:8.2f}  ({thr / single:5.1f}× simulate pd)")
 
     mem_dur = 0.5 if args.quick else 2.0
     print(f"\npeak memory of one {mem_dur:g}-s call, each in a fresh process (tracemalloc peak of Python/numpy;"
@@ -189,7 +186,7 @@ def main() -> None:
     cases = ((128, "costs"), (16, "trajectories")) if args.quick else \
         ((128, "costs"), (16, "trajectories"), (128, "trajectories"))
     for n, returns in cases:
-        for kernel in ("numba", "native"):
+        for kernel in ("pd", "exact"):
             r = _memory(n, mem_dur, nthread, returns, kernel)
             print(f"  {kernel:6s} nsim={n:<4d} returns={returns!r:15s}: {r['traced_mb']:8.1f} MB traced, "
                   f"peak RSS {r['rss_mb']:7.1f} MB (+{r['rss_mb'] - r['rss0_mb']:7.1f} MB)")
@@ -197,9 +194,9 @@ def main() -> None:
     if args.optim:
         print(f"\ngait-optimisation proxy: {args.n_eval} evaluations of 2 s, batches of {args.pop}")
         t = time.perf_counter()
-        simulate(G, 0.2, constraint="pd", aero_update="step", backend="python")
+        simulate(G, 0.2)
         serial = (time.perf_counter() - t) * 10 * args.n_eval
-        for kernel in ("numpy", "numba", "native"):
+        for kernel in ("pd", "exact"):
             wall, best = _optim_proxy(args.n_eval, args.pop, nthread, kernel)
             print(f"  simulate_batch ({kernel}): {wall:7.1f} s  ({args.n_eval / wall:5.2f} evaluations/s,"
                   f" best cost {best:.4f}); serial simulate() estimate {serial:7.1f} s "

@@ -12,7 +12,8 @@ noisy: read them as ±20 %).
   Target: ≤ 1.5× (it was 9.4× with the Python callbacks, shown as ``backend="python"``).
 * ``simulate_batch``, 16 members × 0.5 s, the whole call, against a bare ``Batch.step`` loop of the
   same model: exact (RK4 0.2 ms, target ≤ 1.5×) and PD (the gait plugin's servo law, implicitfast
-  0.1 ms, target ≤ 1.2×; the Python PD loop, ``backend="python"``, shown against the servo model).
+  0.1 ms, target ≤ 1.2×; the reference loop, ``backend="python"``, one member, shown against the
+  bundled servos' model).
 * thread scaling of the exact batch: nthread = 1 over nthread = 2 (target ≥ 1.7).
 """
 
@@ -28,7 +29,13 @@ from _common import ratio
 
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
-from aerobat_mj.engine import SimConfig, aero_base_model, native_exact_model, native_variant, prepare_model
+from aerobat_mj.engine import (
+    SimConfig,
+    aero_base_model,
+    native_exact_model,
+    native_variant,
+    reference_variant,
+)
 from aerobat_mj.gait import FlappingGait
 from aerobat_mj.sim import simulate
 
@@ -64,11 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rows = []
     flight = native_exact_model("quasi-steady", 16)
-    simulate(G, 0.01)  # warm caches (model compile, numba) outside the timings
+    simulate(G, 0.01)  # warm caches (model compile) outside the timings
     n2 = 10000
     rows.append(("simulate exact 2 s, native", "bare mj_step loop, same model",
                  *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, flight, n2), args.repeats)))
-    plain = prepare_model(None, SimConfig.make(2.0, "exact", None, (0, 0, 0), None, None, None, "stage",
+    plain = reference_variant(None, SimConfig.make(2.0, "exact", None, (0, 0, 0), None, None, None, "stage",
                                                DEFAULT_BANDWIDTH_HZ))[0]
     rows.append(("simulate exact 2 s, native", "bare mj_step loop, plain model",
                  *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, plain, n2), args.repeats)))
@@ -85,13 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     pd_cfg = SimConfig.make(dur, "pd", "quasi-steady", (-2, 0, 0), None, None, None, "step", DEFAULT_BANDWIDTH_HZ)
     servo = native_variant(pd_cfg)  # the flight model with the gait plugin's servo law, implicitfast 0.1 ms
     rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, same model",
-                 *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs")),
+                 *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="pd", nthread=2,
+                                                returns="costs")),
                          partial(_bare_batch, servo, nsim, int(dur / 1e-4), 2), args.repeats)))
-    pd_model = prepare_model(aero_base_model("quasi-steady", 16), pd_cfg)[0]
-    rows.append(("simulate_batch pd, backend=python", "bare Batch.step, PD model with air",
-                 *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, nthread=2, returns="costs",
-                                                backend="python")),
-                         partial(_bare_batch, pd_model, nsim, int(dur / 1e-4), 2), 1)))
+    pd_model = reference_variant(aero_base_model("quasi-steady", 16), pd_cfg)[0]
+    rows.append(("simulate pd 0.5 s, backend=python", "bare mj_step loop, PD model with air",
+                 *ratio(partial(_timed, partial(simulate, G, dur, constraint="pd", backend="python")),
+                         partial(_bare_loop, pd_model, int(dur / 1e-4)), 1)))
     print(f"{'what':<44} {'baseline':<32} {'s':>7} {'base s':>7} {'ratio':>6}")
     for what, base, ta, tb, r in rows:
         print(f"{what:<44} {base:<32} {ta:>7.3f} {tb:>7.3f} {r:>5.2f}×")

@@ -11,7 +11,7 @@ load affects both sides alike (these 2-core machines are noisy: read them as ±2
   file's own integrator with its servos holding the paper-gait keyframe.  Single ``MjData``, and
   ``mujoco.batch`` with 16 and 128 members (``Batch.step``).  Target: at most 1.2×.
 * for comparison, the Python callback path: ``mj_step`` with ``aero.aero_callback`` installed
-  (the compiled numba kernel writing ``xfrc_applied`` at every stage), against the bare step.
+  (the numpy reference writing ``xfrc_applied`` at every stage), against the bare step.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def _single(m: mujoco.MjModel, nstep: int) -> float:
 def _callback(m: mujoco.MjModel, nstep: int) -> float:
     d = _start(m)
     with aero.aero_callback(m):
-        mujoco.mj_step(m, d)  # compile the numba kernel outside the timing
+        mujoco.mj_step(m, d)  # warm up outside the timing
         t = time.perf_counter()
         for _ in range(nstep):
             mujoco.mj_step(m, d)

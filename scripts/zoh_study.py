@@ -134,12 +134,12 @@ def _section_ensembles(res: dict, D: float, timesteps, members: int, exact_membe
     print("3. PD implicitfast: timestep convergence and 1e-9 sensitivity ensembles (simulate_batch)")
     inits = _perturbed_initials(members)
     res["pd_ensembles"] = []
-    pd_ref_short = simulate_batch([G], T_SHORT, timestep=2.5e-5, aero_kernel="numba")[0]
+    pd_ref_short = simulate_batch([G], T_SHORT, timestep=2.5e-5, constraint="pd", aero_update="step")[0]
     for ts in (2.5e-5, 5e-5, 1e-4, *timesteps):
         t = time.perf_counter()
-        r = simulate_batch([G] * len(inits), D, timestep=ts, initial=inits, returns="costs", aero_kernel="numba",
+        r = simulate_batch([G] * len(inits), D, timestep=ts, initial=inits, returns="costs", constraint="pd", aero_update="step",
                            allow_unvalidated_timestep=True)
-        short = simulate_batch([G], T_SHORT, timestep=ts, aero_kernel="numba", allow_unvalidated_timestep=True)[0]
+        short = simulate_batch([G], T_SHORT, timestep=ts, constraint="pd", aero_update="step", allow_unvalidated_timestep=True)[0]
         nc = r.costs * ts / DT_REF
         row = {"timestep": ts, "costs": nc.tolist(), "stats": _stats(nc), "failed": r.failed,
                "short_vs_ref": _short_metrics(short, pd_ref_short)}
@@ -149,7 +149,7 @@ def _section_ensembles(res: dict, D: float, timesteps, members: int, exact_membe
 
     print("   separation growth of 1e-9-perturbed PD members (dt = 2e-4)")
     n_sep = min(8, len(inits))
-    r = simulate_batch([G] * n_sep, D, initial=inits[:n_sep], aero_kernel="numba")
+    r = simulate_batch([G] * n_sep, D, initial=inits[:n_sep], constraint="pd", aero_update="step")
     base = r[0]
     sep = np.max([np.abs(tr.qpos[:, :7] - base.qpos[:, :7]).max(axis=1) for tr in r[1:]], axis=0)
     checkpoints = {f"{t:.1f}": float(sep[int(round(t / 2e-4))]) for t in np.arange(0.1, D + 1e-9, 0.1)}
@@ -170,7 +170,7 @@ def _section_ensembles(res: dict, D: float, timesteps, members: int, exact_membe
 
 def _section_short(res: dict) -> None:
     print("4. first 0.3 s: PD (dt = 2e-4, step) vs the exact path")
-    pd_short = simulate_batch([G], T_SHORT, aero_kernel="numba")[0]
+    pd_short = simulate_batch([G], T_SHORT, constraint="pd", aero_update="step")[0]
     ex_short = _run("exact RK4 dt=2e-4 stage (0.3 s)", duration=T_SHORT)
     res["short_pd_vs_exact"] = _short_metrics(pd_short, ex_short)
     res["short_pd_vs_exact_ref"] = _short_metrics(pd_short, _exact_ref())
@@ -182,7 +182,7 @@ def _section_sweep(res: dict, D: float, members: int) -> None:
     res["sensitivity_sweep"] = []
     for eps in (1e-9, 1e-7, 1e-5, 1e-3):
         inits = _perturbed_initials(members, seed=2, eps=eps)
-        r = simulate_batch([G] * members, D, initial=inits, returns="costs", aero_kernel="numba")
+        r = simulate_batch([G] * members, D, initial=inits, returns="costs", constraint="pd", aero_update="step")
         row = {"eps": eps, "stats": _stats(r.costs), "failed": r.failed}
         res["sensitivity_sweep"].append(row)
         print(f"  eps={eps:g}: {row['stats']}")
@@ -206,7 +206,7 @@ def _section_ranking(res: dict, D: float, n_gaits: int, rel: float = 0.03) -> No
     out = {"exact": exact.tolist(), "pd": {}}
     pd_fine = None
     for ts in (2.5e-5, 5e-5, 1e-4, 2e-4, 5e-4):
-        r = simulate_batch(gaits, D, timestep=ts, returns="costs", aero_kernel="numba",
+        r = simulate_batch(gaits, D, timestep=ts, returns="costs", constraint="pd", aero_update="step",
                            allow_unvalidated_timestep=True)
         c = r.costs * ts / DT_REF
         if pd_fine is None:
@@ -239,7 +239,7 @@ def _section_implicit(res: dict, D: float, n_gaits: int) -> None:
     gaits = _ranking_gaits(n_gaits)
     out = {}
     for ts in (2.5e-5, 5e-5, 1e-4, 2e-4, 5e-4):
-        r = simulate_batch(gaits, D, timestep=ts, integrator="implicit", returns="costs", aero_kernel="numba",
+        r = simulate_batch(gaits, D, timestep=ts, integrator="implicit", returns="costs", constraint="pd", aero_update="step",
                            allow_unvalidated_timestep=True)
         c = r.costs * ts / DT_REF
         row = {"paper_gait_cost": float(c[0]), "costs": c.tolist(), "failed": r.failed}

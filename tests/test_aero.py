@@ -270,10 +270,9 @@ def _random_data(model, index, rng):
     return random_data(model, index, rng, speed=3.0)
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_hook_wrench_equals_wing_wrench(model, index, rng, fast):
+def test_hook_wrench_equals_wing_wrench(model, index, rng):
     for aero_model in aero.AERO_MODELS:
-        hook = aero.AeroForce(model, aero_model=aero_model, fast=fast)
+        hook = aero.AeroForce(model, aero_model=aero_model)
         for _ in range(10):
             d = _random_data(model, index, rng)
             hook(model, d)
@@ -285,8 +284,7 @@ def test_hook_wrench_equals_wing_wrench(model, index, rng, fast):
                 f, t = aero.wing_wrench(R, d.xpos[b], vel[3:], vel[:3], side, model=aero_model)
                 # the hook shifts cvel (at the subtree CoM) to the wing origin itself, MuJoCo's
                 # mj_objectVelocity does it its own way: the origin speed's gross terms are |v_c| and
-                # |ω|·(|x_o| + |x_com|) (world positions); the compiled kernel (fast) may round
-                # differently from numpy's.  AERO_OPS roundings of the strip-force magnitudes
+                # |ω|·(|x_o| + |x_com|) (world positions).  AERO_OPS roundings of the strip-force magnitudes
                 root = model.body_rootid[b]
                 w_norm = np.linalg.norm(d.cvel[b, :3])
                 gross = np.linalg.norm(d.cvel[b, 3:]) + w_norm * (np.linalg.norm(d.xpos[b])
@@ -305,7 +303,7 @@ def test_hook_wrench_equals_wing_wrench(model, index, rng, fast):
 def test_generalized_force_is_sum_of_strip_jacobians(model, index, rng):
     """eq. generalized_forces: MuJoCo's Jᵀ·xfrc equals Σ_k J_k(strip point)ᵀ·F_k."""
     for aero_model in aero.AERO_MODELS:
-        hook = aero.AeroForce(model, aero_model=aero_model, fast=False)
+        hook = aero.AeroForce(model, aero_model=aero_model)
         for _ in range(10):
             d = _random_data(model, index, rng)
             d.xfrc_applied[:] = 0.0

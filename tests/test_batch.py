@@ -1,338 +1,228 @@
-"""The Python PD loop of simulate_batch() (``backend="python"``, :func:`aerobat_mj.engine.run_pd`):
-equality with simulate(constraint="pd", aero_update="step", backend="python"), failures, costs, inputs.
+"""simulate_batch(): simulate()'s defaults, members equal to their single runs, per-member models on the
+native engine, the reference loop's batches, costs, failures and inputs.
 
-The native PD batch (the gait plugin's servo law on the rollout engine, the default) is tested against
-this loop in tests/test_engine.py."""
+Most comparisons are bit for bit: they hold because the compared runs are the same engine call on the
+same member (the reason is stated at each assertion).  Where the native engine is compared with the
+reference loop, the error model is stated beside the tolerance.
+"""
 
 from __future__ import annotations
 
 import copy
-import functools
 
 import mujoco
-import mujoco.batch
 import numpy as np
 import pytest
 from _states import roundoff
 
-from aerobat_mj import batch as _batch
-from aerobat_mj.batch import BatchDiverged, BatchResult, GaitStack, roll_rate_cost
-from aerobat_mj.constraint import ClosedLoopTarget
-from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
-from aerobat_mj.model import load_model
-from aerobat_mj.sim import SimulationDiverged, simulate
+from aerobat_mj import native
+from aerobat_mj.batch import BatchResult, roll_rate_cost, simulate_batch
+from aerobat_mj.gait import ClosedLoopTarget, FlappingGait, PerchingGait, PerchingOffset, RollTarget
+from aerobat_mj.model import BODY_NAMES, load_aero_model, load_model
+from aerobat_mj.sim import simulate
 
-# every batch here is the Python PD loop
-simulate_batch = functools.partial(_batch.simulate_batch, backend="python")
+needs_native = pytest.mark.skipif(not native.available(), reason="native plugins not built")
 
 G = FlappingGait.paper()
 G2 = FlappingGait(G.mean * 0.8, G.amplitude * 0.9, G.phase + 0.1, 11.0)
-PERCH = PerchingGait(G, PerchingOffset(d=np.deg2rad([5.0, -3.0, 4.0, 2.0]), t0=0.04, T=0.05))
-DUR = 0.2
-FIELDS = ("time", "qpos", "qvel", "joints", "target", "torque", "aero_force", "aero_torque",
-          "angular_momentum", "com_pos", "com_vel", "omega_body")
+PERCH = PerchingGait(G, PerchingOffset(d=np.deg2rad([5.0, -3.0, 4.0, 2.0]), t0=0.01, T=0.01))
+DUR = 0.04
+FIELDS = ("time", "qpos", "qvel", "joints", "joint_rates", "target", "torque", "aero_force", "aero_torque",
+          "angular_momentum", "com_pos", "com_vel", "omega_body", "euler")
 
-# Error model of batch-vs-single comparisons whose runs do not perform identical operations (the numpy
-# aero kernel, or momenta and costs evaluated by the batch's own sample kernel):
-# - drift: at every step the two runs' inputs differ by round-off (the aero kernels' AERO_OPS ~ 96
-#   roundings of |F| ~ 1 N change q̇ by dt·δF/m ~ 1e-16 m/s, below one rounding of |q̇| itself), so each step
-#   adds at most STEP_OPS roundings of each recorded quantity's own magnitude; the servo-damped 0.2-s
-#   runs do not amplify it (assumption of the model: linear accumulation, no exponential growth), so a
-#   field differs by ≤ n_steps·STEP_OPS roundings of its largest value.
-# - costs are sums of non-negative squares: relative error ≤ 2× the drift of what is squared, plus one
-#   rounding per summed sample, plus 2 × MOMENTUM_OPS for Π evaluated by another operation sequence
-#   (the count of tests/test_momentum.py).
-# The bounds are ~1e-11 of |q| and |q̇| and ~1e-11 relative on costs: a member simulated with another
-# member's wind, gait or model, or its aerodynamics applied one step late, is off by ≥ 1e-6.
-STEP_OPS = 8
-MOMENTUM_OPS = 64
+# Error model of the native engine against the reference loop (exact constraint): λ differs by ~1e-12
+# relative per stage between the plugin's and the Python solve (tests/test_gait_plugin.py), so each step
+# moves q by ~1e-12·h²·|q̈| plus the round-off of q itself; NATIVE_STEP_M = 1e-13 m per step bounds both
+# with a factor ≥ 10 (|q̈| ≤ 1e4 m/s² here, h = 2e-4 s), and the 0.04-s runs do not amplify it.  A model
+# whose inertias were not used is off by > 1e-6 m after 0.04 s (asserted).
+NATIVE_STEP_M = 1e-13
+# Error model of native PD (the gait plugin's servo law) against the reference loop's servos with the
+# same plugin air: the servo force kp·(u − θ) with the damping −kv·θ̇ as joint damping instead of inside
+# the actuator's bias, and the gait's cos/sin from libm instead of numpy: each step adds at most
+# PD_STEP_OPS roundings of each quantity's magnitude, accumulating linearly over the short run.
+PD_STEP_OPS = 16
 
 
-def _drift(tr, field: str) -> float:
-    """Bound on |batch − single| of one recorded field (its units) after len(tr) − 1 steps."""
-    return float(roundoff((len(tr) - 1) * STEP_OPS, np.abs(getattr(tr, field)).max()))
+def _same(a, b, fields=FIELDS) -> None:
+    for f in fields:
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.shape == y.shape and np.array_equal(x, y), f
 
 
-def _cost_rel(tr, *, drift: bool) -> float:
-    """Relative bound on a cost summed over tr's samples (with the numpy kernel's drift if ``drift``)."""
-    rel = roundoff(len(tr) + 2 * MOMENTUM_OPS, 1.0)
-    return float(rel + (2 * roundoff((len(tr) - 1) * STEP_OPS, 1.0) if drift else 0.0))
+def _heavy(model: mujoco.MjModel, mass: float = 1.3, inertia: float = 1.5) -> mujoco.MjModel:
+    """A copy of ``model`` with both wings' mass × mass and inertia × inertia."""
+    m = copy.copy(model)
+    for side in ("left", "right"):
+        b = m.body(f"wing_{side}").id
+        m.body_mass[b] *= mass
+        m.body_inertia[b] *= inertia
+    return m
 
+
+# --------------------------------------------------------------------------
+# one set of defaults
+# --------------------------------------------------------------------------
+
+@needs_native
+def test_a_batch_of_one_is_simulate_with_no_extra_arguments():
+    """The defaults agree (the issue: a batch of one gave 0.456 where simulate() gave 0.229)."""
+    for g in (G, PERCH):
+        single = simulate(g, DUR)
+        res = simulate_batch([g], DUR)
+        _same(res[0], single)  # bit-identical: the same engine call (run_native) on the same member
+        assert res.meta["constraint"] == single.meta["constraint"] == "exact"
+        assert res.meta["plan"] == single.meta["plan"] and res.meta["aero_update"] == "stage"
+        # costs: the same z·Q·z per sample; the batch sums per chunk: ≤ (samples + chunks) roundings
+        n = len(single)
+        assert res.costs[0] == pytest.approx(single.gait_cost(), rel=float(roundoff(n + 8, 1.0)), abs=0)
+        pd = simulate_batch([g], DUR, constraint="pd")
+        _same(pd[0], simulate(g, DUR, constraint="pd"))  # PD is one argument away, on both
+        assert pd[0].meta["plan"]["hinges"] == "servo plugin"
+
+
+@needs_native
+def test_members_do_not_interact_and_threads_do_not_matter():
+    gaits, winds = [G, G2, PERCH], [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (0.0, 0.0, 0.0)]
+    singles = [simulate(g, DUR, wind=w) for g, w in zip(gaits, winds)]
+    for nthread in (0, 1, 2):
+        res = simulate_batch(gaits, DUR, wind=winds, nthread=nthread)
+        for k in range(3):
+            # bit-identical: members are independent, so threads only change who runs which member
+            _same(res[k], singles[k])
+        assert res[1].meta["member"] == 1 and res.meta["nsim"] == 3
+
+
+@needs_native
+def test_per_member_durations_and_initial_states():
+    res = simulate_batch([G, PERCH, G2], [0.01, 0.03, 0.02])
+    assert [len(t) for t in res] == [51, 151, 101] and not res.failed
+    for tr, g, d in zip(res, [G, PERCH, G2], [0.01, 0.03, 0.02]):
+        _same(tr, simulate(g, d))  # bit-identical: a member stops after its own duration
+        assert tr.meta["duration"] == d
+    s0 = res[0]
+    pert = {"qpos": s0.qpos[0], "qvel": s0.qvel[0] + 1e-9}
+    two = simulate_batch([G, G], 0.01, initial=["momentum", pert])
+    _same(two[0], s0)
+    # the initial state is stored as given (a copy, no arithmetic)
+    assert np.array_equal(two[1].qvel[0], pert["qvel"]) and not np.array_equal(two[1].qpos, s0.qpos)
+
+
+# --------------------------------------------------------------------------
+# per-member models on the native engine
+# --------------------------------------------------------------------------
+
+@needs_native
+def test_per_member_models_run_natively_and_match_the_reference_loop():
+    base = load_model()
+    heavy = _heavy(base)
+    res = simulate_batch([G, G], DUR, models=[base, heavy])
+    assert res.meta["plan"]["engine"] == "native" and res.meta["plan"]["member_models"]
+    # bit-identical: the bundled robot's own inertias copied into the variant are the variant's own
+    _same(res[0], simulate(G, DUR))
+    one = simulate(G, DUR, model=heavy)
+    assert one.meta["plan"]["engine"] == "native"
+    _same(res[1], one)  # bit-identical: the same engine call with the same member model
+    ref = simulate(G, DUR, model=heavy, backend="python")
+    n = len(ref) - 1
+    assert np.abs(res[1].qpos - ref.qpos).max() <= n * NATIVE_STEP_M
+    assert np.abs(res[1].qpos - res[0].qpos).max() > 1e-6  # the heavier wings are really used
+    # an aero model (it carries its own plugin) is not "the bundled robot up to its inertias"
+    aero_heavy = _heavy(load_aero_model())
+    alt = simulate_batch([G], 0.004, models=[aero_heavy])
+    assert alt.meta["plan"]["engine"] == "reference" and "plugins of its own" in alt.meta["plan"]["reasons"][0]
+
+
+@needs_native
+def test_per_member_models_in_pd_mode_get_their_own_servo_gains():
+    base = load_model()
+    heavy = _heavy(base, mass=1.0, inertia=2.0)
+    res = simulate_batch([G, G], DUR, constraint="pd", models=[base, heavy])
+    assert res.meta["plan"]["engine"] == "native"
+    _same(res[0], simulate(G, DUR, constraint="pd"))
+    kp0, kp1 = np.array(res[0].meta["pd"]["kp"]), np.array(res[1].meta["pd"]["kp"])
+    assert np.all(kp1 > kp0)  # heavier wing inertia → larger effective inertia → stiffer servo
+    ref = simulate(G, DUR, constraint="pd", model=heavy, backend="python", aero_backend="python")
+    ref_plugin_air = simulate_batch([G], DUR, constraint="pd", models=[_heavy(load_aero_model(), 1.0, 2.0)])[0]
+    assert ref_plugin_air.meta["plan"]["engine"] == "reference" and ref_plugin_air.meta["aero_backend"] == "plugin"
+    np.testing.assert_array_equal(ref.meta["pd"]["kp"], kp1)  # the same gain formula on the same inertias
+    np.testing.assert_array_equal(ref_plugin_air.meta["pd"]["kv"], res[1].meta["pd"]["kv"])
+    n = len(ref) - 1
+    for f in ("qpos", "qvel", "angular_momentum"):
+        x, y = getattr(res[1], f), getattr(ref_plugin_air, f)
+        assert np.abs(x - y).max() <= roundoff(n * PD_STEP_OPS, np.abs(y).max()), f
+
+
+@needs_native
+def test_models_other_than_the_bundled_robot_run_on_the_reference_loop():
+    m = load_model()
+    m.body_pos[m.body("arm_left").id, 1] += 0.001  # a longer shoulder: not an inertia change
+    res = simulate_batch([G, G2], 0.004, models=[m, m], backend=None)
+    plan = res.meta["plan"]
+    assert plan["engine"] == "reference" and "body_pos" in plan["reasons"][0]
+    for k, g in enumerate([G, G2]):
+        # bit-identical: the reference loop runs the member exactly as simulate() does
+        _same(res[k], simulate(g, 0.004, model=m))
+    with pytest.raises(ValueError, match="backend='native' cannot serve this run: a given model"):
+        simulate_batch([G], 0.004, models=[m], backend="native")
+
+
+# --------------------------------------------------------------------------
+# the reference loop's batches
+# --------------------------------------------------------------------------
 
 class _ScalarOnly:
-    """A user gait that only takes float times (forces the non-vectorised path)."""
+    """A user gait the native plugin cannot express (it only takes float times)."""
 
     def __call__(self, t):
         assert isinstance(t, float)
         return G(t)
 
 
-def _single(gait, duration=DUR, **kw):
-    return simulate(gait, duration, constraint="pd", aero_update="step", backend="python", **kw)
+def test_reference_loop_members_equal_their_single_runs():
+    gaits, winds = [G, PERCH], [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.0)]
+    res = simulate_batch(gaits, 0.01, wind=winds, backend="python")
+    assert res.meta["backend"] == "python" and res.meta["plan"]["reasons"] == ["backend='python' was asked for"]
+    for k, g in enumerate(gaits):
+        single = simulate(g, 0.01, wind=winds[k], backend="python")
+        _same(res[k], single)  # bit-identical: the same loop on the same member
+        # costs: the same z·Q·z per sample, summed per sample first: ≤ (samples + 4) roundings
+        assert res.costs[k] == pytest.approx(single.gait_cost(), rel=float(roundoff(len(single) + 4, 1.0)), abs=0)
+    mixed = simulate_batch([G, _ScalarOnly()], 0.004)
+    assert mixed.meta["plan"]["engine"] == "reference" and "cannot express gait 1" in mixed.meta["plan"]["reasons"][0]
+    _same(mixed[1], simulate(_ScalarOnly(), 0.004))
 
 
-@pytest.fixture(scope="module")
-def singles():
-    return {"paper": _single(G), "g2": _single(G2, wind=(-1.0, 0.5, 0.2)), "perch": _single(PERCH)}
+@pytest.mark.filterwarnings("ignore:integrator 'euler' has no validated timestep")
+def test_pd_with_euler_runs_on_the_reference_loop():
+    res = simulate_batch([G], 0.002, constraint="pd", integrator="euler", allow_unvalidated_timestep=True)
+    assert res.meta["plan"]["engine"] == "reference" and "euler" in res.meta["plan"]["reasons"][0]
+    with pytest.raises(ValueError, match="backend='native' cannot serve this run: PD mode with 'euler'"):
+        simulate_batch([G], 0.002, constraint="pd", integrator="euler", allow_unvalidated_timestep=True,
+                       backend="native")
 
 
-@pytest.fixture(scope="module")
-def mixed_batch():
-    gaits = [G, G2, PERCH, G]
-    wind = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
-    return {k: simulate_batch(gaits, DUR, wind=wind, aero_kernel=k) for k in ("numpy", "numba")}
+# --------------------------------------------------------------------------
+# costs
+# --------------------------------------------------------------------------
 
-
-def test_identical_members_equal_each_other_and_single(singles):
-    res = simulate_batch([G] * 4, DUR)
-    ref = singles["paper"]
-    assert isinstance(res, BatchResult) and len(res) == 4 and not res.failed
-    for tr in res:
-        # bit-identical: identical members run the same operations on the same inputs, and the default
-        # numba aero kernel is the single path's compiled kernel
-        assert np.array_equal(tr.qpos, res[0].qpos) and np.array_equal(tr.qvel, res[0].qvel)
-        assert tr.qpos.shape == ref.qpos.shape
-        np.testing.assert_array_equal(tr.qpos, ref.qpos)
-        np.testing.assert_array_equal(tr.qvel, ref.qvel)
-
-
-@pytest.mark.parametrize("kernel", ["numpy", "numba"])
-def test_batch_equals_single_pd_step_mode(singles, mixed_batch, kernel):
-    res = mixed_batch[kernel]
-    for k, name in enumerate(["paper", "g2", "perch", "paper"]):
-        ref, tr = singles[name], res[k]
-        # the numpy kernel drifts (module error model); with numba only Π and ṗ_CoM differ, being
-        # evaluated by the batch's sample kernel: far inside the same bound
-        for f in ("qpos", "qvel", "torque", "aero_force", "com_vel", "angular_momentum"):
-            np.testing.assert_allclose(getattr(tr, f), getattr(ref, f), rtol=0, atol=_drift(ref, f), err_msg=f)
-        # bit-identical: the same time grid and the same gait evaluated at the same times
-        assert np.array_equal(tr.time, ref.time) and np.array_equal(tr.target, ref.target)
-        assert tr.gait_cost() == pytest.approx(ref.gait_cost(), rel=_cost_rel(ref, drift=True), abs=0)
-        if kernel == "numba":  # the single path's compiled kernel: bit-identical
-            for f in ("qpos", "qvel", "torque", "aero_force", "aero_torque", "com_pos", "joints"):
-                assert np.array_equal(getattr(tr, f), getattr(ref, f)), f
-
-
-def test_other_gait_kinds_and_per_member_models():
-    heavy = load_model()
-    heavy.body_mass[heavy.body("wing_left").id] *= 1.1
-    base = load_model()
-    closed = ClosedLoopTarget(G)
-    gaits = [closed, _ScalarOnly(), G]
-    res = simulate_batch(gaits, 0.05, models=[base, base, heavy], aero_kernel="numba")
-    # a ClosedLoopTarget commands its reference in PD mode.  Bit-identical: both members evaluate G at the
-    # same times with the same operations (the gait stack's scalar and array paths agree bit for bit,
-    # test_gait_stack_bit_identical_to_each_gait)
-    assert np.array_equal(res[0].qpos, res[1].qpos)
-    ref = _single(G, 0.05, model=heavy)
-    # bit-identical: the numba kernel is the single path's kernel, on the member's own model
-    assert np.array_equal(res[2].qpos, ref.qpos) and np.array_equal(res[2].qvel, ref.qvel)
-    assert res[2].meta["pd"]["kp"] == ref.meta["pd"]["kp"] != res[0].meta["pd"]["kp"]
-    assert not np.array_equal(res[2].qpos, res[0].qpos)
-
-
-@pytest.mark.parametrize("kw", [{"aero": None}, {"aero": "paper"}, {"integrator": "implicit"},
-                                {"timestep": 2e-4, "n_strips": 4, "bandwidth_hz": 200.0}])
-def test_options_match_single(kw):
-    ref = _single(G, 0.04, **kw)
-    calls = []
-    res = simulate_batch([G], 0.04, aero_kernel="numba", progress=calls.append, **kw)
-    # bit-identical: the same MuJoCo steps and the same compiled aero kernel
-    assert np.array_equal(res[0].qpos, ref.qpos) and np.array_equal(res[0].qvel, ref.qvel)
-    assert len(calls) == res.n_steps == len(ref) - 1 and calls[-1] == pytest.approx(0.04)
-    if kw.get("aero", "x") is None:
-        assert not res[0].aero_force.any()
-
-
-def test_gait_stack_bit_identical_to_each_gait():
-    gaits = [G, G2, PERCH, ClosedLoopTarget(PERCH), PerchingGait.paper()]
-    stack = GaitStack(gaits)
-    assert stack.vectorised and not GaitStack([G, _ScalarOnly()]).vectorised
-    for t in (0.0, 0.0301, 0.05, 0.0625, 0.09, 0.14, 0.2501, 1.7):
-        th, thd, thdd = stack(np.full(len(gaits), t))
-        for k, g in enumerate(gaits):
-            a = g(float(t))
-            # bit-identical: the stack performs each gait's own operations on the same float time
-            assert np.array_equal(th[k], a[0]) and np.array_equal(thd[k], a[1]) and np.array_equal(thdd[k], a[2])
-
-
-def test_diverging_member_reported_others_kept(singles, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # MuJoCo logs the blow-up's warnings to ./MUJOCO_LOG.TXT
-    huge = FlappingGait(G.mean, G.amplitude * 200.0, G.phase)
-    with pytest.raises(SimulationDiverged) as single_err:
-        _single(huge, 0.05)
-    res = simulate_batch([G, huge, G], DUR, wind=[(-2, 0, 0), (-2, 0, 0), (-2, 0, 0)], aero_kernel="numba")
-    assert list(res.failed) == [1]
-    # bit-identical: the member runs the single path's operations, so it fails at the same step and time
-    assert res.failed[1] == single_err.value.time
-    assert 0 < res.failed[1] < DUR and "NaN" in res.messages[1]
-    assert res.ok.tolist() == [True, False, True]
-    assert np.isnan(res.costs[1]) and np.isfinite(res.costs[[0, 2]]).all()
-    bad = res[1]
-    assert 1 <= len(bad) < len(res[0]) and np.isfinite(bad.qpos).all() and bad.meta["failed"]["time"] == res.failed[1]
-    for k in (0, 2):
-        assert np.array_equal(res[k].qpos, singles["paper"].qpos)  # bit-identical (numba kernel)
-    with pytest.raises(BatchDiverged, match="member 1"):
-        res.raise_if_failed()
-    costs = simulate_batch([huge, G], DUR, returns="costs", failed_cost=np.inf)
-    assert list(costs.failed) == [0] and costs.costs[0] == np.inf
-    # the same states (numba), the cost summed by the batch's sample kernel instead of gait_cost()
-    assert costs.costs[1] == pytest.approx(singles["paper"].gait_cost(), rel=_cost_rel(singles["paper"], drift=False),
-                                           abs=0)
-
-
-def test_mujoco_error_in_one_member_is_reported(monkeypatch):
-    """A SimulationError from the batch freezes only the members it names."""
-
-    class FailingBatch(mujoco.batch.Batch):
-        calls = 0
-
-        def step(self, ids=None, nstep=1, stage=0):
-            FailingBatch.calls += 1
-            if FailingBatch.calls == 20:
-                sel = np.arange(self.nsim) if ids is None else np.asarray(ids)
-                super().step(sel[sel != 1].astype(np.int32), nstep, stage)
-                raise mujoco.batch.SimulationError(np.array([1]), "injected failure")
-            return super().step(ids, nstep, stage)
-
-    monkeypatch.setattr(mujoco.batch, "Batch", FailingBatch)
-    res = simulate_batch([G, G, G], 0.01, returns="costs")
-    assert list(res.failed) == [1] and res.failed[1] == pytest.approx(19 * 1e-4)  # PD default step 0.1 ms
-    assert "injected failure" in res.messages[1]
-    assert res.costs[0] == res.costs[2] and np.isnan(res.costs[1])
-
-
-def test_costs_mode_equals_trajectory_costs(mixed_batch):
-    gaits = [G, G2, PERCH, G]
-    wind = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
-    target = RollTarget(t0=0.05, T=0.05)
-    res = simulate_batch(gaits, DUR, wind=wind, returns="costs", cost_fn=roll_rate_cost(target))
-    trajs = mixed_batch["numpy"]
-    assert res.trajectories is None and np.asarray(res).shape == (4,) and list(res) == list(res.costs)
-    # res ran the numba kernel, trajs the numpy one: drift plus the sample kernel's own summation
-    np.testing.assert_allclose(res.costs, [t.gait_cost() for t in trajs],
-                               rtol=max(_cost_rel(t, drift=True) for t in trajs), atol=0)
-    for k, tr in enumerate(trajs):
-        w = target.window(tr.time)
-        expect = np.sum((tr.omega_body[w, 0] - target.rate(tr.time[w])) ** 2)
-        # a sum of squares of the body roll rate (the drift of ω) minus the same target rates
-        assert res.user_costs[k] == pytest.approx(expect, rel=_cost_rel(tr, drift=True), abs=0)
-    both = simulate_batch([G], 0.02, cost_fn=lambda t, q, v, L: np.ones_like(t))
-    assert both.user_costs[0] == len(both[0])  # called at every sample, t = 0 included
-    with pytest.raises(ValueError, match="cost_fn must return"):
-        simulate_batch([G, G], 0.002, cost_fn=lambda t, q, v, L: np.ones(3))
-
-
-def test_deterministic_across_runs_threads_and_persistence():
-    gaits = [G, G2, PERCH]
-    ref = simulate_batch(gaits, 0.05, nthread=1)
-    for kw in ({"nthread": 1}, {"nthread": 2}, {"nthread": 0, "persistent": False}):
-        other = simulate_batch(gaits, 0.05, **kw)
-        for a, b in zip(ref, other):
-            for f in FIELDS:
-                # bit-identical: members are independent, so threads only change who runs which member
-                assert np.array_equal(getattr(a, f), getattr(b, f)), (kw, f)
-
-
-def test_initial_states_per_member():
-    s0 = simulate_batch([G], 0.01)[0]
-    pert = {"qpos": s0.qpos[0], "qvel": s0.qvel[0] + 1e-9}
-    res = simulate_batch([G, G], 0.01, initial=["momentum", pert])
-    assert np.array_equal(res[0].qpos, s0.qpos)  # bit-identical: the same run
-    # the initial state is stored as given (a copy, no arithmetic)
-    assert np.array_equal(res[1].qvel[0], pert["qvel"]) and not np.array_equal(res[1].qpos, s0.qpos)
-
-
-@pytest.mark.parametrize(
-    "kwargs, match",
-    [
-        ({"gaits": []}, "empty"),
-        ({"gaits": G}, "list of gaits"),
-        ({"gaits": [G, 3]}, r"gaits\[1\]"),
-        ({"wind": np.zeros((3, 3))}, r"wind must have shape \(3,\) or \(nsim, 3\) = \(2, 3\)"),
-        ({"wind": (1.0, np.nan, 0.0)}, "NaN"),
-        ({"returns": "everything"}, "returns"),
-        ({"aero_kernel": "cuda"}, "aero_kernel"),
-        ({"model": load_model(), "models": [load_model()] * 2}, "not both"),
-        ({"models": [load_model()]}, "one model per member"),
-        ({"initial": ["rest"]}, "one per member"),
-        ({"timestep": -1.0}, "timestep"),
-        ({"duration": 0.0}, "duration"),
-        ({"duration": [0.01, 0.02, 0.03]}, r"one per member, shape \(2,\)"),
-        ({"duration": [0.01, -1.0]}, "positive"),
-        ({"aero": "viscous"}, "aero"),
-        ({"nthread": -2}, "nthread"),
-        ({"cost_fn": 3}, "cost_fn"),
-        ({"cost_weights": (1.0, 2.0)}, "cost_weights"),
-    ],
-)
-def test_bad_inputs(kwargs, match):
-    kw = {"gaits": [G, G], "duration": 0.01, **kwargs}
-    with pytest.raises(ValueError, match=match):
-        simulate_batch(kw.pop("gaits"), kw.pop("duration"), **kw)
-
-
-def test_models_must_share_structure():
-    other = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
-                                           "</worldbody></mujoco>")
-    with pytest.raises(ValueError, match="structure"):
-        simulate_batch([G, G], 0.01, models=[load_model(), other])
-
-
-def test_model_is_not_modified():
-    m = load_model()
-    before = copy.copy(m)
-    simulate_batch([G], 0.01, model=m)
-    assert m.opt.timestep == before.opt.timestep
-    assert np.array_equal(m.actuator_gainprm, before.actuator_gainprm)  # exact: untouched, not recomputed
-
-
-def test_numpy_sample_fallback_matches_compiled():
-    from aerobat_mj import batch as B
-
-    rng = np.random.default_rng(3)
-    cinert, cvel = rng.standard_normal((5, 6, 10)), rng.standard_normal((5, 6, 6))
-    qpos, qvel = rng.standard_normal((5, 15)), rng.standard_normal((5, 14))
-    qvel[3, 2] = np.nan
-    qvel[4, 0] = np.inf  # a member that is no longer live: neither checked nor costed
-    live = np.array([True, True, True, True, False])
-    tree, Q = np.arange(1, 6), np.array(B.DEFAULT_COST_WEIGHTS)
-    out = []
-    for fn in (B._sample_numpy, B._sample_kernel()):
-        costs, h, bad = np.ones(5), np.zeros((5, 7)), np.zeros(5, dtype=bool)
-        fn(cinert, cvel, qpos, qvel, tree, Q, True, live, costs, h, bad)
-        out.append((costs, h, bad))
-    # h = Σ_b cinert_b·cvel_b mapped by the 0/±1 matrix _INERT_MAP: bilinear, so its gross terms are
-    # the same map of |cinert|·|cvel|.  Each side: a 10-term product per body (10), the 5-body sum (5)
-    # and the map's sum (≤ 10): 2 × 25 = 50 roundings of them.  A wrong map entry or body is off by O(1)
-    gross = (np.matmul(np.abs(cinert[:, tree]).transpose(0, 2, 1), np.abs(cvel[:, tree])).reshape(5, 60)
-             @ np.abs(B._INERT_MAP))
-    dh = roundoff(50, gross)
-    dmass = roundoff(5, np.abs(cinert[:, tree, 9]).sum(axis=1))  # the 5-body mass sum, each side
-    ok = live & np.isfinite(qvel).all(axis=1)  # the compiled kernel skips the other members entirely
-    assert np.all(np.abs(out[0][1] - out[1][1])[ok, :6] <= dh[ok])
-    assert np.all(np.abs(out[0][1] - out[1][1])[ok, 6] <= 2 * dmass[ok])
-    # cost = 1 + Σ Q_i Π_i² + Q_3 v_z²: each Π_i² moves by ≤ 2|Π_i|·δΠ_i + δΠ_i², plus 8 roundings of it
-    pi, dpi = out[0][1][:, :3], dh[:, :3]
-    dcost = (2 * np.abs(pi) * dpi + dpi**2) @ Q[0:3] + roundoff(8, out[0][0])
-    assert np.all(np.abs(out[0][0] - out[1][0])[ok] <= dcost[ok])
-    np.testing.assert_array_equal(out[0][0][~ok], out[1][0][~ok])  # exact: not costed, both left at 1.0
-    assert out[0][0][3] == out[0][0][4] == 1.0
-    assert out[0][2].tolist() == out[1][2].tolist() == [False, False, False, True, False]
-
-
-def test_per_member_durations():
-    res = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], aero_kernel="numba")
-    assert [len(t) for t in res] == [301, 801, 501] and not res.failed
-    for tr, g, d in zip(res, [G, PERCH, G2], [0.03, 0.08, 0.05]):
-        ref = _single(g, d)
-        # bit-identical: a member stops at its own duration, running the single path's operations
-        assert np.array_equal(tr.qpos, ref.qpos) and np.array_equal(tr.torque, ref.torque)
-        assert tr.meta["duration"] == d
-    costs = simulate_batch([G, PERCH, G2], [0.03, 0.08, 0.05], returns="costs", aero_kernel="numba")
-    # the same states (numba): only the sample kernel's summation differs from gait_cost()
-    for c, t in zip(costs.costs, res):
-        assert c == pytest.approx(t.gait_cost(), rel=_cost_rel(t, drift=False), abs=0)
+@pytest.mark.parametrize("backend", [None, "python"])
+def test_user_costs_are_the_sum_over_samples_one_to_steps(backend):
+    if backend is None and not native.available():
+        pytest.skip("native plugins not built")
+    targets = [RollTarget(t0=0.002, T=0.004), RollTarget(t0=0.004, T=0.002, literal=True, sign=-1.0)]
+    gaits, durations = [G, PERCH], [0.012, 0.008]
+    res = simulate_batch(gaits, durations, cost_fn=roll_rate_cost(targets), backend=backend)
+    for k, tr in enumerate(res):
+        t = targets[k]
+        e = tr.qvel[1:, 3] - t.rate(tr.time[1:])
+        expect = float(np.sum(np.where(t.window(tr.time[1:]), e * e, 0.0)))
+        # the same squares per sample, summed in another order: ≤ samples roundings of the sum
+        assert res.user_costs[k] == pytest.approx(expect, rel=float(roundoff(len(tr), 1.0)), abs=0)
+        assert expect > 0  # the window holds samples: the test can fail
+    costs = simulate_batch(gaits, durations, returns="costs", backend=backend)
+    assert costs.trajectories is None and np.asarray(costs).shape == (2,)
+    for c, tr in zip(costs.costs, res):
+        assert c == pytest.approx(tr.gait_cost(), rel=float(roundoff(len(tr) + 8, 1.0)), abs=0)
 
 
 def test_roll_rate_cost_per_member_targets_bit_identical():
@@ -350,34 +240,66 @@ def test_roll_rate_cost_per_member_targets_bit_identical():
         roll_rate_cost([3])
 
 
-def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # the diverging member's MuJoCo warnings go to ./MUJOCO_LOG.TXT
-    from aerobat_mj.batch import BatchEvaluator as _BatchEvaluator
-    from aerobat_mj.optimize import DIVERGED_COST, GaitProblem, PerchProblem
+# --------------------------------------------------------------------------
+# results and inputs
+# --------------------------------------------------------------------------
 
-    BatchEvaluator = functools.partial(_BatchEvaluator, backend="python")  # noqa: N806 - the Python PD loop
+@needs_native
+def test_batch_result_is_a_sequence_of_its_output():
+    res = simulate_batch([G, ClosedLoopTarget(G)], 0.004)
+    assert isinstance(res, BatchResult) and len(res) == 2 and list(res) == res.trajectories
+    with pytest.raises(TypeError, match="not an array"):
+        np.asarray(res)
+    costs = simulate_batch([G, ClosedLoopTarget(G)], 0.004, returns="costs")
+    np.testing.assert_array_equal(np.asarray(costs), costs.costs)
+    assert costs.ok.all() and costs.n_steps == 20
+    costs.raise_if_failed()
 
-    gp = GaitProblem(duration=0.05)
-    ev = BatchEvaluator(gp, timestep=2e-4, constraint="pd")
-    xs = [gp.x0, gp.x0 * 1.02, gp.x0 * 200.0]
-    c = ev(xs)
-    assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
-    for x, ci in zip(xs[:2], c[:2]):
-        tr = _single(gp.gait(x), 0.05, timestep=2e-4)
-        assert ci == pytest.approx(tr.gait_cost(), rel=_cost_rel(tr, drift=False), abs=0)  # same states (numba)
-    assert ev([]).shape == (0,)
-    fine = BatchEvaluator(gp, constraint="pd")  # OPTIM_TIMESTEP, costs rescaled to the problem's 0.2-ms sampling
-    assert fine.timestep == 1e-4
-    ref = simulate_batch([gp.gait(gp.x0)], 0.05, timestep=1e-4, returns="costs").costs[0]
-    # bit-identical: the same run, and the rescale 1e-4/2e-4 is exactly 0.5 (fl(2e-4) = 2·fl(1e-4))
-    assert fine([gp.x0])[0] == ref * 0.5
 
-    pp = PerchProblem(lower=(0.02, -90, -45, -60, -60), upper=(0.04, 90, 45, 60, 60), T=0.02)
-    xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
-    c = BatchEvaluator(pp, timestep=2e-4, constraint="pd")(xs)
-    for x, ci in zip(xs, c):
-        tr = _single(pp.gait(x), pp.duration_for(x), timestep=2e-4)
-        # same states (numba); the roll-rate squares are summed in another order
-        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=_cost_rel(tr, drift=False), abs=0)
-    with pytest.raises(ValueError, match="GaitProblem"):
-        BatchEvaluator(object())
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"gaits": []}, "empty"),
+        ({"gaits": G}, "list of gaits"),
+        ({"gaits": [G, 3]}, r"gaits\[1\]"),
+        ({"wind": np.zeros((3, 3))}, r"wind must have shape \(3,\) or \(nsim, 3\) = \(2, 3\)"),
+        ({"wind": (1.0, np.nan, 0.0)}, "NaN"),
+        ({"returns": "everything"}, "returns"),
+        ({"model": load_model(), "models": [load_model()] * 2}, "not both"),
+        ({"models": [load_model()]}, "one model per member"),
+        ({"initial": ["rest"]}, "one per member"),
+        ({"timestep": -1.0}, "timestep"),
+        ({"duration": 0.0}, "duration"),
+        ({"duration": [0.01, 0.02, 0.03]}, r"one per member, shape \(2,\)"),
+        ({"duration": [0.01, -1.0]}, "positive"),
+        ({"aero": "viscous"}, "aero"),
+        ({"constraint": "soft"}, "constraint"),
+        ({"nthread": -2}, "nthread"),
+        ({"cost_fn": 3}, "cost_fn"),
+        ({"cost_weights": (1.0, 2.0)}, "cost_weights"),
+        ({"backend": "gpu"}, "backend"),
+        ({"n_strips": 5000}, r"n_strips must be an integer in \[1, 4096\]"),
+    ],
+)
+def test_bad_inputs(kwargs, match):
+    kw = {"gaits": [G, G], "duration": 0.01, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        simulate_batch(kw.pop("gaits"), kw.pop("duration"), **kw)
+
+
+def test_models_must_share_structure():
+    other = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
+                                           "</worldbody></mujoco>")
+    with pytest.raises(ValueError, match="structure"):
+        simulate_batch([G, G], 0.01, models=[load_model(), other])
+
+
+def test_models_are_not_modified():
+    m = _heavy(load_model())
+    before = copy.copy(m)
+    simulate_batch([G, G], 0.004, models=[m, m], constraint="pd")
+    simulate_batch([G], 0.004, model=m)
+    assert m.opt.timestep == before.opt.timestep
+    for f in ("actuator_gainprm", "dof_damping", *(f"body_{x}" for x in ("mass", "inertia", "ipos", "iquat"))):
+        assert np.array_equal(getattr(m, f), getattr(before, f)), f  # exact: untouched, not recomputed
+    assert len(BODY_NAMES) == 5

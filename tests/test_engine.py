@@ -1,4 +1,4 @@
-"""The one rollout engine (aerobat_mj.engine): its shared pieces against independent paths.
+"""The engine (aerobat_mj.engine): the run plan, the native engine's pieces against independent paths.
 
 Most comparisons are bit for bit: they hold because the compared paths perform the same floating-point
 operations on the same inputs (the reason is stated at each assertion), so any difference is a defect of
@@ -19,20 +19,27 @@ from _states import roundoff
 
 from aerobat_mj import engine, native
 from aerobat_mj.batch import simulate_batch
-from aerobat_mj.constraint import GAIT_STATE_SIZE, ClosedLoopTarget, gait_state
+from aerobat_mj.constraint import GAIT_STATE_SIZE, gait_state
 from aerobat_mj.control import simulate_controlled
-from aerobat_mj.engine import describe_gait
 from aerobat_mj.gait import (
     JOINT_ORDER,
+    ClosedLoopTarget,
     FlappingGait,
-    GaitPopulation,
     PerchingGait,
     PerchingOffset,
     PhaseShiftedGait,
     RollTarget,
     RollTargets,
+    describe_gait,
 )
-from aerobat_mj.model import AerobatIndex, aero_instance, gait_instance, load_aero_model
+from aerobat_mj.model import (
+    AerobatIndex,
+    aero_instance,
+    flight_model_xml,
+    gait_instance,
+    load_aero_model,
+    load_model,
+)
 from aerobat_mj.sim import simulate
 from aerobat_mj.trajectory import euler_zyx_continuous, quat_to_mat
 
@@ -100,13 +107,13 @@ def test_a_batch_of_one_is_simulate_and_chunks_do_not_matter():
     singles = [simulate(g, 0.01) for g in gaits]
     for k, g in enumerate(gaits):
         one = simulate_batch([g], 0.01, constraint="exact")
-        _same(one[0], singles[k])  # bit-identical: the same engine call (run_exact) on the same member
+        _same(one[0], singles[k])  # bit-identical: the same engine call (run_native) on the same member
     both = simulate_batch(gaits, 0.01, constraint="exact", nthread=2)
     for k in range(2):
         _same(both[k], singles[k])  # members do not interact; the threads run the same code per member
     cfg = engine.SimConfig.make(0.01, "exact", "quasi-steady", (-2, 0, 0), None, None, None, "stage", 1.0)
-    runs = [engine.run_exact(cfg, gaits, [0.01, 0.006], [(-2, 0, 0)] * 2, [None] * 2, chunk_steps=c,
-                             cost_weights=(5, 5, 5, 1e-5)) for c in (7, 50)]
+    runs = [engine.run_native(cfg, gaits, [0.01, 0.006], [(-2, 0, 0)] * 2, [None] * 2, chunk_steps=c,
+                              cost_weights=(5, 5, 5, 1e-5)) for c in (7, 50)]
     # bit-identical: the rollout continues from the full physics state, so where it is cut is invisible
     assert np.array_equal(runs[0].state, runs[1].state, equal_nan=True)
     assert np.array_equal(runs[0].sens, runs[1].sens, equal_nan=True)
@@ -165,50 +172,21 @@ def test_vectorised_guard_scan_agrees_with_the_sample_check():
         t[:20], torso_vel[:20], com_pos[:20], com_vel[:20]) is None
 
 
-def test_population_evaluators_are_the_gait_module_formulas():
-    g2 = FlappingGait(G.mean * 0.8, G.amplitude * 0.9, G.phase + 0.1, 11.0)
-    gaits = [G, PERCH, g2, PerchingGait.paper()]
-    pop = GaitPopulation(gaits)
+def test_roll_targets_evaluate_each_target_s_own_formula():
     targets = [RollTarget(), RollTarget(t0=0.01, T=0.02, literal=True, sign=-1)]
     rts = RollTargets(targets)
     for t in (0.0, 0.0041, 0.0072, 0.012, 1.1, 1.25):
-        tt = np.full(4, t)
-        th, thd, thdd = pop(tt)
-        for k, g in enumerate(gaits):
-            a = g(float(t))
-            # bit-identical: the same gait.py functions on the member's own parameters and time
-            assert np.array_equal(th[k], a[0]) and np.array_equal(thd[k], a[1]) and np.array_equal(thdd[k], a[2])
-        rate, win = rts.rate(tt[:2]), rts.window(tt[:2])
+        tt = np.full(2, t)
+        rate, win = rts.rate(tt), rts.window(tt)
         for k, r in enumerate(targets):
+            # bit-identical: the same gait.py functions on the member's own parameters and time
             assert rate[k] == r.rate(tt[k:k + 1])[0] and win[k] == r.window(tt[k:k + 1])[0]
-    with pytest.raises(ValueError, match="FlappingGait or PerchingGait"):
-        GaitPopulation([G, ClosedLoopTarget(G)])
 
 
-@needs_native
-def test_python_pd_batch_stage_mode_is_the_plugin_and_step_mode_stays_the_default():
-    winds = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.0)]
-    stage = simulate_batch([G, PERCH], 0.01, aero_update="stage", wind=winds, backend="python")
-    step = simulate_batch([G, PERCH], 0.01, wind=winds, backend="python")
-    assert stage.meta["aero_update"] == "stage" and stage.meta["aero_backend"] == "plugin"
-    assert step.meta["aero_update"] == "step" and step.meta["aero_backend"] == "python"
-    for k, g in enumerate([G, PERCH]):
-        ref = simulate(g, 0.01, constraint="pd", wind=winds[k], backend="python", aero_backend="plugin")
-        assert ref.meta["aero_backend"] == "plugin"
-        # bit-identical: the same model (the aero plugin's), the same servo commands and the same
-        # mj_forward + implicitfast step; the recorded wrench is the compiled kernel aero.measure runs
-        _same(stage[k], ref, ("time", "qpos", "qvel", "joints", "target", "torque", "aero_force", "aero_torque",
-                              "com_pos"))
-    with pytest.raises(ValueError, match=r"aero_update='stage'.*does not carry it"):
-        simulate_batch([G], 0.01, aero_update="stage", model=engine.load_model())
-    with pytest.raises(ValueError, match=r"carries the aerobat.strip_aero plugin.*aero_update='stage'"):
-        simulate_batch([G], 0.01, model=load_aero_model())
-
-
-# Error model of native PD (the gait plugin's servo law) against the Python PD loop.  The two runs
-# perform the same physics with differently ordered round-offs: the servo force kp·(u − θ) with the
-# damping −kv·θ̇ as joint damping instead of inside the actuator's bias, the gait's cos/sin from libm
-# instead of numpy, and (step mode) the air from the numba kernel instead of the C plugin.  Each step
+# Error model of native PD (the gait plugin's servo law) against the reference loop's servos with the
+# plugin's air.  The two runs perform the same physics with differently ordered round-offs: the servo
+# force kp·(u − θ) with the damping −kv·θ̇ as joint damping instead of inside the actuator's bias, and
+# the gait's cos/sin from libm instead of numpy.  Each step
 # then adds at most PD_STEP_OPS roundings of each recorded quantity's magnitude; the servo-damped runs
 # do not amplify it (linear accumulation over the 0.1 s here), so a field differs by at most
 # n_steps·PD_STEP_OPS roundings of its largest value (the torque: of its largest term, kv·θ̇ or kp·u).
@@ -219,12 +197,16 @@ PD_STEP_OPS = 16
 
 @needs_native
 @pytest.mark.parametrize("aero_update", ["step", "stage"])
-def test_native_pd_batch_agrees_with_the_python_pd_loop(aero_update):
+def test_native_pd_agrees_with_the_reference_loop(aero_update):
+    """The reference loop runs the bundled servos with the plugin's air (aero_backend="plugin"), so the
+    two differ only by the servo law's own round-off; "step" and "stage" are the same physics with one
+    stage per step."""
     gaits, dur = [G, PERCH, ClosedLoopTarget(G)], 0.1
     winds = [(-2.0, 0.0, 0.0), (-1.0, 0.5, 0.2), (-2.0, 0.0, 0.0)]
-    nat = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update)
-    ref = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update, backend="python")
-    assert nat.meta["backend"] == "native" and not nat.failed and not ref.failed
+    nat = simulate_batch(gaits, dur, wind=winds, constraint="pd", aero_update=aero_update)
+    assert nat.meta["backend"] == "native" and not nat.failed
+    ref = [simulate(g, dur, wind=w, constraint="pd", backend="python", aero_backend="plugin")
+           for g, w in zip(gaits, winds)]
     n = nat.n_steps
     for a, b in zip(nat, ref):
         assert a.meta["constraint_backend"] == "servo plugin" and a.meta["pd"]["kp"] == b.meta["pd"]["kp"]
@@ -237,8 +219,8 @@ def test_native_pd_batch_agrees_with_the_python_pd_loop(aero_update):
         kv = np.asarray(a.meta["pd"]["kv"])
         scale = max(np.abs(b.torque).max(), np.abs(kv * b.joint_rates).max())
         assert np.abs(a.torque - b.torque).max() <= roundoff(n * PD_STEP_OPS, scale)
-    costs = simulate_batch(gaits, dur, wind=winds, aero_update=aero_update, returns="costs")
-    np.testing.assert_allclose(costs.costs, ref.costs if ref.costs is not None else [t.gait_cost() for t in ref],
+    costs = simulate_batch(gaits, dur, wind=winds, constraint="pd", aero_update=aero_update, returns="costs")
+    np.testing.assert_allclose(costs.costs, [t.gait_cost() for t in ref],
                                rtol=float(2 * roundoff(n * PD_STEP_OPS, 1.0) + roundoff(n + 64, 1.0)), atol=0)
 
 
@@ -248,7 +230,7 @@ def test_native_pd_single_run_is_a_batch_of_one_and_the_guard_covers_pd(tmp_path
     one = simulate(PERCH, 0.02, constraint="pd", wind=(-1.0, 0.5, 0.0))
     assert one.meta["backend"] == "native" and one.meta["constraint_backend"] == "servo plugin"
     huge = FlappingGait(G.mean, G.amplitude * 200.0, G.phase)
-    res = simulate_batch([G, huge, PERCH], 0.02, wind=[(-2, 0, 0), (-2, 0, 0), (-1.0, 0.5, 0.0)])
+    res = simulate_batch([G, huge, PERCH], 0.02, constraint="pd", wind=[(-2, 0, 0), (-2, 0, 0), (-1.0, 0.5, 0.0)])
     _same(res[2], one)  # bit-identical: the same engine call on the same member
     assert list(res.failed) == [1] and "diverged" in res.messages[1] and np.isnan(res.costs[1])
     # the guard (speed bounds) stops the member before any NaN, at a time on the step grid
@@ -257,21 +239,70 @@ def test_native_pd_single_run_is_a_batch_of_one_and_the_guard_covers_pd(tmp_path
         simulate(huge, 0.02, constraint="pd")
 
 
+def _cfg(**kw):
+    base = dict(duration=0.01, constraint="exact", aero="quasi-steady", wind=(-2, 0, 0))
+    return engine.SimConfig.make(**(base | kw))
+
+
+@needs_native
+@pytest.mark.filterwarnings("ignore:integrator 'euler' has no validated timestep")
+def test_the_plan_says_which_engine_runs_and_why():
+    """Each reason of the reference loop, one at a time; the native engine otherwise."""
+    plan = engine.plan_run
+    native_exact = plan(_cfg(), [G])
+    assert (native_exact.engine, native_exact.air, native_exact.hinges) == ("native", "plugin", "constraint plugin")
+    assert plan(_cfg(constraint="pd"), [G]).hinges == "servo plugin"
+    assert plan(_cfg(aero=None), [G]).air == "none"
+    assert plan(_cfg(constraint="pd", aero_update="step"), [G]).native  # one stage: held air = stage air
+    cases = [
+        (dict(cfg=_cfg(), backend="python"), "backend='python'", "plugin"),
+        (dict(cfg=_cfg(), aero_backend="python"), "aero_backend='python'", "python"),
+        (dict(cfg=_cfg(constraint="pd", integrator="euler", allow_unvalidated_timestep=True)), "'euler'", "plugin"),
+        (dict(cfg=_cfg(aero_update="step")), "aero_update='step' with RK4", "python"),
+        (dict(cfg=_cfg(), gaits=[lambda t: G(t)]), "cannot express gait 0", "plugin"),
+        (dict(cfg=_cfg(), models=[load_aero_model()]), "plugins of its own", "plugin"),
+        (dict(cfg=_cfg(), controlled=True), "a controller runs", "plugin"),
+    ]
+    for kw, reason, air in cases:
+        kw = dict(kw)
+        p = plan(kw.pop("cfg"), kw.pop("gaits", [G]), **kw)
+        assert p.engine == "reference" and reason in p.reasons[0] and p.air == air, (reason, p)
+        assert p.as_meta()["backend"] == "python" and p.as_meta()["plan"]["reasons"] == list(p.reasons)
+    with pytest.raises(ValueError, match=r"backend='native' cannot serve this run: aero_update='step'"):
+        plan(_cfg(aero_update="step"), [G], backend="native")
+    with pytest.raises(ValueError, match="apply the air twice"):
+        plan(_cfg(), [G], models=[load_aero_model()], aero_backend="python")
+    with pytest.raises(ValueError, match="aero=None"):
+        plan(_cfg(aero=None), [G], models=[load_aero_model()])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        plan(_cfg(), [G], backend="gpu")
+    with pytest.raises(ValueError, match="all carry the aerobat.strip_aero plugin or none"):
+        plan(_cfg(), [G, G], models=[load_aero_model(), load_model()], backend="python")
+
+
+def test_one_guard_schedule_for_both_engines():
+    """No two guard checks more than GUARD_INTERVAL apart, on every step size (the issue: 0.6 ms gave
+    every 2nd step on one path and every step on the other)."""
+    for dt, every in ((2e-4, 5), (1e-4, 10), (6e-4, 1), (2.5e-4, 4), (1e-3, 1), (5e-3, 1)):
+        assert engine.guard_every(dt) == every
+        if dt <= engine.GUARD_INTERVAL:  # the longest interval that fits, else every step
+            assert every * dt <= engine.GUARD_INTERVAL * (1 + 1e-9) < (every + 1) * dt
+
+
 @needs_native
 def test_native_pd_refuses_what_it_cannot_serve():
     def unvalidated():
         return pytest.warns(UserWarning, match="no validated timestep")
 
-    with pytest.raises(ValueError, match="backend='native'.*integrator 'euler'"), unvalidated():
-        simulate_batch([G], 0.001, integrator="euler", backend="native", allow_unvalidated_timestep=True)
-    with pytest.raises(ValueError, match="backend='native'.*models"):
-        simulate_batch([G], 0.001, model=engine.load_model(), backend="native")
-    with pytest.raises(ValueError, match="backend='native' runs PD mode with"), unvalidated():
+    with pytest.raises(ValueError, match="backend='native'.*PD mode with 'euler'"), unvalidated():
+        simulate_batch([G], 0.001, constraint="pd", integrator="euler", backend="native",
+                       allow_unvalidated_timestep=True)
+    with pytest.raises(ValueError, match="backend='native'.*PD mode with 'euler'"), unvalidated():
         simulate(G, 0.001, constraint="pd", integrator="euler", backend="native", allow_unvalidated_timestep=True)
-    # what it cannot serve runs on the Python loop when no backend is named
+    # what it cannot serve runs on the reference loop when no backend is named
     with unvalidated():
-        eu = simulate_batch([G], 0.001, integrator="euler", allow_unvalidated_timestep=True)
-    assert eu.meta.get("backend") != "native"
+        eu = simulate_batch([G], 0.001, constraint="pd", integrator="euler", allow_unvalidated_timestep=True)
+    assert eu.meta["backend"] == "python"
 
 
 @needs_native
@@ -299,14 +330,14 @@ def test_servo_law_force_is_the_pd_command():
         expect = kp * (u - ix.joints(d.qpos))
         got = d.actuator_force[ix.actuator_id]
         assert np.abs(got - expect).max() <= roundoff(8, np.abs(kp * u).max())
-    bad = engine.flight_model_xml(law="servo", servo_kp=kp, servo_kv=kv).replace(
+    bad = flight_model_xml(law="servo", servo_kp=kp, servo_kv=kv).replace(
         '<config key="servo_kp"', '<config key="servo_kp_unused"')
     with pytest.raises(ValueError):
         mujoco.MjModel.from_xml_string(bad)
     with pytest.raises(ValueError, match="servo_kp"):
-        engine.flight_model_xml(law="servo", servo_kv=kv)
+        flight_model_xml(law="servo", servo_kv=kv)
     with pytest.raises(ValueError, match="servo_kp must be eight"):
-        engine.flight_model_xml(law="servo", servo_kp=-kp, servo_kv=kv)
+        flight_model_xml(law="servo", servo_kp=-kp, servo_kv=kv)
 
 
 class _Probe:

@@ -18,7 +18,8 @@ import pytest
 
 import aerobat_mj as ab
 from aerobat_mj import native
-from aerobat_mj.batch import BatchEvaluator, simulate_batch
+from aerobat_mj.batch import simulate_batch
+from aerobat_mj.optimize import BatchEvaluator
 from aerobat_mj.constraint import ClosedLoopTarget, ExactConstraint, gait_state, inert_actuators
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset
 from aerobat_mj.model import (
@@ -143,7 +144,8 @@ def test_batch_evaluator_runs_the_exact_constraint_and_matches_the_serial_cost()
     assert np.allclose(got, ref, rtol=1e-12, atol=0)
 
 
-def test_a_python_callable_gait_falls_back_with_a_note(capsys):
+def test_a_python_callable_gait_falls_back_with_a_note(capsys, monkeypatch):
+    monkeypatch.setattr(ab.engine.plan, "_NOTED", set())  # the note is once per process: as if first
     base = FlappingGait.paper()
 
     def custom(t):

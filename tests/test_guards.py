@@ -58,7 +58,7 @@ def test_rk4_beyond_the_validated_step_is_refused_with_the_numbers():
     with pytest.raises(ValueError, match=r"timestep 0\.01 s .*'RK4'.*0\.001 s.*timestep <= 0\.001"):
         simulate(G, 0.2, timestep=0.01)
     with pytest.raises(ValueError, match=r"timestep 0\.0005 s .*'implicitfast'.*0\.0002 s"):
-        simulate_batch([G], 0.01, timestep=5e-4, returns="costs")
+        simulate_batch([G], 0.01, constraint="pd", timestep=5e-4, returns="costs")
     # the largest validated step itself runs, and is recorded as validated
     tr = simulate(G, 0.003, timestep=1e-3, aero=None)
     assert tr.meta["timestep_validated"] is True and len(tr) == 4
@@ -226,7 +226,7 @@ def test_simulate_batch_refuses_a_python_callback_before_any_set_up(monkeypatch,
     def must_not_run(*a, **k):
         raise AssertionError("simulate_batch set up a batch although a Python callback is installed")
 
-    for name in ("_check_gaits", "prepare_model", "initial_state"):
+    for name in ("_check_gaits", "plan_run", "run_native"):
         monkeypatch.setattr(batch_mod, name, must_not_run)
     mujoco.set_mjcb_control(lambda m, d: None)
     try:

@@ -16,7 +16,7 @@ from _problems import Bowl
 from _states import roundoff
 
 from aerobat_mj import native
-from aerobat_mj.batch import BatchEvaluator
+from aerobat_mj.optimize import BatchEvaluator
 from aerobat_mj.optimize import (
     EvaluationLog,
     GaitProblem,

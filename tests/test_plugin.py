@@ -397,8 +397,8 @@ def test_without_the_plugin_simulate_falls_back_with_a_one_line_notice(monkeypat
     assert len(err) == 1 and "not built (test)" in err[0] and "Python aerodynamics" in err[0]
     with pytest.raises(native.NativeUnavailableError, match="not built"):
         ab.simulate(None, 0.005, aero_backend="plugin")
-    assert sim.resolve_aero_backend(None, sim.SimConfig.make(0.1, "exact", "paper", (0, 0, 0), None, None,
-                                                             None, "stage", 320.0), None) == "python"
+    plan = ab.engine.plan_run(sim.SimConfig.make(0.1, "exact", "paper", (0, 0, 0)), [ab.FlappingGait.paper()])
+    assert plan.engine == "reference" and plan.air == "python" and "not available" in plan.reasons[0]
 
 
 def test_sanitizer_run_uses_the_sanitizer_build():

@@ -26,12 +26,13 @@ from .controllers import (
     sym,
 )
 from .criterion import PerchingOutcome, perching_outcome, relative_attitude
-from .runs import simulate_controlled
+from .runs import QVEL_LIMIT, simulate_controlled
 
 __all__ = [
     "JointPID",
     "PID_PAPER_GAINS",
     "simulate_controlled",
+    "QVEL_LIMIT",
     "perching_outcome",
     "relative_attitude",
     "PerchingOutcome",

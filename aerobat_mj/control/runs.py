@@ -10,7 +10,6 @@ steps, and one :class:`~aerobat_mj.trajectory.Trajectory` assembly.  Units: s, r
 from __future__ import annotations
 
 import contextlib
-import copy
 import time as _time
 
 import mujoco
@@ -18,22 +17,23 @@ import numpy as np
 
 from .. import aero as _aero
 from .. import native
-from ..constraint import set_pd_gains
 from ..engine import (
-    INTEGRATORS,
+    QVEL_LIMIT,
     SimConfig,
     SimulationDiverged,
     aero_base_model,
     check_finite,
     initial_state,
     meta_record,
-    run_python,
+    plan_run,
+    reference_variant,
+    run_loop,
 )
-from ..model import AerobatIndex, aero_instance, load_model
+from ..model import AerobatIndex, aero_instance
 from ..params import PAPER
 from ..trajectory import Trajectory
 
-__all__ = ["simulate_controlled"]
+__all__ = ["simulate_controlled", "QVEL_LIMIT"]
 
 
 def _gain_vector(value, name: str) -> np.ndarray:
@@ -46,36 +46,6 @@ def _gain_vector(value, name: str) -> np.ndarray:
     if not np.all(np.isfinite(g)) or np.any(g < 0):
         raise ValueError(f"controller.{name} must be finite and non-negative, got {g.tolist()}")
     return g
-
-
-QVEL_LIMIT = 1e4
-"""|qvel| beyond which a controlled run has diverged (rad/s, m/s): far beyond any flapping."""
-
-
-def _air(cfg: SimConfig, model: mujoco.MjModel | None, backend: str | None) -> str:
-    """Where a controlled run's air is computed: "plugin" (the native plugin, at ``cfg.wind``),
-    "model" (the user model's own plugin at its configured wind, ``aero=None``), "python" or "none"."""
-    if backend not in (None, "native", "python"):
-        raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
-    carries = model is not None and aero_instance(model) >= 0
-    if cfg.aero is None:
-        return "model" if carries else "none"
-    if carries:
-        if backend == "python":
-            raise ValueError("the model carries the aerobat.strip_aero plugin, so backend='python' would apply "
-                             "the air twice: pass the plain model (models/aerobat.xml), or backend='native'")
-        return "plugin"
-    if backend == "python" or model is not None:
-        if backend == "native":
-            raise ValueError("backend='native' needs the bundled model (model=None) or a model carrying the "
-                             "aero plugin (models/aerobat_aero.xml)")
-        return "python"
-    if native.available():
-        return "plugin"
-    if backend == "native":
-        native.require()
-    native.notice_once()
-    return "python"
 
 
 def simulate_controlled(controller, duration: float, *, aero: str | None = "quasi-steady",
@@ -130,14 +100,22 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
         if every < 1 or abs(every * dt * control_rate_hz - 1.0) > 1e-6:
             raise ValueError(f"control_rate_hz = {control_rate_hz:g} Hz is not the step rate {1 / dt:g} Hz divided "
                              f"by a whole number: use e.g. {1 / (dt * max(1, every)):g} Hz")
-    air = _air(cfg, model, backend)
+    if model is not None and not isinstance(model, mujoco.MjModel):
+        raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+    if backend not in (None, "native", "python"):
+        raise ValueError(f"backend must be 'native', 'python' or None, got {backend!r}")
+    if backend == "native":
+        native.require()
+    python = backend == "python"
+    plan = plan_run(cfg, [controller.reference], backend="python" if python else None,
+                    aero_backend="python" if python else None, models=[model], controlled=True)
+    air = plan.air
+    if backend == "native" and air == "python":
+        raise ValueError("backend='native' needs the bundled model (model=None) or a model carrying the "
+                         "aero plugin (models/aerobat_aero.xml)")
     wall0 = _time.perf_counter()
     base = aero_base_model(cfg.aero, cfg.n_strips) if (air == "plugin" and model is None) else model
-    m = copy.copy(base if base is not None else load_model())
-    m.opt.timestep = dt
-    m.opt.integrator = INTEGRATORS["implicitfast"]
-    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET) | int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
-    set_pd_gains(m, kp, kd)
+    m = reference_variant(base, cfg, gains=(kp, kd))[0]
     ix = AerobatIndex(m)
     d = mujoco.MjData(m)
     if air == "plugin":
@@ -178,12 +156,12 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
 
     ctx = _aero.control_callback(hook, model=m, data=d) if air == "python" else contextlib.nullcontext()
     with ctx:
-        rec, n_rec, failure = run_python(
+        rec, n_rec, failure = run_loop(
             m, d, n, "implicitfast", inputs=tick, target=lambda t: np.array(target_of(t)[0]),
             torque=lambda: d.actuator_force[act], wrench=wrench if hook is not None else None,
             before_step=advance, check=check, stop_on_failure=stop_on_divergence)
-    meta = meta_record(ref, cfg, initial, wall0, controller=type(controller).__name__,
-                       constraint="none (servo torques)", aero_backend=air,
+    meta = meta_record(cfg, plan, wall0, gait=ref, initial=initial, controller=type(controller).__name__,
+                       constraint="none (servo torques)",
                        diverged_at=None if failure is None else failure.time,
                        control_rate_hz=1.0 / (dt * every),
                        gains={"kp": _jsonable(controller.kp), "kd": _jsonable(controller.kd),
