@@ -16,8 +16,8 @@ from _problems import Bowl
 from _states import roundoff
 
 from aerobat_mj import native
-from aerobat_mj.optimize import BatchEvaluator
 from aerobat_mj.optimize import (
+    BatchEvaluator,
     EvaluationLog,
     GaitProblem,
     PerchProblem,
