@@ -58,9 +58,6 @@ __all__ = [
     "ensure_callback_free",
 ]
 
-AERO_MODELS = ("quasi-steady", "paper")
-"""The two readings of the paper's aerodynamics (see the module docstring): the registry the
-CLI's ``--aero`` choices and the native plugin's ``model`` config come from."""
 DEFAULT_N_STRIPS = 16
 """Default strip count, from the convergence study in docs/REPRODUCTION.md."""
 MAX_N_STRIPS = 4096
@@ -135,6 +132,44 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+def _quasi_steady(a, b, A, Bv, r, q):
+    """The blade-element reading (see the module docstring): strip forces (fa along e_c, fb along e_n),
+    N, from the airfoil velocity's chordwise and normal components a, b (…, N), m/s; q = ½ρ·strip area."""
+    v2 = a * a + b * b
+    alpha = np.arctan2(np.abs(b), np.abs(a)) * _DEG
+    L = q * v2 * lift_coefficient(alpha)
+    D = q * v2 * drag_coefficient(alpha)
+    speed = np.sqrt(v2)
+    inv = 1.0 / np.where(speed > 0.0, speed, np.inf)
+    ua, ub = a * inv, b * inv
+    sab = np.sign(b) * np.where(ua >= 0.0, 1.0, -1.0)
+    # lift ⟂ v_w in the (e_c, e_n) plane, its e_n part opposing the normal motion; drag along −v_w.
+    fa = (L * sab) * ub - D * ua
+    fb = -(L * sab) * ua - D * ub
+    return fa, fb
+
+
+def _paper(a, b, A, Bv, r, q):
+    """eq. ``aerodynamic_formulation_2`` literally (see the module docstring): the full |v_w|² of the
+    strip velocity A + r·Bv, the signed α, the fits extrapolated outside [0°, 90°]."""
+    v2 = ((A * A).sum(-1)[..., None] + 2.0 * r * (A * Bv).sum(-1)[..., None]
+          + r * r * (Bv * Bv).sum(-1)[..., None])
+    alpha = np.arctan2(b, a) * _DEG
+    fa = -q * v2 * drag_coefficient(alpha) * np.sign(a)
+    fb = q * v2 * lift_coefficient(alpha)
+    return fa, fb
+
+
+READINGS = {"quasi-steady": _quasi_steady, "paper": _paper}
+"""The readings of the paper's aerodynamics by name: ``reading(a, b, A, Bv, r, q) -> (fa, fb)``, the
+strip forces along e_c and e_n (…, N).  A new reading is one function here and its mirror in the
+native plugin (aerobat_mj/native/strip_aero.c); every other place reads the names from here."""
+
+AERO_MODELS = tuple(READINGS)
+"""The readings' names (see the module docstring): the registry the CLI's ``--aero`` choices, the
+native plugin's ``model`` config and the engine's ``aero`` argument come from."""
+
+
 def _wrench_kernel(R, v0, w, sign, wind, model, r, c, q):
     """The strip integral, vectorised over a leading batch shape.
 
@@ -157,25 +192,7 @@ def _wrench_kernel(R, v0, w, sign, wind, model, r, c, q):
     Bv = _cross(w, er)
     a = (A * ec).sum(-1)[..., None] + r * (Bv * ec).sum(-1)[..., None]
     b = (A * en).sum(-1)[..., None] + r * (Bv * en).sum(-1)[..., None]
-    if model == "paper":
-        v2 = ((A * A).sum(-1)[..., None] + 2.0 * r * (A * Bv).sum(-1)[..., None]
-              + r * r * (Bv * Bv).sum(-1)[..., None])
-        alpha = np.arctan2(b, a) * _DEG
-        fa = -q * v2 * drag_coefficient(alpha) * np.sign(a)
-        fb = q * v2 * lift_coefficient(alpha)
-    else:
-        v2 = a * a + b * b
-        alpha = np.arctan2(np.abs(b), np.abs(a)) * _DEG
-        L = q * v2 * lift_coefficient(alpha)
-        D = q * v2 * drag_coefficient(alpha)
-        speed = np.sqrt(v2)
-        inv = 1.0 / np.where(speed > 0.0, speed, np.inf)
-        ua, ub = a * inv, b * inv
-        sab = np.sign(b) * np.where(ua >= 0.0, 1.0, -1.0)
-        # lift ⟂ v_w in the (e_c, e_n) plane, its e_n part opposing the normal motion;
-        # drag along −v_w.
-        fa = (L * sab) * ub - D * ua
-        fb = -(L * sab) * ua - D * ub
+    fa, fb = READINGS[model](a, b, A, Bv, r, q)
     Fa, Fb = fa.sum(-1), fb.sum(-1)
     Ma, Mb = (fa * r).sum(-1), (fb * r).sum(-1)
     force = Fa[..., None] * ec + Fb[..., None] * en
