@@ -9,27 +9,22 @@ steps, and one :class:`~aerobat_mj.trajectory.Trajectory` assembly.  Units: s, r
 
 from __future__ import annotations
 
-import contextlib
 import time as _time
 
 import mujoco
 import numpy as np
 
-from .. import aero as _aero
 from .. import native
 from ..engine import (
     QVEL_LIMIT,
+    ReferenceSetup,
     SimConfig,
     SimulationDiverged,
-    aero_base_model,
     check_finite,
-    initial_state,
     meta_record,
     plan_run,
-    reference_variant,
     run_loop,
 )
-from ..model import AerobatIndex, aero_instance
 from ..params import PAPER
 from ..trajectory import Trajectory
 
@@ -46,6 +41,20 @@ def _gain_vector(value, name: str) -> np.ndarray:
     if not np.all(np.isfinite(g)) or np.any(g < 0):
         raise ValueError(f"controller.{name} must be finite and non-negative, got {g.tolist()}")
     return g
+
+
+def _control_every(control_rate_hz, dt: float) -> int:
+    """The controller's period in engine steps: 1 for None (every step), else round(1/(rate·dt)) when
+    the rate (Hz) divides the step rate (a one-line ValueError otherwise)."""
+    if control_rate_hz is None:
+        return 1
+    if not (isinstance(control_rate_hz, (int, float)) and np.isfinite(control_rate_hz) and control_rate_hz > 0):
+        raise ValueError(f"control_rate_hz must be a positive number of Hz, got {control_rate_hz!r}")
+    every = int(round(1.0 / (control_rate_hz * dt)))
+    if every < 1 or abs(every * dt * control_rate_hz - 1.0) > 1e-6:
+        raise ValueError(f"control_rate_hz = {control_rate_hz:g} Hz is not the step rate {1 / dt:g} Hz divided "
+                         f"by a whole number: use e.g. {1 / (dt * max(1, every)):g} Hz")
+    return every
 
 
 def simulate_controlled(controller, duration: float, *, aero: str | None = "quasi-steady",
@@ -91,15 +100,7 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
     kd = _gain_vector(controller.kd, "kd")
     cfg = SimConfig.make(duration, "pd", aero, wind, timestep, "implicitfast", n_strips, "stage", 1.0)
     dt = cfg.timestep
-    if control_rate_hz is None:
-        every = 1
-    else:
-        if not (isinstance(control_rate_hz, (int, float)) and np.isfinite(control_rate_hz) and control_rate_hz > 0):
-            raise ValueError(f"control_rate_hz must be a positive number of Hz, got {control_rate_hz!r}")
-        every = int(round(1.0 / (control_rate_hz * dt)))
-        if every < 1 or abs(every * dt * control_rate_hz - 1.0) > 1e-6:
-            raise ValueError(f"control_rate_hz = {control_rate_hz:g} Hz is not the step rate {1 / dt:g} Hz divided "
-                             f"by a whole number: use e.g. {1 / (dt * max(1, every)):g} Hz")
+    every = _control_every(control_rate_hz, dt)
     if model is not None and not isinstance(model, mujoco.MjModel):
         raise ValueError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
     if backend not in (None, "native", "python"):
@@ -114,23 +115,14 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
         raise ValueError("backend='native' needs the bundled model (model=None) or a model carrying the "
                          "aero plugin (models/aerobat_aero.xml)")
     wall0 = _time.perf_counter()
-    base = aero_base_model(cfg.aero, cfg.n_strips) if (air == "plugin" and model is None) else model
-    m = reference_variant(base, cfg, gains=(kp, kd))[0]
-    ix = AerobatIndex(m)
-    d = mujoco.MjData(m)
-    if air == "plugin":
-        adr = m.plugin_stateadr[aero_instance(m)]
-        d.plugin_state[adr:adr + 3] = cfg.wind  # the plugin's wind is its per-simulation state
     ref = controller.reference
-    d.qpos[:], d.qvel[:] = initial_state(m, ref, initial, t0=float(t_start))
-    d.time = float(t_start)
+    run = ReferenceSetup(cfg, plan, ref, model=model, initial=initial, wind=None, t_start=t_start, gains=(kp, kd))
+    m, ix, d = run.m, run.ix, run.d
     observe = getattr(controller, "observe", None)
     target_of = getattr(controller, "target", None)
     if not callable(target_of):
         target_of = ref
     n = int(round(cfg.duration / dt))
-    hook = _aero.AeroForce(m, wind=np.array(cfg.wind), aero_model=cfg.aero, n_strips=cfg.n_strips) \
-        if air in ("python", "plugin") else None
     act = ix.actuator_id
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
     controller.reset()
@@ -151,14 +143,10 @@ def simulate_controlled(controller, duration: float, *, aero: str | None = "quas
             raise SimulationDiverged(f"simulation diverged at t = {d.time:.6f} s (|qvel| > {QVEL_LIMIT:g})",
                                      float(d.time))
 
-    def wrench():
-        return hook.measure(m, d) if air == "plugin" else (hook.force, hook.torque)
-
-    ctx = _aero.control_callback(hook, model=m, data=d) if air == "python" else contextlib.nullcontext()
-    with ctx:
+    with run.callback(run.air if air == "python" else None):
         rec, n_rec, failure = run_loop(
             m, d, n, "implicitfast", inputs=tick, target=lambda t: np.array(target_of(t)[0]),
-            torque=lambda: d.actuator_force[act], wrench=wrench if hook is not None else None,
+            torque=lambda: d.actuator_force[act], wrench=run.wrench if run.air is not None else None,
             before_step=advance, check=check, stop_on_failure=stop_on_divergence)
     meta = meta_record(cfg, plan, wall0, gait=ref, initial=initial, controller=type(controller).__name__,
                        constraint="none (servo torques)",

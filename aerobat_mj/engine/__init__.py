@@ -48,7 +48,7 @@ from .guard import (
 from .native import CHUNK_BYTES, EXACT_CHUNK_STEPS, NativeRun, run_native
 from .plan import AERO_BACKENDS, BACKENDS, RunPlan, plan_run
 from .records import BatchDiverged, BatchResult, Records, meta_record
-from .reference import run_loop, run_reference
+from .reference import ReferenceSetup, run_loop, run_reference
 from .variants import (
     INERTIAL_FIELDS,
     aero_base_model,
@@ -98,6 +98,7 @@ __all__ = [
     "BatchResult",
     "Records",
     "meta_record",
+    "ReferenceSetup",
     "run_loop",
     "run_reference",
     "INERTIAL_FIELDS",

@@ -31,7 +31,7 @@ from .guard import DivergenceGuard, Failure, SimulationDiverged, check_finite, g
 from .records import Records, meta_record
 from .variants import aero_base_model, initial_state, reference_variant
 
-__all__ = ["ADVANCE", "run_loop", "run_reference"]
+__all__ = ["ADVANCE", "run_loop", "ReferenceSetup", "run_reference"]
 
 ADVANCE: dict[str, Callable[[mujoco.MjModel, mujoco.MjData], None]] = {
     "RK4": lambda m, d: mujoco.mj_RungeKutta(m, d, 4),
@@ -96,6 +96,51 @@ def run_loop(m: mujoco.MjModel, d: mujoco.MjData, n_steps: int, integrator: str,
     return rec, n_rec, failure
 
 
+class ReferenceSetup:
+    """The reference loop's model, data and air for one run (the one set-up of
+    :func:`run_reference` and :func:`aerobat_mj.control.simulate_controlled`).
+
+    The model variant (:func:`~aerobat_mj.engine.variants.reference_variant` of the given model,
+    or of the bundled one with the aero plugin where ``plan.air`` is "plugin"), an ``MjData`` at
+    the initial state (evaluated at ``t_start``, s), the plugin's wind (m/s) in its state, and the
+    Python air (:class:`aerobat_mj.aero.AeroForce`), which either applies the air (``plan.air ==
+    "python"``) or measures what the plugin applies (for the records).
+
+    Attributes:
+        m, ix, d: the model, its index, its data.  kp, kv, inertia: the servo gains (None for the
+        exact constraint).  air: the AeroForce, or None without air.  wind: (3,) m/s.
+    """
+
+    def __init__(self, cfg: SimConfig, plan, gait, *, model: mujoco.MjModel | None, initial, wind,
+                 t_start: float = 0.0, gains: tuple | None = None) -> None:
+        self.plan = plan
+        self.wind = np.array(cfg.wind if wind is None else wind, dtype=float)
+        base = aero_base_model(cfg.aero, cfg.n_strips) if (plan.air == "plugin" and model is None) else model
+        self.m, self.kp, self.kv, self.inertia = reference_variant(base, cfg, gains=gains)
+        self.ix = AerobatIndex(self.m)
+        self.d = mujoco.MjData(self.m)
+        if plan.air == "plugin":
+            adr = self.m.plugin_stateadr[aero_instance(self.m)]
+            self.d.plugin_state[adr:adr + 3] = self.wind  # the plugin's wind is its per-simulation state
+        self.d.qpos[:], self.d.qvel[:] = initial_state(self.m, gait, initial, t0=float(t_start))
+        self.d.time = float(t_start)
+        self.air = (_aero.AeroForce(self.m, wind=self.wind, aero_model=cfg.aero, n_strips=cfg.n_strips)
+                    if cfg.aero is not None and plan.air in ("python", "plugin") else None)
+
+    def wrench(self) -> tuple[np.ndarray, np.ndarray]:
+        """The wings' wrenches of the current sample (world frame, N and N·m about the elbows): those
+        the Python air applied, or those the plugin applies, measured at the same state."""
+        if self.plan.air == "plugin":
+            return self.air.measure(self.m, self.d)
+        return self.air.force, self.air.torque
+
+    def callback(self, *hooks):
+        """MuJoCo's control callback with ``hooks`` (None entries skipped) for this run's model and
+        data only, or a no-op context when there are none."""
+        hooks = [h for h in hooks if h is not None]
+        return _aero.control_callback(*hooks, model=self.m, data=self.d) if hooks else contextlib.nullcontext()
+
+
 def run_reference(cfg: SimConfig, plan, gait, *, initial=None, model: mujoco.MjModel | None = None,
                   wind=None, duration: float | None = None, progress: Callable[[float], None] | None = None,
                   stop_on_failure: bool = True, **extra):
@@ -111,23 +156,13 @@ def run_reference(cfg: SimConfig, plan, gait, *, initial=None, model: mujoco.MjM
         stop_on_failure: raise :class:`SimulationDiverged` (else the trajectory is cut at the failure).
         extra: added to the metadata.
     """
-    wind = np.array(cfg.wind if wind is None else wind, dtype=float)
     dur = cfg.duration if duration is None else float(duration)
-    base = aero_base_model(cfg.aero, cfg.n_strips) if (plan.air == "plugin" and model is None) else model
-    m, kp, kv, inertia = reference_variant(base, cfg)
-    ix = AerobatIndex(m)
-    d = mujoco.MjData(m)
-    if plan.air == "plugin":
-        adr = m.plugin_stateadr[aero_instance(m)]
-        d.plugin_state[adr:adr + 3] = wind  # the plugin's wind is its per-simulation state
-    d.qpos[:], d.qvel[:] = initial_state(m, gait, initial)
+    run = ReferenceSetup(cfg, plan, gait, model=model, initial=initial, wind=wind)
+    m, ix, d, kp, kv, inertia = run.m, run.ix, run.d, run.kp, run.kv, run.inertia
     n_steps = int(round(dur / cfg.timestep))
     dt = cfg.timestep
     held = plan.air == "python" and cfg.aero_update == "step"
-    aero_hook = (_aero.AeroForce(m, wind=wind, aero_model=cfg.aero, n_strips=cfg.n_strips)
-                 if cfg.aero else None)
     exact = ExactConstraint(m, gait) if cfg.constraint == "exact" else None
-    hooks = [h for h in ((aero_hook if plan.air == "python" and not held else None), exact) if h is not None]
     act = ix.actuator_id
     warn0 = np.zeros(int(mujoco.mjtWarning.mjNWARNING))
     wall0 = _time.perf_counter()
@@ -143,27 +178,23 @@ def run_reference(cfg: SimConfig, plan, gait, *, initial=None, model: mujoco.MjM
         if held:
             mujoco.mj_fwdPosition(m, d)
             mujoco.mj_fwdVelocity(m, d)
-            aero_hook(m, d)
-
-    def wrench():
-        if plan.air == "plugin":
-            return aero_hook.measure(m, d)
-        return aero_hook.force, aero_hook.torque
+            run.air(m, d)
 
     def check_guard(i: int, rec: Records) -> None:
         nonlocal guard
         if guard is None:
-            guard = DivergenceGuard(gait, rec.com[0], rec.comv[0], wind, float(np.linalg.norm(m.opt.gravity)),
+            guard = DivergenceGuard(gait, rec.com[0], rec.comv[0], run.wind, float(np.linalg.norm(m.opt.gravity)),
                                     t0=float(rec.time[0]), hint=hint)
         if i % every == 0 or i == n_steps:
             guard.check(float(d.time), d.qvel[lin], d.subtree_linvel, rec.com[i], rec.comv[i])
 
     check_finite(d, warn0)
-    with _aero.control_callback(*hooks, model=m, data=d) if hooks else contextlib.nullcontext():
+    python_air = run.air if plan.air == "python" and not held else None
+    with run.callback(python_air, exact):
         rec, n_rec, failure = run_loop(
             m, d, n_steps, cfg.integrator, inputs=set_step_inputs, target=lambda t: gait(t)[0],
             torque=(lambda: exact.lam) if exact is not None else (lambda: d.actuator_force[act]),
-            wrench=wrench if aero_hook is not None else None, after_sample=check_guard,
+            wrench=run.wrench if run.air is not None else None, after_sample=check_guard,
             check=lambda i: check_finite(d, warn0, full=(i % 50 == 0)), progress=progress,
             stop_on_failure=stop_on_failure)
     if failure is None:
@@ -173,7 +204,7 @@ def run_reference(cfg: SimConfig, plan, gait, *, initial=None, model: mujoco.MjM
             if stop_on_failure:
                 raise
             failure = Failure(err.time, str(err))
-    meta = meta_record(cfg, plan, wall0, gait=gait, initial=initial, duration=dur, wind=wind,
+    meta = meta_record(cfg, plan, wall0, gait=gait, initial=initial, duration=dur, wind=run.wind,
                        divergence_guard={"speed_limit_m_s": guard.speed_limit, "peak_ratios": dict(guard.peaks)})
     if kp is not None:
         meta["pd"] = {"bandwidth_hz": cfg.bandwidth_hz, "kp": kp.tolist(), "kv": kv.tolist()}

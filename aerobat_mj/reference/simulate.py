@@ -184,6 +184,63 @@ class _GaitTable:
         return _gait_at(self.gait, float(t))
 
 
+def _checked(gait, duration, timestep, aero, wind, n_strips, constraint, kp, kd):
+    """The arguments of :func:`simulate_reference`, validated: (T s, h s, kp, kd, wind (3,) m/s, n_strips)."""
+    if constraint not in CONSTRAINTS:
+        raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
+    if aero is not None and aero not in AERO_READINGS:
+        raise ValueError(f"aero must be one of {AERO_READINGS} or None, got {aero!r}")
+    if gait is None and constraint != "locked":
+        raise ValueError("gait is required unless constraint='locked'")
+    if gait is not None and not callable(gait):
+        raise ValueError(f"gait must be callable t -> (θ, θ̇, θ̈), got {type(gait).__name__}")
+    T = _positive("duration", duration)
+    h = _positive("timestep", timestep)
+    kp, kd = float(kp), float(kd)
+    if not (np.isfinite(kp) and np.isfinite(kd)):
+        raise ValueError(f"kp and kd must be finite, got {kp!r}, {kd!r}")
+    wind = _as_array("wind", wind, (3,))
+    if isinstance(n_strips, bool) or not isinstance(n_strips, (int, np.integer)) or n_strips < 1:
+        raise ValueError(f"n_strips must be a positive integer, got {n_strips!r}")
+    return T, h, kp, kd, wind, int(n_strips)
+
+
+def _vector_field(table, geo, g: float, wind: np.ndarray, aero, n_strips: int, constraint: str, kp: float,
+                  kd: float, feedforward: bool):
+    """The reference's vector field ``field_(t, R, y) -> (ω_B, ẏ, aux)`` for RKMK4 (eq. lagrangian
+    with the constraint θ̈ = θ̈_c), aux = (kinematics, motion, λ, θ̈_c, wing forces, wing torques)."""
+    zeros8 = np.zeros(8)
+    zero_wrench = np.zeros((2, 3))
+    zero_u = np.zeros(14)
+
+    def field_(t: float, R: np.ndarray, y: np.ndarray):
+        th, nu = y[3:11], y[11:25]
+        kin = _kinematics(R, y[0:3], th, geo)
+        M, hq, mo = _terms(kin, nu, geo, g)
+        if aero is not None:
+            f, tq, tw = _wing_wrenches(kin, mo, geo, wind, aero, n_strips)
+            u = _generalized_from_wrench(kin, f, tw)
+        else:
+            f, tq, u = zero_wrench, zero_wrench, zero_u
+        if constraint == "locked":
+            tc = zeros8
+        else:
+            ref = table(t)
+            if constraint == "exact":
+                tc = ref[2]
+            else:
+                tc = -kp * (th - ref[0]) - kd * (nu[6:14] - ref[1])
+                if feedforward:
+                    tc = tc + ref[2]
+        qdd, lam_ = _constrained_acceleration(M, hq, u, tc)
+        ydot = np.empty(25)
+        ydot[0:11] = nu[3:14]
+        ydot[11:25] = qdd
+        return nu[0:3], ydot, (kin, mo, lam_, tc, f, tq)
+
+    return field_
+
+
 def simulate_reference(gait, duration: float, *, timestep: float = 2e-4, aero: str | None = "quasi-steady",
                        wind=(-2.0, 0.0, 0.0), n_strips: int = DEFAULT_STRIPS, gravity: bool = True,
                        initial=None, constraint: str = "exact", kp: float = CLOSED_LOOP_KP, kd: float = CLOSED_LOOP_KD,
@@ -212,58 +269,13 @@ def simulate_reference(gait, duration: float, *, timestep: float = 2e-4, aero: s
     Raises:
         ValueError: a bad argument (the message names it).
     """
-    if constraint not in CONSTRAINTS:
-        raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
-    if aero is not None and aero not in AERO_READINGS:
-        raise ValueError(f"aero must be one of {AERO_READINGS} or None, got {aero!r}")
-    if gait is None and constraint != "locked":
-        raise ValueError("gait is required unless constraint='locked'")
-    if gait is not None and not callable(gait):
-        raise ValueError(f"gait must be callable t -> (θ, θ̇, θ̈), got {type(gait).__name__}")
-    T = _positive("duration", duration)
-    h = _positive("timestep", timestep)
-    kp, kd = float(kp), float(kd)
-    if not (np.isfinite(kp) and np.isfinite(kd)):
-        raise ValueError(f"kp and kd must be finite, got {kp!r}, {kd!r}")
-    wind = _as_array("wind", wind, (3,))
-    if isinstance(n_strips, bool) or not isinstance(n_strips, (int, np.integer)) or n_strips < 1:
-        raise ValueError(f"n_strips must be a positive integer, got {n_strips!r}")
-    n_strips = int(n_strips)
+    T, h, kp, kd, wind, n_strips = _checked(gait, duration, timestep, aero, wind, n_strips, constraint, kp, kd)
     n_steps = max(1, int(np.ceil(T / h - 1e-6)))
     g = params.gravity if gravity else 0.0
     s0 = initial_state(gait, initial, constraint=constraint, params=params)
-
     table = _GaitTable(gait, h, n_steps) if gait is not None else None
-    zeros8 = np.zeros(8)
-    zero_wrench = np.zeros((2, 3))
-
     geo = _geometry(params)
-    zero_u = np.zeros(14)
-
-    def field_(t: float, R: np.ndarray, y: np.ndarray):
-        th, nu = y[3:11], y[11:25]
-        kin = _kinematics(R, y[0:3], th, geo)
-        M, hq, mo = _terms(kin, nu, geo, g)
-        if aero is not None:
-            f, tq, tw = _wing_wrenches(kin, mo, geo, wind, aero, n_strips)
-            u = _generalized_from_wrench(kin, f, tw)
-        else:
-            f, tq, u = zero_wrench, zero_wrench, zero_u
-        if constraint == "locked":
-            tc = zeros8
-        else:
-            ref = table(t)
-            if constraint == "exact":
-                tc = ref[2]
-            else:
-                tc = -kp * (th - ref[0]) - kd * (nu[6:14] - ref[1])
-                if feedforward:
-                    tc = tc + ref[2]
-        qdd, lam_ = _constrained_acceleration(M, hq, u, tc)
-        ydot = np.empty(25)
-        ydot[0:11] = nu[3:14]
-        ydot[11:25] = qdd
-        return nu[0:3], ydot, (kin, mo, lam_, tc, f, tq)
+    field_ = _vector_field(table, geo, g, wind, aero, n_strips, constraint, kp, kd, feedforward)
 
     def record(i, aux):
         kin, mo, lam[i], tcs[i], af[i], at[i] = aux
