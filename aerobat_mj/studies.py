@@ -4,8 +4,9 @@
 :class:`Distribution`, formerly ``scripts/control_study.py``'s ``draw_case``) of a
 controller, writes one JSON line per finished case, resumes a file after any kill,
 and summarises (success rate with a 95 % Wilson interval, failures by perturbation bin).
-:class:`RayEvaluator` evaluates :mod:`aerobat_mj.optimize` populations on Ray.
-docs/SCALING.md has the file format, the chunk-size measurement and cluster recipes.
+The results file is a :class:`~aerobat_mj.optimize.journal.Journal` (the optimiser's evaluation log
+is one too); pools and Ray come from :mod:`aerobat_mj.executors`.  docs/SCALING.md has the file
+format, the chunk-size measurement and cluster recipes.
 
 Determinism: case k's perturbation is a function of (seed, k) only
 (``numpy.random.default_rng([seed, k])``) and every case runs on its own fresh model
@@ -22,8 +23,6 @@ import importlib
 import json
 import math
 import os
-import re
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -32,8 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output, check_output_path, create_new, write_all
+from ._atomic import atomic_output, check_output_path
+from .executors import check_ray_address, kill_pool, process_pool, ray_session
+from .executors import chunks as _chunks
 from .model import BODY_NAMES
+from .optimize.journal import Journal
 from .params import PAPER_K2
 
 __all__ = [
@@ -52,7 +54,6 @@ __all__ = [
     "format_summary",
     "wilson_interval",
     "plot_study",
-    "RayEvaluator",
 ]
 
 FILE_FORMAT = "aerobat-study-1"
@@ -356,123 +357,66 @@ def run_chunk(settings: dict, cases: Sequence[int]) -> list[dict]:
 # results file
 # --------------------------------------------------------------------------
 
-class ResultsFile:
-    """The JSON-lines results of a study.
+def _case_key(row: dict) -> int:
+    """A results row's key: its case number (raises for a line that is not a row)."""
+    return int(row["case"])
 
-    Line 1 is the header ``{"format": FILE_FORMAT, "settings": {...}}`` (created atomically);
-    each further line is one finished case (a row of :func:`run_case`), appended with one
-    ``os.write`` of the whole line to a file opened ``O_APPEND`` and fsync'd, so a kill leaves at
-    most a torn last line, which opening the file drops (it is truncated away).  Rows are keyed by
-    ``case``: a case already present is never written again.
+
+class ResultsFile:
+    """The JSON-lines results of a study: a :class:`~aerobat_mj.optimize.journal.Journal`.
+
+    Line 1 is the header ``{"format": FILE_FORMAT, "settings": {...}}``; each further line is one
+    finished case (a row of :func:`run_case`), keyed by ``case``: a case already present is never
+    written again.  The file rules are the journal's: the header is created atomically, each row
+    is one write of the whole line and fsync'd, a torn last line (the only thing a kill can leave)
+    is cut off on opening, a damaged complete line is refused (ValueError naming the line), and a
+    file this object created is removed if the study fails before its first row.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``resume`` is False.
+        ValueError: ``path`` is not a results file, is damaged, or has other settings.
     """
+
+    WHAT = "a study results file"
 
     def __init__(self, path: str | os.PathLike, settings: dict, *, resume: bool = False) -> None:
         self.path = Path(path)
         self.settings = settings
-        self.rows: dict[int, dict] = {}
-        if self.path.exists():
-            if not resume:
-                raise FileExistsError(f"{self.path} exists; pass --resume (resume=True) to continue it, "
-                                      f"or choose another --out")
-            self._load()
-        else:
-            header = json.dumps({"format": FILE_FORMAT, "settings": settings}, allow_nan=False) + "\n"
-            create_new(self.path, header.encode())
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        self._journal = Journal(self.path, {"format": FILE_FORMAT, "settings": settings}, key=_case_key,
+                                check_header=self._check_header, resume=resume, what=self.WHAT)
+        self.rows: dict[int, dict] = self._journal.records
 
-    def _load(self) -> None:
-        data = self.path.read_bytes()
-        lines = data.split(b"\n")
-        good = len(data) if data.endswith(b"\n") else len(data) - len(lines[-1])
-        tail = lines[-1]
-        lines = lines[:-1]  # the last element is b"" (complete file) or a torn line
-        if not lines:
-            raise ValueError(f"{self.path} has no header line; it is not a study results file (choose another --out)")
-        try:
-            head = json.loads(lines[0])
-        except ValueError:
-            raise ValueError(f"{self.path}: the first line is not JSON; not a study results file") from None
-        if not isinstance(head, dict) or head.get("format") != FILE_FORMAT:
+    def _check_header(self, head: dict) -> None:
+        if head.get("format") != FILE_FORMAT:
             raise ValueError(f"{self.path} is not a study results file (format {FILE_FORMAT!r}); choose another --out")
         if head.get("settings") != self.settings:
             raise ValueError(f"{self.path} was written with other settings {json.dumps(head.get('settings'))}; "
                              f"rerun with those or choose another --out")
-        offset = len(lines[0]) + 1
-        for i, line in enumerate(lines[1:], start=2):
-            try:
-                row = json.loads(line)
-                k = int(row["case"])
-            except (ValueError, KeyError, TypeError):
-                if i == len(lines):  # a last line that does not parse: torn (e.g. by a full disk)
-                    good = offset
-                    break
-                raise ValueError(f"{self.path}: line {i} is not a result row; repair or remove it") from None
-            offset += len(line) + 1
-            self.rows.setdefault(k, row)
-        if tail or good < len(data):
-            os.truncate(self.path, good)
 
     def append(self, row: dict) -> bool:
         """Write ``row`` unless its case is already in the file; True if written."""
-        k = int(row["case"])
-        if k in self.rows:
-            return False
-        write_all(self._fd, (json.dumps(row, allow_nan=False) + "\n").encode())
-        os.fsync(self._fd)
-        self.rows[k] = row
-        return True
+        return self._journal.append(row)
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        self._journal.close()
 
     def __enter__(self) -> ResultsFile:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._journal.__exit__(exc_type, exc, tb)
 
 
 def read_results(path: str | os.PathLike) -> tuple[dict, list[dict]]:
-    """(settings, rows sorted by case) of a results file (a torn last line is ignored, not truncated)."""
-    lines = Path(path).read_bytes().split(b"\n")
-    head = json.loads(lines[0])
-    rows: dict[int, dict] = {}
-    for line in lines[1:]:
-        with contextlib.suppress(ValueError, KeyError, TypeError):
-            row = json.loads(line)
-            rows.setdefault(int(row["case"]), row)
-    return head["settings"], [rows[k] for k in sorted(rows)]
+    """(settings, rows sorted by case) of a results file, without changing it (a torn last line is
+    ignored, not cut off; a damaged line raises ValueError)."""
+    head, rows = Journal.read(path, _case_key, ResultsFile.WHAT)
+    return head.get("settings"), [rows[k] for k in sorted(rows)]
 
 
 # --------------------------------------------------------------------------
 # executors: each yields lists of rows as chunks finish
 # --------------------------------------------------------------------------
-
-_RAY_ADDRESS = re.compile(r"^(?:ray://)?(?P<host>[A-Za-z0-9.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
-
-
-def check_ray_address(address: str | None) -> str | None:
-    """``None`` (start a local Ray), ``"auto"`` (the cluster this machine belongs to) or ``HOST:PORT``.
-
-    Raises:
-        ValueError: anything else (one line naming the value).
-    """
-    if address is None or address == "auto":
-        return address
-    m = _RAY_ADDRESS.match(str(address))
-    if not m or not 0 < int(m.group("port")) < 65536:
-        raise ValueError(f"--ray-address {address!r} is not 'auto' or HOST:PORT (e.g. 127.0.0.1:6379, the "
-                         f"head's GCS port printed by `ray start --head`)")
-    return address
-
-
-def _worker_init() -> None:
-    """Local pool workers leave Ctrl-C to the parent and die at once on SIGTERM."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
 
 def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iterator[list[dict]]:
     if workers <= 1:
@@ -480,10 +424,10 @@ def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iter
             yield run_chunk(settings, ch)
         return
     import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_worker_init)
+    pool = process_pool(workers, mp.get_context("fork"))
     try:
         pending = {pool.submit(run_chunk, settings, ch) for ch in chunks}
         while pending:
@@ -495,46 +439,7 @@ def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iter
                     raise RuntimeError("a local worker process died (killed, or out of memory); the finished "
                                        "cases are in the results file: run again with --resume") from None
     finally:
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:  # a chunk may take seconds: do not wait for it
-            with contextlib.suppress(Exception):
-                p.kill()
-        for p in procs:
-            with contextlib.suppress(Exception):
-                p.join(1.0)
-
-
-RAY_OBJECT_STORE_BYTES = 100_000_000
-"""Object store of a Ray instance this module starts itself, bytes (rows are ~1 kB: little is needed)."""
-
-
-@contextlib.contextmanager
-def ray_session(address: str | None, num_cpus: int | None = None) -> Iterator:
-    """``ray`` initialised: a local instance (``address=None``, ``num_cpus`` CPUs) or the cluster at
-    ``address``; shut down at the end if this call started it."""
-    address = check_ray_address(address)
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("the ray executor needs Ray: pip install 'ray>=2.50'") from None
-    started = False
-    if not ray.is_initialized():
-        kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": True,
-              "logging_level": "error"}
-        if address is None:  # "local": a new instance even if this machine is part of a cluster
-            kw.update(num_cpus=num_cpus, object_store_memory=RAY_OBJECT_STORE_BYTES)
-        try:
-            ray.init(address=address or "local", **kw)
-        except ConnectionError as exc:
-            raise ConnectionError(f"cannot join the Ray cluster at {address!r} ({str(exc).splitlines()[0]}); "
-                                  f"check `ray status` on the head and the address") from None
-        started = True
-    try:
-        yield ray
-    finally:
-        if started:
-            ray.shutdown()
+        kill_pool(pool)  # a chunk may take seconds: do not wait for it
 
 
 def _ray_stream(settings: dict, chunks: list[list[int]], address: str | None, workers: int | None,
@@ -570,10 +475,6 @@ def _ray_stream(settings: dict, chunks: list[list[int]], address: str | None, wo
 # --------------------------------------------------------------------------
 # the study
 # --------------------------------------------------------------------------
-
-def _chunks(cases: list[int], size: int) -> list[list[int]]:
-    return [cases[i:i + size] for i in range(0, len(cases), size)]
-
 
 def control_study(n_cases: int, *, controller: str = "attitude", seed: int = 2024,
                   distribution: Distribution | None = None, horizon: float = 1.45, hold: float = 1.0,
@@ -749,101 +650,3 @@ def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Dist
         fig.savefig(tmp, format=p.suffix[1:])
     plt.close(fig)
     return p
-
-
-# --------------------------------------------------------------------------
-# optimisation populations on Ray
-# --------------------------------------------------------------------------
-
-def _cost_chunk(problem, xs: list, inner: str) -> list[float]:
-    """Costs of one chunk: one exact :func:`simulate_batch` (``inner="batch"``) or the problem's cost per point."""
-    if inner == "batch":
-        from .optimize import BatchEvaluator
-
-        return BatchEvaluator(problem, nthread=1, constraint="exact")(xs).tolist()
-    return [float(problem.cost(np.asarray(x, dtype=float))) for x in xs]
-
-
-class RayEvaluator:
-    """Evaluate :mod:`aerobat_mj.optimize` populations (and finite-difference stencils) on Ray.
-
-    The evaluator protocol of :func:`aerobat_mj.optimize.optimize`: ``evaluator(xs) -> costs``,
-    ``imap_unordered(xs)`` yielding ``(index, cost)`` as chunks finish, ``close()``.  Each chunk of
-    ``chunk_size`` points is one Ray task (retried ``max_retries`` times if its worker or node dies):
-    with ``inner="batch"`` (the default where the native plugins are built and the problem is a gait
-    or perching problem with the exact constraint) one ``simulate_batch(..., constraint="exact")``,
-    whose costs equal :class:`~aerobat_mj.optimize.BatchEvaluator`'s (so ``describe()`` is the same and
-    a run may be resumed with either); with ``inner="exact"`` the problem's own cost per point (the
-    default process pool's costs).
-
-    Args:
-        problem: the optimisation problem (pickled once into the object store).
-        address: None (a local Ray instance with ``num_cpus``), "auto" or HOST:PORT.
-        chunk_size: points per task (default: the population split evenly over the cluster's CPUs).
-    """
-
-    def __init__(self, problem, *, address: str | None = None, num_cpus: int | None = None,
-                 chunk_size: int | None = None, max_retries: int = 3, inner: str | None = None) -> None:
-        check_ray_address(address)
-        if inner is None:
-            from . import native
-
-            ok = getattr(problem, "kind", None) in ("gait", "perch") and getattr(problem, "constraint", "exact") == "exact"
-            inner = "batch" if ok and native.available() else "exact"
-        if inner not in ("batch", "exact"):
-            raise ValueError(f"inner must be 'batch' or 'exact', got {inner!r}")
-        if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
-            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
-        self.problem = problem
-        self.inner = inner
-        self.chunk_size = chunk_size
-        self.max_retries = max_retries
-        self._session = ray_session(address, num_cpus)
-        self._ray = self._session.__enter__()
-        self._problem_ref = self._ray.put(problem)
-        self._task = self._ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_cost_chunk)
-        self._cpus = max(1, int(self._ray.cluster_resources().get("CPU", 1)))
-        if inner == "batch":
-            from .optimize import BatchEvaluator
-
-            self.describe = BatchEvaluator(problem, constraint="exact").describe
-
-    def __call__(self, xs: Sequence) -> np.ndarray:
-        costs = np.empty(len(xs))
-        for i, c in self.imap_unordered(xs):
-            costs[i] = c
-        return costs
-
-    def imap_unordered(self, xs: Sequence) -> Iterator[tuple[int, float]]:
-        """``(index, cost)`` pairs as the chunks finish."""
-        if self._ray is None:
-            raise RuntimeError("this RayEvaluator was closed; make a new one")
-        ray = self._ray
-        pts = [np.asarray(x, dtype=float) for x in xs]
-        size = self.chunk_size or max(1, math.ceil(len(pts) / self._cpus))
-        idx = list(range(len(pts)))
-        refs = {self._task.remote(self._problem_ref, [pts[i] for i in ch], self.inner): ch
-                for ch in _chunks(idx, size)}
-        try:
-            while refs:
-                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
-                for ref in ready:
-                    ch = refs.pop(ref)
-                    try:
-                        costs = ray.get(ref)
-                    except ray.exceptions.RayError as exc:
-                        raise RuntimeError(f"a Ray evaluation task failed ({type(exc).__name__}); the finished "
-                                           f"evaluations are logged: run again with --resume") from None
-                    yield from zip(ch, costs, strict=True)
-        finally:
-            for ref in refs:
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
-
-    def close(self) -> None:
-        """Shut down the Ray instance if this evaluator started it."""
-        if self._ray is not None:
-            self._ray = None
-            self._session.__exit__(None, None, None)
-
-    terminate = close

@@ -348,36 +348,3 @@ def test_roll_rate_cost_per_member_targets_bit_identical():
             assert got[k] == ones[k](tt[k:k + 1], None, qvel[k:k + 1], None)[0]
     with pytest.raises(ValueError, match="RollTarget"):
         roll_rate_cost([3])
-
-
-def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # the diverging member's MuJoCo warnings go to ./MUJOCO_LOG.TXT
-    from aerobat_mj.batch import BatchEvaluator as _BatchEvaluator
-    from aerobat_mj.optimize import DIVERGED_COST, GaitProblem, PerchProblem
-
-    BatchEvaluator = functools.partial(_BatchEvaluator, backend="python")  # noqa: N806 - the Python PD loop
-
-    gp = GaitProblem(duration=0.05)
-    ev = BatchEvaluator(gp, timestep=2e-4, constraint="pd")
-    xs = [gp.x0, gp.x0 * 1.02, gp.x0 * 200.0]
-    c = ev(xs)
-    assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
-    for x, ci in zip(xs[:2], c[:2]):
-        tr = _single(gp.gait(x), 0.05, timestep=2e-4)
-        assert ci == pytest.approx(tr.gait_cost(), rel=_cost_rel(tr, drift=False), abs=0)  # same states (numba)
-    assert ev([]).shape == (0,)
-    fine = BatchEvaluator(gp, constraint="pd")  # OPTIM_TIMESTEP, costs rescaled to the problem's 0.2-ms sampling
-    assert fine.timestep == 1e-4
-    ref = simulate_batch([gp.gait(gp.x0)], 0.05, timestep=1e-4, returns="costs").costs[0]
-    # bit-identical: the same run, and the rescale 1e-4/2e-4 is exactly 0.5 (fl(2e-4) = 2·fl(1e-4))
-    assert fine([gp.x0])[0] == ref * 0.5
-
-    pp = PerchProblem(lower=(0.02, -90, -45, -60, -60), upper=(0.04, 90, 45, 60, 60), T=0.02)
-    xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
-    c = BatchEvaluator(pp, timestep=2e-4, constraint="pd")(xs)
-    for x, ci in zip(xs, c):
-        tr = _single(pp.gait(x), pp.duration_for(x), timestep=2e-4)
-        # same states (numba); the roll-rate squares are summed in another order
-        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=_cost_rel(tr, drift=False), abs=0)
-    with pytest.raises(ValueError, match="GaitProblem"):
-        BatchEvaluator(object())

@@ -234,9 +234,11 @@ def test_keyboard_interrupt_is_130(monkeypatch, capsys):
 # ----------------------------------------------------------------------------
 
 ENGINE_SIDE = ("mujoco", "matplotlib", "mediapy", "scipy", "cma", "aerobat_mj.native", "aerobat_mj.model",
-               "aerobat_mj.sim", "aerobat_mj.batch", "aerobat_mj.control", "aerobat_mj.optimize",
+               "aerobat_mj.sim", "aerobat_mj.batch", "aerobat_mj.control", "aerobat_mj.optimize.problems",
+               "aerobat_mj.optimize.evaluators", "aerobat_mj.optimize.driver", "aerobat_mj.studies",
                "aerobat_mj.validate", "aerobat_mj.render", "aerobat_mj.plots")
-"""What the CLI's import rule (aerobat_mj.cli docstring) keeps out of start-up."""
+"""What the CLI's import rule (aerobat_mj.cli docstring) keeps out of start-up (the optimiser registry,
+aerobat_mj.optimize.optimisers, is read at start-up: it loads only numpy)."""
 
 
 def test_start_up_and_parsing_load_no_engine_study_or_output():

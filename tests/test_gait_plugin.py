@@ -18,7 +18,7 @@ import pytest
 
 import aerobat_mj as ab
 from aerobat_mj import native
-from aerobat_mj.batch import BatchEvaluator, simulate_batch
+from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import ClosedLoopTarget, ExactConstraint, gait_state, inert_actuators
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset
 from aerobat_mj.model import (
@@ -30,7 +30,7 @@ from aerobat_mj.model import (
     load_flight_model,
     model_path,
 )
-from aerobat_mj.optimize import GaitProblem
+from aerobat_mj.optimize import BatchEvaluator, GaitProblem
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native plugins: {native.status()}")
 

@@ -28,9 +28,9 @@ from aerobat_mj.optimize import (
     OptimizationInterrupted,
     ProcessEvaluator,
     SerialEvaluator,
-    _InterruptGuard,
     optimize,
 )
+from aerobat_mj.optimize.interrupt import InterruptGuard
 
 EXIT_BOUND_S = 2.0
 """The requirement: any number of signals ends the run within 2 s of the first."""
@@ -196,7 +196,7 @@ def test_sigterm_ends_the_run_and_resume_continues_it(tmp_path, reference):
 
 def test_guard_raises_once_then_only_records():
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    with _InterruptGuard() as g:
+    with InterruptGuard() as g:
         with pytest.raises(OptimizationInterrupted) as info:
             signal.raise_signal(signal.SIGINT)
         assert info.value.exit_code == 130
@@ -208,7 +208,7 @@ def test_guard_raises_once_then_only_records():
 
 def test_guard_defers_a_signal_to_the_end_of_a_critical_section():
     reached = False
-    with _InterruptGuard() as g:
+    with InterruptGuard() as g:
         with pytest.raises(OptimizationInterrupted) as info, g.critical():
             signal.raise_signal(signal.SIGTERM)
             reached = True  # the section ran to its end
@@ -244,6 +244,21 @@ def test_serial_run_interrupted_by_a_signal_resumes_exactly(tmp_path, sig):
     assert len(recs) == 9
     res = optimize(p, out=tmp_path / "cut.json", evaluator=SerialEvaluator(p), resume=True, **kw)
     assert res.x == full.x and res.cost == full.cost and res.n_computed == full.n_computed - 9
+
+
+def test_a_signal_before_the_first_record_leaves_nothing_and_says_so(tmp_path):
+    """Interrupted while its first evaluation runs, a new run has logged nothing: its log is removed, so the
+    same command starts again (no --resume needed, and none offered)."""
+    p = Bowl()
+    with pytest.raises(OptimizationInterrupted) as info:
+        optimize(p, out=tmp_path / "r.json", evaluator=_SignalsItself(p, 0, signal.SIGINT), method="cmaes",
+                 max_iter=2, popsize=4, progress=False, log=None)
+    assert info.value.log_path is None and info.value.n_logged == 0
+    assert "--resume" not in str(info.value) and "again" in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+    res = optimize(p, out=tmp_path / "r.json", evaluator=SerialEvaluator(p), method="cmaes", max_iter=2,
+                   popsize=4, progress=False, log=None)
+    assert res.n_computed == res.n_evaluations
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,14 @@
-"""Optimisation runs: they descend, respect bounds, record everything, and resume exactly."""
+"""Optimisation runs: they descend, respect bounds, record everything, and resume exactly; every
+argument is checked before anything is created; the committed runs in results/ still resume to their
+recorded optima; the evaluators compute the problems' costs; the package has no import cycles."""
 
 from __future__ import annotations
 
+import ast
 import json
+import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,14 +21,25 @@ from _problems import Bowl
 from _states import roundoff
 
 from aerobat_mj import native
-from aerobat_mj.batch import BatchEvaluator
+from aerobat_mj.batch import simulate_batch
 from aerobat_mj.optimize import (
+    DIVERGED_COST,
+    BatchEvaluator,
     EvaluationLog,
     GaitProblem,
     PerchProblem,
+    ProcessEvaluator,
     SerialEvaluator,
     optimize,
 )
+from aerobat_mj.optimize.driver import run_fingerprint
+from aerobat_mj.optimize.optimisers import BOUNDS, OPTIMISERS
+from aerobat_mj.sim import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+COMMITTED_RUNS = sorted(p.name[:-len(".evals.jsonl")] for p in RESULTS.glob("*.evals.jsonl"))
+needs_native = pytest.mark.skipif(not native.available(), reason="the native plugins are not built")
 
 
 class Interrupting:
@@ -195,3 +211,284 @@ def test_resume_can_extend_a_finished_run(tmp_path):
     assert ext.x == long.x and ext.n_evaluations == long.n_evaluations  # bit-identical: same seeded replay
     with pytest.raises(ValueError, match="different settings"):
         optimize(p, out=tmp_path / "ext.json", max_iter=8, resume=True, seed=2, **kw)
+
+
+# ---------------------------------------------------------------------------
+# every argument checked before anything is created; a failed start leaves nothing
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("kw", "name"), [
+    ({"popsize": 1}, "popsize"), ({"popsize": 0}, "popsize"), ({"popsize": 2.5}, "popsize"),
+    ({"sigma0": math.nan}, "sigma0"), ({"sigma0": -1.0}, "sigma0"), ({"sigma0": 0.0}, "sigma0"),
+    ({"sigma0": 1.5}, "sigma0"), ({"seed": -5}, "seed"), ({"seed": 0}, "seed"), ({"seed": 2**32}, "seed"),
+    ({"workers": -2}, "workers"), ({"workers": 0}, "workers"), ({"max_iter": 0}, "max_iter"),
+    ({"max_iter": True}, "max_iter"), ({"fd_step": 0.0}, "fd_step"), ({"fd_step": 0.6}, "fd_step"),
+    ({"fd_step": math.inf}, "fd_step"), ({"method": "sgd"}, "method"),
+])
+def test_bad_search_settings_are_refused_before_anything_is_created(tmp_path, kw, name):
+    p = Bowl()
+    with pytest.raises(ValueError, match=rf"^{name} must be .*got {kw[name]!r}") as info:
+        optimize(p, out=tmp_path / "x.json", evaluator=SerialEvaluator(p), progress=False, log=None, **kw)
+    assert len(str(info.value).splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_search_bounds_admit_their_ends_and_nothing_beyond():
+    """Each bound's ends: an admitted end is admitted, and the next representable value beyond it is not
+    (so the messages' ranges are the checks' ranges)."""
+    for b in BOUNDS.values():
+        step = 1 if b.kind is int else None
+        beyond_low = b.low - 1 if step else np.nextafter(b.low, -np.inf)
+        assert b.admits(b.low) != b.low_open and not b.admits(beyond_low)
+        if b.high is not None:
+            beyond_high = b.high + 1 if step else np.nextafter(b.high, np.inf)
+            assert b.admits(b.high) and not b.admits(beyond_high)
+    assert BOUNDS["popsize"].check(None) is None and BOUNDS["seed"].check(np.int64(7)) == 7
+
+
+def test_evaluator_constructors_name_the_bad_argument():
+    p = GaitProblem(duration=0.01)
+    for make, name in ((lambda: ProcessEvaluator(p, 0), "workers"), (lambda: ProcessEvaluator(p, -2), "workers"),
+                       (lambda: BatchEvaluator(p, nthread=0), "nthread"),
+                       (lambda: BatchEvaluator(p, timestep=math.nan), "timestep"),
+                       (lambda: BatchEvaluator(p, constraint="servo"), "constraint")):
+        with pytest.raises(ValueError, match=rf"^{name} must"):
+            make()
+
+
+class _FailsAtStart(SerialEvaluator):
+    def imap(self, xs):
+        raise RuntimeError("the evaluator cannot run")
+        yield  # pragma: no cover - a generator that fails on its first item
+
+
+def test_a_failed_start_leaves_nothing_and_the_rerun_needs_no_resume(tmp_path):
+    p = Bowl()
+    kw = dict(method="cmaes", max_iter=2, popsize=4, progress=False, log=None)
+    with pytest.raises(RuntimeError, match="cannot run"):
+        optimize(p, out=tmp_path / "r.json", evaluator=_FailsAtStart(p), **kw)
+    assert list(tmp_path.iterdir()) == []  # no log that would block the rerun, no checkpoint, no temp file
+    res = optimize(p, out=tmp_path / "r.json", evaluator=SerialEvaluator(p), **kw)
+    assert res.n_computed == res.n_evaluations and (tmp_path / "r.evals.jsonl").exists()
+
+
+def test_a_failure_after_some_evaluations_keeps_them_for_resume(tmp_path):
+    p = Bowl()
+    kw = dict(method="cmaes", max_iter=3, popsize=4, progress=False, log=None)
+    full = optimize(p, out=tmp_path / "full.json", evaluator=SerialEvaluator(p), **kw)
+    with pytest.raises(KeyboardInterrupt):
+        optimize(p, out=tmp_path / "cut.json", evaluator=Interrupting(p, 6), **kw)
+    assert (tmp_path / "cut.evals.jsonl").read_text().count("\n") == 1 + 6
+    # a failure of a resumed run that logs nothing new keeps the log (it was not this run's to remove)
+    with pytest.raises(KeyboardInterrupt):
+        optimize(p, out=tmp_path / "cut.json", evaluator=Interrupting(p, 0), resume=True, **kw)
+    assert (tmp_path / "cut.evals.jsonl").read_text().count("\n") == 1 + 6
+    res = optimize(p, out=tmp_path / "cut.json", evaluator=SerialEvaluator(p), resume=True, **kw)
+    assert res.x == full.x and res.n_computed == full.n_computed - 6
+
+
+# ---------------------------------------------------------------------------
+# the committed runs of results/
+# ---------------------------------------------------------------------------
+
+def _committed(name: str) -> tuple[dict, object]:
+    """(result JSON, problem rebuilt from its settings) of a committed run."""
+    res = json.loads((RESULTS / f"{name}.json").read_text())
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in res["settings"]["problem"].items()}
+    problem = GaitProblem(**fields) if fields["kind"] == "gait" else PerchProblem(**fields)
+    return res, problem
+
+
+class _Replay:
+    """An evaluator that must never be asked for a cost (every point is in the log); ``describe`` as given."""
+
+    def __init__(self, described: dict | None) -> None:
+        if described is not None:
+            self.describe = lambda: described
+
+    def __call__(self, xs):
+        raise AssertionError(f"the replay asked for {len(xs)} new evaluations")
+
+
+CMAES_PATH_NOT_REPRODUCED_HERE = {"gait_cmaes_native", "gait_cmaes_pd_native", "perch_cmaes_native"}
+"""Committed runs whose CMA-ES path this machine does not retrace bit for bit from their own logs: from
+generation 2 on, cma asks for points ≈ 1e-12 relative (1e-10 deg) away from the logged ones, the same with
+the pre-package optimize.py (main 868a5cc), while the other runs (made earlier) replay exactly here and
+cma's arithmetic is unaffected by an in-process native batch.  So these three were made where numpy/cma
+round differently (another host or library build); rerunning them here would regenerate them."""
+
+
+@pytest.mark.parametrize("name", COMMITTED_RUNS)
+def test_committed_runs_resume_to_their_recorded_optimum_bit_for_bit(tmp_path, name):
+    """Resuming a committed run (on a copy of its log) recomputes nothing and returns the committed
+    optimum exactly: its settings still hash to the fingerprint of the settings in the log's header
+    (which the driver recomputes: the oldest log, gait_cmaes_exact, stores a fingerprint made by an
+    earlier rule that also hashed max_iter), and the optimiser, replayed against the logged costs
+    (exact hex), makes the same operations as when it ran.  For CMAES_PATH_NOT_REPRODUCED_HERE the
+    first generation (sampled from the seed alone) is replayed instead."""
+    res, problem = _committed(name)
+    s = res["settings"]
+    head = json.loads((RESULTS / f"{name}.evals.jsonl").read_text().split("\n", 1)[0])
+    assert run_fingerprint(s) == run_fingerprint(head["settings"])
+    if "evaluator" in s:  # today's evaluator of that kind still describes itself the same way
+        ev = BatchEvaluator(problem, constraint=s["evaluator"]["constraint"])
+        assert ev.describe() == s["evaluator"]
+    shutil.copy(RESULTS / f"{name}.evals.jsonl", tmp_path / "run.evals.jsonl")
+    whole = name not in CMAES_PATH_NOT_REPRODUCED_HERE
+    again = optimize(problem, method=s["method"], out=tmp_path / "run.json", resume=True,
+                     max_iter=s["max_iter"] if whole else 1, evaluator=_Replay(s.get("evaluator")), x0=s["x0"],
+                     sigma0=s["sigma0"], popsize=s["popsize"], seed=s["seed"], fd_step=s["fd_step"],
+                     progress=False, log=None)
+    assert again.n_computed == 0
+    if whole:
+        assert again.x == res["x"] and again.cost == res["cost"] and again.n_evaluations == res["n_evaluations"]
+    else:
+        assert again.history[0] == res["history"][0]
+    assert (tmp_path / "run.evals.jsonl").read_bytes() == (RESULTS / f"{name}.evals.jsonl").read_bytes()
+
+
+def _logged(name: str, n: int) -> list[tuple[np.ndarray, float]]:
+    lines = (RESULTS / f"{name}.evals.jsonl").read_text().splitlines()[1:1 + n]
+    recs = [json.loads(ln) for ln in lines]
+    return [(np.array([float.fromhex(h) for h in r["x"]]), r["cost"]) for r in recs]
+
+
+COMMITTED_COST_REL = 1e-6
+"""How closely today's evaluators must reproduce costs logged by the committed runs.  The logs were
+written by earlier versions of the engine whose arithmetic differed by round-off (e.g. another, equivalent
+λ solve).  Such a change perturbs each of the n = 1e4–2e4 steps of a 2-s flight by O(eps), and the stable,
+non-chaotic flight carries it to the cost with a gain κ: ≈ n·eps·κ = 4e-12·κ, so 1e-6 allows κ up to 2e5.
+Any change of what is simulated (step, integrator, constraint, aero reading, wind, duration, servo law)
+changes these costs by 1e-3 relative or more (docs/BATCH.md: the PD step alone moves them by percent)."""
+
+
+@needs_native
+@pytest.mark.parametrize(("name", "constraint"), [("gait_cmaes_pd_native", "pd"), ("gait_cmaes_native", "exact"),
+                                                  ("perch_cmaes_native", "exact")])
+def test_batch_evaluator_reproduces_the_committed_batch_runs(name, constraint):
+    """The batch evaluator as `aerobat optimize --evaluator batch [--batch-constraint pd]` builds it
+    recomputes the first logged costs of the committed runs (results/gait_cmaes_pd_native.json: the
+    native servo law at 0.1 ms)."""
+    res, problem = _committed(name)
+    assert res["settings"]["evaluator"]["constraint"] == constraint
+    recs = _logged(name, 3)
+    got = BatchEvaluator(problem, constraint=constraint)([x for x, _ in recs])
+    np.testing.assert_allclose(got, [c for _, c in recs], rtol=COMMITTED_COST_REL, atol=0)
+
+
+def test_serial_cost_reproduces_the_committed_exact_run():
+    _, problem = _committed("gait_cmaes_exact")
+    ((x, cost),) = _logged("gait_cmaes_exact", 1)
+    assert problem.cost(x) == pytest.approx(cost, rel=COMMITTED_COST_REL, abs=0)
+
+
+# ---------------------------------------------------------------------------
+# the batch evaluator's semantics
+# ---------------------------------------------------------------------------
+
+@needs_native
+def test_batch_evaluator_matches_problem_semantics(tmp_path, monkeypatch):
+    """PD mode on the native servo law.  Each member is the batch-of-one run simulate() makes, so the
+    states are bit-identical; the costs are sums over n samples formed in another order: n·eps relative.
+    A diverging member costs DIVERGED_COST; the others are unaffected."""
+    monkeypatch.chdir(tmp_path)  # the diverging member's MuJoCo warnings go to ./MUJOCO_LOG.TXT
+    gp = GaitProblem(duration=0.05)
+    ev = BatchEvaluator(gp, timestep=2e-4, constraint="pd")
+    xs = [gp.x0, gp.x0 * 1.02, gp.x0 * 200.0]
+    c = ev(xs)
+    assert c[2] == DIVERGED_COST and list(ev.last_result.failed) == [2]
+    for x, ci in zip(xs[:2], c[:2], strict=True):
+        tr = simulate(gp.gait(x), 0.05, constraint="pd", timestep=2e-4)
+        assert ci == pytest.approx(tr.gait_cost(), rel=len(tr) * np.finfo(float).eps, abs=0)
+    assert ev([]).shape == (0,)
+    fine = BatchEvaluator(gp, constraint="pd")  # 0.1 ms, costs rescaled to the problem's 0.2-ms sampling
+    assert fine.timestep == 1e-4
+    ref = simulate_batch([gp.gait(gp.x0)], 0.05, timestep=1e-4, returns="costs", constraint="pd").costs[0]
+    # bit-identical: the same run, and the rescale 1e-4/2e-4 is exactly 0.5 (fl(2e-4) = 2·fl(1e-4))
+    assert fine([gp.x0])[0] == ref * 0.5
+
+    pp = PerchProblem(lower=(0.02, -90, -45, -60, -60), upper=(0.04, 90, 45, 60, 60), T=0.02)
+    xs = [np.array([0.02, -40.0, 0.0, 0.0, -10.0]), np.array([0.035, 20.0, 5.0, -5.0, 3.0])]
+    c = BatchEvaluator(pp, timestep=2e-4, constraint="pd")(xs)
+    for x, ci in zip(xs, c, strict=True):
+        tr = simulate(pp.gait(x), pp.duration_for(x), constraint="pd", timestep=2e-4)
+        assert ci == pytest.approx(pp.cost_of(tr, x[0]), rel=len(tr) * np.finfo(float).eps, abs=0)
+    with pytest.raises(ValueError, match="GaitProblem"):
+        BatchEvaluator(object())
+
+
+# ---------------------------------------------------------------------------
+# structure: the registry, no import cycles
+# ---------------------------------------------------------------------------
+
+def test_a_registered_optimiser_runs_through_the_driver(tmp_path, monkeypatch):
+    """The registry is the one place an optimiser is named: an adaptor added to it runs through
+    optimize(), with the log, the checkpoint and resume, and nothing else changes."""
+    def grid(search, u0, s):  # 3 iterations of a coarse grid search along the first axis
+        for k in range(min(3, s.max_iter)):
+            search.evaluate([np.r_[t, u0[1:]] for t in np.linspace(0, 1, 5) + 0.01 * k])
+            search.end_iteration()
+
+    from aerobat_mj.optimize.optimisers import Optimiser
+
+    monkeypatch.setitem(OPTIMISERS, "grid", Optimiser("grid", "a test grid search", grid))
+    p = Bowl()
+    res = optimize(p, method="grid", out=tmp_path / "g.json", max_iter=3, evaluator=SerialEvaluator(p),
+                   progress=False, log=None)
+    assert res.method == "grid" and res.n_iterations == 3 and res.n_evaluations == 1 + 15
+    again = optimize(p, method="grid", out=tmp_path / "g.json", max_iter=3, evaluator=_Replay(None), resume=True,
+                     progress=False, log=None)
+    assert again.x == res.x and again.n_computed == 0
+
+
+def _package_imports() -> dict[str, set[str]]:
+    """module → package modules it imports, anywhere in its source (function-local imports included); a
+    name taken from a lazy package (``_EXPORTS``) counts as an import of the submodule that defines it."""
+    pkg = ROOT / "aerobat_mj"
+    files = {".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f
+             for f in pkg.rglob("*.py")}
+    exports: dict[str, dict[str, str]] = {}
+    for mod, f in files.items():
+        for node in ast.parse(f.read_text()).body:
+            if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "_EXPORTS" for t in node.targets):
+                exports[mod] = {k: f"{mod}.{v}" for k, v in ast.literal_eval(node.value).items()}
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for mod, f in files.items():
+        here = mod if f.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = here.split(".")[:len(here.split(".")) - node.level + 1]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                for a in node.names:
+                    target = exports.get(base, {}).get(a.name) or (f"{base}.{a.name}" if f"{base}.{a.name}" in files
+                                                                   else base)
+                    graph[mod].add(target)
+            elif isinstance(node, ast.Import):
+                graph[mod].update(a.name for a in node.names)
+        graph[mod] = {t for t in graph[mod] if t in files and t != mod}
+    return graph
+
+
+def test_no_import_cycles_and_studies_use_only_the_journal():
+    graph = _package_imports()
+    state: dict[str, int] = {}
+
+    def visit(m: str, path: list[str]) -> None:
+        state[m] = 1
+        for t in sorted(graph[m]):
+            assert state.get(t) != 1, f"import cycle: {' -> '.join(path[path.index(t):] + [t])}"
+            if t not in state:
+                visit(t, path + [t])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    from_studies = {t for t in graph["aerobat_mj.studies"] if t.startswith("aerobat_mj.optimize")}
+    assert from_studies == {"aerobat_mj.optimize.journal"}
+    light = ("aerobat_mj.optimize.journal", "aerobat_mj.optimize.optimisers", "aerobat_mj.optimize.interrupt",
+             "aerobat_mj.executors")
+    for m in light:  # the modules the CLI's parser and the studies load import nothing of the engine
+        assert graph[m] <= {"aerobat_mj._atomic", "aerobat_mj.optimize"}, (m, graph[m])

@@ -1,13 +1,21 @@
-"""`aerobat optimize` outputs: default folder, existing runs, --resume without a log, --gait as the start."""
+"""`aerobat optimize` outputs: default folder, existing runs, --resume without a log, --gait as the start;
+every option checked before anything is created (end to end, as a user runs it), the ranges in --help,
+the choices read from the registries."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import subprocess
+import sys
 
 import numpy as np
+import pytest
 
-from aerobat_mj.cli import main
+from aerobat_mj.cli import build_parser, main
 from aerobat_mj.optimize import GAIT_BOUNDS_DEG
+from aerobat_mj.optimize.evaluators import BATCH_CONSTRAINTS
+from aerobat_mj.optimize.optimisers import BOUNDS, OPTIMISERS, Optimiser
 from aerobat_mj.params import PAPER_K1_DEG
 
 # one CMA-ES generation of 2 members, 10 ms of flight each, on a one-process pool
@@ -77,3 +85,78 @@ def test_missing_gait_file_is_one_line(tmp_path, capsys):
     code, err = _run(capsys, "gait", "--gait", str(tmp_path / "nope.json"), "--out", str(tmp_path / "x.json"),
                      *TINY)
     assert code == 2 and "nope.json" in err and len(err.strip().splitlines()) == 1, err
+
+
+def _aerobat(*argv: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "aerobat_mj.cli", *argv], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+BAD_OPTIONS = [
+    (["--popsize", "1"], "--popsize", "'1'", "≥ 2"),
+    (["--popsize", "0"], "--popsize", "'0'", "≥ 2"),
+    (["--sigma", "nan"], "--sigma", "'nan'", "(0, 1]"),
+    (["--sigma", "-1"], "--sigma", "'-1'", "(0, 1]"),
+    (["--seed", "-5"], "--seed", "'-5'", "1 … 4294967295"),
+    (["--seed", "0"], "--seed", "'0'", "1 … 4294967295"),
+    (["--workers", "-2"], "--workers", "'-2'", "positive integer"),
+    (["--workers", "0"], "--workers", "'0'", "positive integer"),
+    (["--max-iter", "0"], "--max-iter", "'0'", "≥ 1"),
+    (["--fd-step", "0"], "--fd-step", "'0'", "(0, 0.5]"),
+    (["--fd-step", "0.6"], "--fd-step", "'0.6'", "(0, 0.5]"),
+    (["--duration", "nan"], "--duration", "'nan'", "positive"),
+    (["--method", "sgd"], "--method", "'sgd'", "cmaes"),
+    (["--batch-constraint", "pd"], "--batch-constraint", "", "--evaluator batch"),
+    (["--ray-address", "auto"], "--ray-address", "", "--evaluator ray"),
+    (["--evaluator", "ray", "--ray-address", "nohost"], "--ray-address", "'nohost'", "HOST:PORT"),
+]
+
+
+def test_every_bad_option_is_one_line_before_anything_and_the_rerun_works(tmp_path):
+    """Each bad value: exit 2, one line naming the option, the value and the admissible range (the fix),
+    and nothing written, so the same command with a good value and the same --out then runs."""
+    out = tmp_path / "run.json"
+    for argv, option, value, fix in BAD_OPTIONS:
+        r = _aerobat("optimize", "gait", "--out", str(out), *TINY, *argv, cwd=tmp_path)
+        err = r.stderr.strip()
+        assert r.returncode == 2, (argv, r.stdout, r.stderr)
+        assert len(err.splitlines()) == 1 and "Traceback" not in r.stderr, err
+        assert option in err and value in err and fix in err, (argv, err)
+        assert list(tmp_path.iterdir()) == [], (argv, list(tmp_path.iterdir()))
+    r = _aerobat("optimize", "gait", "--out", str(out), *TINY, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["n_evaluations"] == 1 + 2
+
+
+def test_help_shows_every_search_options_range():
+    acts = _optimize_actions()
+    for option, name in (("--max-iter", "max_iter"), ("--popsize", "popsize"), ("--sigma", "sigma0"),
+                         ("--seed", "seed"), ("--fd-step", "fd_step")):
+        assert BOUNDS[name].range_text() in acts[option].help, (option, acts[option].help)
+    assert "≥ 1" in acts["--workers"].help and "> 0" in acts["--duration"].help
+    text = " ".join(build_parser()._subparsers._group_actions[0]
+                    .choices["optimize"].format_help().split())
+    assert "CMA-ES random seed, 1 … 4294967295" in text  # as printed
+
+
+def _optimize_actions() -> dict[str, argparse.Action]:
+    sub = build_parser()._subparsers._group_actions[0].choices["optimize"]
+    return {a.option_strings[0]: a for a in sub._actions if a.option_strings}
+
+
+def test_choices_are_the_registries(monkeypatch):
+    """--method lists the optimiser registry (so a registered optimiser is on the command line with no
+    change to it) and --batch-constraint the batch evaluator's constraints."""
+    acts = _optimize_actions()
+    assert acts["--method"].choices == list(OPTIMISERS) and acts["--method"].default == "cmaes"
+    assert acts["--batch-constraint"].choices == list(BATCH_CONSTRAINTS)
+    monkeypatch.setitem(OPTIMISERS, "grid", Optimiser("grid", "a coarse grid", lambda search, u0, s: None))
+    acts = _optimize_actions()
+    assert "grid" in acts["--method"].choices and "grid: a coarse grid" in acts["--method"].help
+
+
+@pytest.mark.parametrize(("option", "text"), [("--max-iter", "1"), ("--popsize", "2"), ("--sigma", "1"),
+                                              ("--seed", "4294967295"), ("--fd-step", "0.5")])
+def test_the_ends_of_each_range_are_accepted(option, text):
+    args = build_parser().parse_args(["optimize", "gait", option, text])
+    assert float(getattr(args, option.lstrip("-").replace("-", "_"))) == float(text)

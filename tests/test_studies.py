@@ -160,6 +160,48 @@ def test_results_file_drops_a_torn_line_and_never_writes_a_case_twice(tmp_path):
     assert _raw_cases(p) == [0, 1, 2]
 
 
+def test_a_study_that_fails_before_its_first_row_leaves_no_file(tmp_path, monkeypatch):
+    """A start that fails (here: the first chunk raises) removes the results file it created, so the same
+    command runs again without --resume; a failure after rows keeps them for --resume."""
+    out = tmp_path / "s.jsonl"
+
+    def broken(settings, cases):
+        raise RuntimeError("the controller cannot start")
+
+    monkeypatch.setattr(st, "run_chunk", broken)
+    with pytest.raises(RuntimeError, match="cannot start"):
+        st.control_study(2, out=out, workers=1, **SHORT)
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    calls, run_chunk = [], st.run_chunk
+
+    def second_fails(settings, cases):
+        calls.append(cases)
+        if len(calls) > 1:
+            raise RuntimeError("a later chunk failed")
+        return run_chunk(settings, cases)
+
+    monkeypatch.setattr(st, "run_chunk", second_fails)
+    with pytest.raises(RuntimeError, match="later chunk"):
+        st.control_study(2, out=out, workers=1, chunk_size=1, **SHORT)
+    assert _raw_cases(out) == [0]
+    monkeypatch.undo()
+    st.control_study(2, out=out, workers=1, chunk_size=1, resume=True, **SHORT)
+    assert _raw_cases(out) == [0, 1]
+
+
+def test_executor_helpers_check_their_arguments():
+    from aerobat_mj import executors as ex
+
+    assert ex.chunks(list(range(5)), 2) == [[0, 1], [2, 3], [4]] and ex.chunks([], 3) == []
+    assert ex.check_workers(None) is None and ex.check_workers(np.int64(3)) == 3
+    for bad in (0, -2, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="workers must be a whole number"):
+            ex.check_workers(bad)
+    with pytest.raises(ValueError, match="chunk size"):
+        ex.chunks([1], 0)
+
+
 # --------------------------------------------------------------------------
 # executors
 # --------------------------------------------------------------------------
@@ -240,19 +282,19 @@ def test_ray_evaluator_gives_the_exact_and_batch_costs(local_ray):
     they agree with the serial cost to n·eps relative.  The exact inner path is the problem's own cost:
     the same operations, so identical."""
     from aerobat_mj import native
-    from aerobat_mj.optimize import GaitProblem
+    from aerobat_mj.optimize import GaitProblem, RayEvaluator
 
     p = GaitProblem(duration=0.1)
     xs = [p.x0, p.x0 + 0.5, p.x0 - 0.3]
     serial = np.array([p.cost(x) for x in xs])
-    ev = st.RayEvaluator(p, chunk_size=2, inner="exact")
+    ev = RayEvaluator(p, chunk_size=2, inner="exact")
     try:
         assert np.array_equal(ev(xs), serial)
         assert sorted(i for i, _ in ev.imap_unordered(xs)) == [0, 1, 2]
     finally:
         ev.close()
     if native.available():
-        ev = st.RayEvaluator(p, chunk_size=2)
+        ev = RayEvaluator(p, chunk_size=2)
         try:
             assert ev.inner == "batch"
             n = round(p.duration / 2e-4)
@@ -265,11 +307,11 @@ def test_ray_evaluator_gives_the_exact_and_batch_costs(local_ray):
 def test_cmaes_on_the_ray_evaluator_is_the_serial_run(tmp_path, local_ray):
     """optimize() through RayEvaluator (imap_unordered, chunks of 3 on two workers) follows the same
     CMA-ES path as the serial evaluator: every cost is the same computation, so the results are equal."""
-    from aerobat_mj.optimize import GaitProblem, SerialEvaluator, optimize
+    from aerobat_mj.optimize import GaitProblem, RayEvaluator, SerialEvaluator, optimize
 
     p = GaitProblem(duration=0.02)
     kw = {"method": "cmaes", "max_iter": 2, "popsize": 5, "seed": 3, "progress": False, "log": None}
-    ev = st.RayEvaluator(p, chunk_size=3, inner="exact")
+    ev = RayEvaluator(p, chunk_size=3, inner="exact")
     try:
         a = optimize(p, out=tmp_path / "a.json", evaluator=ev, **kw)
     finally:

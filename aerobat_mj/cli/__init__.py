@@ -14,7 +14,8 @@ argument types).  Gait and perching files are read by the one loader,
 
 Import rule: a CLI module imports at its top only what is cheap and MuJoCo-free
 (the standard library, numpy, tqdm, :mod:`~aerobat_mj.gaitfile`,
-:mod:`~aerobat_mj.gait`, :mod:`~aerobat_mj.trajectory`).  The engine, the
+:mod:`~aerobat_mj.gait`, :mod:`~aerobat_mj.trajectory`, :mod:`~aerobat_mj.executors`, and the
+optimiser registry :mod:`aerobat_mj.optimize.optimisers`, which the ``--method`` choices come from).  The engine, the
 studies and the outputs (MuJoCo, the native plugins, EGL, matplotlib) are
 imported inside the command that uses them, marked ``# lazy``, so that
 ``aerobat --help`` and argument errors come at once and before anything slow

@@ -1,4 +1,11 @@
-"""``aerobat optimize gait|perch`` (argument parsing and printing only)."""
+"""``aerobat optimize gait|perch`` (argument parsing and printing only).
+
+The ``--method`` choices and their help come from the optimiser registry
+(:data:`aerobat_mj.optimize.optimisers.OPTIMISERS`), and the search options' checks and the
+ranges in ``--help`` from its :data:`~aerobat_mj.optimize.optimisers.BOUNDS`: the registry module
+loads only numpy, so reading it keeps ``aerobat --help`` fast.  Every option is checked before
+anything is created or started (exit 2, one line naming the option, the value and the fix).
+"""
 
 from __future__ import annotations
 
@@ -9,27 +16,58 @@ from pathlib import Path
 
 import numpy as np
 
+from ..executors import check_ray_address
 from ..gaitfile import load_k1_deg
-from .args import DefaultsHelpFormatter
+from ..optimize.optimisers import BOUNDS, OPTIMISERS, Bound
+from .args import DefaultsHelpFormatter, positive_float, positive_int
 
-__all__ = ["register"]
+__all__ = ["register", "EVALUATORS"]
+
+EVALUATORS = ("exact", "batch", "ray")
+"""``--evaluator``: a process pool over the exact simulator, one native batch per population, or Ray."""
+
+BATCH_CONSTRAINTS = ("exact", "pd")
+"""``--batch-constraint``: :data:`aerobat_mj.optimize.evaluators.BATCH_CONSTRAINTS`, written out because
+that module loads the engine, which ``--help`` must not (tests/test_optimize_cli.py checks they agree)."""
+
+
+def _bounded(bound: Bound):
+    """argparse type: a value of ``bound``'s kind in its range (the optimiser's own check)."""
+
+    def parse(text: str):
+        try:
+            value = bound.kind(text)
+        except ValueError:
+            value = None
+        if value is None or not bound.admits(value):
+            why = f" ({bound.why})" if bound.why else ""
+            raise argparse.ArgumentTypeError(f"expected {bound.describe()}{why}, got {text!r}")
+        return value
+
+    parse.__name__ = bound.name
+    return parse
+
+
+def _check_combinations(args: argparse.Namespace) -> None:
+    """Options that are only meaningful together (checked before anything is created)."""
+    if args.batch_constraint is not None and args.evaluator != "batch":
+        raise ValueError("--batch-constraint needs --evaluator batch")
+    if args.ray_address is not None and args.evaluator != "ray":
+        raise ValueError("--ray-address needs --evaluator ray")
+    check_ray_address(args.ray_address)
 
 
 def _evaluator(args, problem):
-    if args.batch_constraint is not None and args.evaluator != "batch":
-        raise ValueError("--batch-constraint needs --evaluator batch")
+    """The evaluator of ``--evaluator`` (None: the driver's process pool over the exact simulator)."""
     if args.evaluator == "batch":
         from ..optimize import BatchEvaluator  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
 
         return BatchEvaluator(problem, nthread=args.workers, constraint=args.batch_constraint)
     if args.evaluator == "ray":
-        from ..studies import RayEvaluator, check_ray_address  # lazy: Ray and the engine
+        from ..optimize import RayEvaluator  # lazy: Ray and the engine
 
-        check_ray_address(args.ray_address)
         return RayEvaluator(problem, address=args.ray_address, num_cpus=args.workers)
-    if args.ray_address is not None:
-        raise ValueError("--ray-address needs --evaluator ray")
-    return None  # process pool over the exact simulator
+    return None
 
 
 def _k1_from(path: str | None):
@@ -45,16 +83,14 @@ DEFAULT_OUT_DIR = Path("out")
 
 def _out_path(args: argparse.Namespace) -> Path:
     """The result JSON, checked against --resume before any work (one-line errors)."""
-    from ..optimize import evaluation_log_path  # lazy: the optimisers import the engine and MuJoCo
+    from ..optimize.driver import check_output, evaluation_log_path  # lazy: the driver imports the engine
 
     if args.out is None:
         out = DEFAULT_OUT_DIR / f"{args.problem}_{args.method}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
     else:
         out = Path(args.out)
-        if not out.parent.is_dir():
-            raise FileNotFoundError(f"output directory {out.parent} does not exist; create it first "
-                                    f"(mkdir -p {out.parent})")
+    out = check_output(out)
     log = evaluation_log_path(out)
     if args.resume and not log.exists():
         raise ValueError(f"--resume: nothing to resume, {log} does not exist; "
@@ -74,36 +110,54 @@ def _check_start(spec: str, k1, problem) -> None:
                          f"(aerobat_mj.optimize.GAIT_BOUNDS_DEG); start from a gait inside them")
 
 
-def _cmd(args: argparse.Namespace) -> int:
-    from ..optimize import GaitProblem, OptimizationInterrupted, PerchProblem, optimize  # lazy: MuJoCo
+def _problem(args: argparse.Namespace):
+    """(problem, x0) of the command line (x0 None: the problem's own start)."""
+    from ..optimize import GaitProblem, PerchProblem  # lazy: MuJoCo
 
     aero = None if args.aero == "none" else args.aero
-    x0 = None
     if args.problem == "gait":
         problem = GaitProblem(duration=args.duration, aero=aero)
+        x0 = None
         if args.gait is not None:  # the starting point of the search
             x0 = _k1_from(args.gait)
             _check_start(args.gait, x0, problem)
+        return problem, x0
+    kw = {}
+    k1 = _k1_from(args.gait)
+    if k1 is not None:
+        kw["k1_deg"] = k1
+    return PerchProblem(aero=aero, feedforward=not args.literal_constraint, literal_rate=args.literal_rate,
+                        roll_sign=args.roll_sign, **kw), None
+
+
+def _interrupted(exc) -> int:
+    # the run is stopped and its log closed: further signals must not interrupt the exit
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    if exc.log_path is None:
+        tail = "nothing was logged yet; run the same command again to start"
     else:
-        kw = {}
-        k1 = _k1_from(args.gait)
-        if k1 is not None:
-            kw["k1_deg"] = k1
-        problem = PerchProblem(aero=aero, feedforward=not args.literal_constraint,
-                               literal_rate=args.literal_rate, roll_sign=args.roll_sign, **kw)
+        tail = f"{exc.n_logged} evaluations saved in {exc.log_path}; run the same command with --resume to continue"
+    print(f"aerobat optimize: interrupted by {exc.signal_name}; {tail}", file=sys.stderr, flush=True)
+    return exc.exit_code
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    from ..optimize import OptimizationInterrupted, optimize  # lazy: MuJoCo
+
+    _check_combinations(args)
+    problem, x0 = _problem(args)
     out = _out_path(args)
+    evaluator = _evaluator(args, problem)
     try:
         res = optimize(problem, method=args.method, out=out, resume=args.resume, max_iter=args.max_iter,
-                       evaluator=_evaluator(args, problem), workers=args.workers, popsize=args.popsize,
-                       x0=x0, sigma0=args.sigma, seed=args.seed, progress=not args.quiet)
+                       evaluator=evaluator, workers=args.workers, popsize=args.popsize, x0=x0,
+                       sigma0=args.sigma, seed=args.seed, fd_step=args.fd_step, progress=not args.quiet)
     except OptimizationInterrupted as exc:
-        # the run is stopped and its log closed: further signals must not interrupt the exit
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_IGN)
-        saved = f"{exc.n_logged} evaluations saved in {exc.log_path}; " if exc.log_path else ""
-        print(f"aerobat optimize: interrupted by {exc.signal_name}; {saved}run the same command with --resume "
-              f"to continue", file=sys.stderr, flush=True)
-        return exc.exit_code
+        return _interrupted(exc)
+    finally:
+        if evaluator is not None:
+            evaluator.close()
     names = res.params["names"]
     print(f"{args.problem} optimum after {res.n_iterations} iterations, {res.n_evaluations} evaluations "
           f"({res.wall_time_s:.0f} s): cost {res.cost:.6g} (start {res.cost0:.6g})")
@@ -113,12 +167,32 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0
 
 
+def _range(name: str) -> str:
+    return BOUNDS[name].range_text()
+
+
+def _add_search_options(s: argparse.ArgumentParser) -> None:
+    """--method and the optimiser settings, from the registry and its bounds."""
+    s.add_argument("--method", choices=list(OPTIMISERS), default=next(iter(OPTIMISERS)),
+                   help="; ".join(f"{o.name}: {o.summary}" for o in OPTIMISERS.values()))
+    s.add_argument("--max-iter", type=_bounded(BOUNDS["max_iter"]), default=40,
+                   help=f"optimiser iterations, {_range('max_iter')}: CMA-ES generations or trust-constr iterations")
+    s.add_argument("--popsize", type=_bounded(BOUNDS["popsize"]), default=None,
+                   help=f"CMA-ES population, {_range('popsize')} (default: the library's 4 + 3 ln n: 11 for "
+                        f"the gait, 8 for perching)")
+    s.add_argument("--sigma", type=_bounded(BOUNDS["sigma0"]), default=0.1,
+                   help=f"CMA-ES initial step, a fraction of each bound's width, {_range('sigma0')}")
+    s.add_argument("--seed", type=_bounded(BOUNDS["seed"]), default=1,
+                   help=f"CMA-ES random seed, {_range('seed')} (the run is deterministic given it; 0 would "
+                        f"mean 'from the clock' to cma)")
+    s.add_argument("--fd-step", type=_bounded(BOUNDS["fd_step"]), default=1e-3,
+                   help=f"trust-constr finite-difference step, a fraction of each bound's width, {_range('fd_step')}")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("optimize", help="the paper's gait (eq. optimizer) or perching (eq. optimizer_2) optimisation",
                        formatter_class=DefaultsHelpFormatter)
     s.add_argument("problem", choices=["gait", "perch"], help="gait: k1 (11 angles); perch: k2 (t0 and 4 offsets)")
-    s.add_argument("--method", choices=["cmaes", "trust-constr"], default="cmaes",
-                   help="cmaes (derivative-free) or trust-constr (interior point, as the paper)")
     s.add_argument("--out", default=None,
                    help="result JSON; its evaluation log (.evals.jsonl) and checkpoint (.checkpoint.json) go next "
                         "to it. An existing log is never overwritten: pass --resume or choose a new --out "
@@ -127,24 +201,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue the run logged next to --out with the same settings (only --max-iter may "
                         "change); refused if there is no log. Ctrl-C (exit 130) or SIGTERM (143) stops a run "
                         "within about a second, keeping every finished evaluation for --resume")
-    s.add_argument("--max-iter", type=int, default=40,
-                   help="optimiser iterations: CMA-ES generations or trust-constr iterations")
-    s.add_argument("--workers", type=int, default=None, help="processes / threads (default: all cores)")
-    s.add_argument("--evaluator", choices=["exact", "batch", "ray"], default="exact",
+    _add_search_options(s)
+    s.add_argument("--workers", type=positive_int, default=None,
+                   help="processes (exact), threads (batch) or local Ray CPUs, ≥ 1 (default: all cores)")
+    s.add_argument("--evaluator", choices=list(EVALUATORS), default="exact",
                    help="exact: one simulation per evaluation in a process pool; batch: each population at "
                         "once on MuJoCo's native engine (the exact constraint with RK4 where the native "
-                        "plugins are built, else PD servos on mujoco.batch); ray: each population in chunks "
-                        "on Ray, one exact batch per chunk (docs/SCALING.md)")
-    s.add_argument("--batch-constraint", choices=["exact", "pd"], default=None,
+                        "plugins are built, else PD servos); ray: each population in chunks on Ray, one "
+                        "exact batch per chunk (docs/SCALING.md)")
+    s.add_argument("--batch-constraint", choices=list(BATCH_CONSTRAINTS), default=None,
                    help="with --evaluator batch: exact (the default where the native plugins are built: "
-                        "RK4 at 0.2 ms) or pd (the servos, implicitfast at 0.1 ms: the cheap approximate "
-                        "search of docs/BATCH.md)")
+                        "RK4 at 0.2 ms) or pd (the gait plugin's servo law, implicitfast at 0.1 ms: the cheap "
+                        "approximate search of docs/BATCH.md)")
     s.add_argument("--ray-address", default=None,
                    help="with --evaluator ray: 'auto' or HOST:PORT joins that cluster (default: start a local Ray)")
-    s.add_argument("--popsize", type=int, default=None, help="CMA-ES population")
-    s.add_argument("--sigma", type=float, default=0.1, help="CMA-ES initial step, fraction of the bounds")
-    s.add_argument("--seed", type=int, default=1, help="CMA-ES random seed (the run is deterministic given it)")
-    s.add_argument("--duration", type=float, default=2.0, help="gait: simulated s per evaluation")
+    s.add_argument("--duration", type=positive_float, default=2.0, help="gait: simulated s per evaluation, > 0")
     s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
                    help="wing aerodynamics reading")
     s.add_argument("--gait", default=None,
