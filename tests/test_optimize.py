@@ -33,7 +33,7 @@ from aerobat_mj.optimize import (
     optimize,
 )
 from aerobat_mj.optimize.driver import run_fingerprint
-from aerobat_mj.optimize.optimisers import BOUNDS, OPTIMISERS
+from aerobat_mj.optimize.optimisers import OPTIMISERS, SETTINGS, SearchSettings
 from aerobat_mj.sim import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -233,17 +233,31 @@ def test_bad_search_settings_are_refused_before_anything_is_created(tmp_path, kw
     assert list(tmp_path.iterdir()) == []
 
 
-def test_search_bounds_admit_their_ends_and_nothing_beyond():
-    """Each bound's ends: an admitted end is admitted, and the next representable value beyond it is not
-    (so the messages' ranges are the checks' ranges)."""
-    for b in BOUNDS.values():
-        step = 1 if b.kind is int else None
-        beyond_low = b.low - 1 if step else np.nextafter(b.low, -np.inf)
-        assert b.admits(b.low) != b.low_open and not b.admits(beyond_low)
-        if b.high is not None:
-            beyond_high = b.high + 1 if step else np.nextafter(b.high, np.inf)
-            assert b.admits(b.high) and not b.admits(beyond_high)
-    assert BOUNDS["popsize"].check(None) is None and BOUNDS["seed"].check(np.int64(7)) == 7
+def test_search_settings_admit_their_ends_and_nothing_beyond():
+    """Each setting's ends: an admitted end is admitted, and the next representable value beyond it is not
+    (so the messages' ranges are the checks' ranges); every default is admitted."""
+    for st in SETTINGS.values():
+        step = 1 if st.kind is int else None
+        beyond_low = st.low - 1 if step else np.nextafter(st.low, -np.inf)
+        assert st.admits(st.low) != st.low_open and not st.admits(beyond_low)
+        if st.high is not None:
+            beyond_high = st.high + 1 if step else np.nextafter(st.high, np.inf)
+            assert st.admits(st.high) and not st.admits(beyond_high)
+        assert st.check(st.default) == st.default
+    assert SETTINGS["popsize"].check(None) is None and SETTINGS["seed"].check(np.int64(7)) == 7
+
+
+def test_the_run_record_keeps_the_fingerprint_of_existing_logs(monkeypatch):
+    """SearchSettings has one field per setting; the record holds every always-recorded one in the order of
+    the committed logs, and a setting added later only where it leaves its default (so adding one cannot
+    change the fingerprint, hence the resume, of any existing log)."""
+    import dataclasses
+
+    assert [f.name for f in dataclasses.fields(SearchSettings)] == ["method", *SETTINGS]
+    assert list(SearchSettings().record()) == ["max_iter", "sigma0", "popsize", "seed", "fd_step"]
+    monkeypatch.setitem(SETTINGS, "fd_step", dataclasses.replace(SETTINGS["fd_step"], always_recorded=False))
+    assert "fd_step" not in SearchSettings().record()
+    assert SearchSettings(fd_step=0.01).record()["fd_step"] == 0.01
 
 
 def test_evaluator_constructors_name_the_bad_argument():

@@ -15,7 +15,7 @@ import pytest
 from aerobat_mj.cli import build_parser, main
 from aerobat_mj.optimize import GAIT_BOUNDS_DEG
 from aerobat_mj.optimize.evaluators import BATCH_CONSTRAINTS
-from aerobat_mj.optimize.optimisers import BOUNDS, OPTIMISERS, Optimiser
+from aerobat_mj.optimize.optimisers import OPTIMISERS, SETTINGS, Optimiser
 from aerobat_mj.params import PAPER_K1_DEG
 
 # one CMA-ES generation of 2 members, 10 ms of flight each, on a one-process pool
@@ -129,14 +129,14 @@ def test_every_bad_option_is_one_line_before_anything_and_the_rerun_works(tmp_pa
 
 
 def test_help_shows_every_search_options_range():
+    """Each search option is its registry entry: the option name, the default and the range in --help."""
     acts = _optimize_actions()
-    for option, name in (("--max-iter", "max_iter"), ("--popsize", "popsize"), ("--sigma", "sigma0"),
-                         ("--seed", "seed"), ("--fd-step", "fd_step")):
-        assert BOUNDS[name].range_text() in acts[option].help, (option, acts[option].help)
+    for st in SETTINGS.values():
+        act = acts[st.option]
+        assert act.dest == st.name and act.default == st.default and st.range_text() in act.help, act.help
     assert "≥ 1" in acts["--workers"].help and "> 0" in acts["--duration"].help
-    text = " ".join(build_parser()._subparsers._group_actions[0]
-                    .choices["optimize"].format_help().split())
-    assert "CMA-ES random seed, 1 … 4294967295" in text  # as printed
+    text = " ".join(build_parser()._subparsers._group_actions[0].choices["optimize"].format_help().split())
+    assert "CMA-ES random seed (the run is deterministic given it), 1 … 4294967295 (default: 1)" in text
 
 
 def _optimize_actions() -> dict[str, argparse.Action]:
@@ -159,4 +159,5 @@ def test_choices_are_the_registries(monkeypatch):
                                               ("--seed", "4294967295"), ("--fd-step", "0.5")])
 def test_the_ends_of_each_range_are_accepted(option, text):
     args = build_parser().parse_args(["optimize", "gait", option, text])
-    assert float(getattr(args, option.lstrip("-").replace("-", "_"))) == float(text)
+    (st,) = [st for st in SETTINGS.values() if st.option == option]
+    assert getattr(args, st.name) == st.kind(text)

@@ -1,9 +1,11 @@
 """``aerobat optimize gait|perch`` (argument parsing and printing only).
 
 The ``--method`` choices and their help come from the optimiser registry
-(:data:`aerobat_mj.optimize.optimisers.OPTIMISERS`), and the search options' checks and the
-ranges in ``--help`` from its :data:`~aerobat_mj.optimize.optimisers.BOUNDS`: the registry module
-loads only numpy, so reading it keeps ``aerobat --help`` fast.  Every option is checked before
+(:data:`aerobat_mj.optimize.optimisers.OPTIMISERS`), and the search options (``--max-iter``,
+``--popsize``, ``--sigma``, ``--seed``, ``--fd-step``: their checks, defaults and the ranges in
+``--help``) from its :data:`~aerobat_mj.optimize.optimisers.SETTINGS`, so an optimiser or a setting
+added there is on the command line with no change here.  The registry module loads only numpy, so
+reading it keeps ``aerobat --help`` fast.  Every option is checked before
 anything is created or started (exit 2, one line naming the option, the value and the fix).
 """
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from ..executors import check_ray_address
 from ..gaitfile import load_k1_deg
-from ..optimize.optimisers import BOUNDS, OPTIMISERS, Bound
+from ..optimize.optimisers import OPTIMISERS, SETTINGS, Setting
 from .args import DefaultsHelpFormatter, positive_float, positive_int
 
 __all__ = ["register", "EVALUATORS"]
@@ -31,20 +33,20 @@ BATCH_CONSTRAINTS = ("exact", "pd")
 that module loads the engine, which ``--help`` must not (tests/test_optimize_cli.py checks they agree)."""
 
 
-def _bounded(bound: Bound):
-    """argparse type: a value of ``bound``'s kind in its range (the optimiser's own check)."""
+def _setting_type(setting: Setting):
+    """argparse type: a value of ``setting``'s kind in its range (the optimiser's own check)."""
 
     def parse(text: str):
         try:
-            value = bound.kind(text)
+            value = setting.kind(text)
         except ValueError:
             value = None
-        if value is None or not bound.admits(value):
-            why = f" ({bound.why})" if bound.why else ""
-            raise argparse.ArgumentTypeError(f"expected {bound.describe()}{why}, got {text!r}")
+        if value is None or not setting.admits(value):
+            why = f" ({setting.why})" if setting.why else ""
+            raise argparse.ArgumentTypeError(f"expected {setting.describe()}{why}, got {text!r}")
         return value
 
-    parse.__name__ = bound.name
+    parse.__name__ = setting.name
     return parse
 
 
@@ -150,9 +152,8 @@ def _cmd(args: argparse.Namespace) -> int:
     out = _out_path(args)
     evaluator = _evaluator(args, problem)
     try:
-        res = optimize(problem, method=args.method, out=out, resume=args.resume, max_iter=args.max_iter,
-                       evaluator=evaluator, workers=args.workers, popsize=args.popsize, x0=x0,
-                       sigma0=args.sigma, seed=args.seed, fd_step=args.fd_step, progress=not args.quiet)
+        res = optimize(problem, method=args.method, out=out, resume=args.resume, evaluator=evaluator,
+                       workers=args.workers, x0=x0, progress=not args.quiet, **_search_settings(args))
     except OptimizationInterrupted as exc:
         return _interrupted(exc)
     finally:
@@ -167,26 +168,19 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0
 
 
-def _range(name: str) -> str:
-    return BOUNDS[name].range_text()
-
-
 def _add_search_options(s: argparse.ArgumentParser) -> None:
-    """--method and the optimiser settings, from the registry and its bounds."""
+    """--method and one option per search setting, from the registry."""
     s.add_argument("--method", choices=list(OPTIMISERS), default=next(iter(OPTIMISERS)),
                    help="; ".join(f"{o.name}: {o.summary}" for o in OPTIMISERS.values()))
-    s.add_argument("--max-iter", type=_bounded(BOUNDS["max_iter"]), default=40,
-                   help=f"optimiser iterations, {_range('max_iter')}: CMA-ES generations or trust-constr iterations")
-    s.add_argument("--popsize", type=_bounded(BOUNDS["popsize"]), default=None,
-                   help=f"CMA-ES population, {_range('popsize')} (default: the library's 4 + 3 ln n: 11 for "
-                        f"the gait, 8 for perching)")
-    s.add_argument("--sigma", type=_bounded(BOUNDS["sigma0"]), default=0.1,
-                   help=f"CMA-ES initial step, a fraction of each bound's width, {_range('sigma0')}")
-    s.add_argument("--seed", type=_bounded(BOUNDS["seed"]), default=1,
-                   help=f"CMA-ES random seed, {_range('seed')} (the run is deterministic given it; 0 would "
-                        f"mean 'from the clock' to cma)")
-    s.add_argument("--fd-step", type=_bounded(BOUNDS["fd_step"]), default=1e-3,
-                   help=f"trust-constr finite-difference step, a fraction of each bound's width, {_range('fd_step')}")
+    for st in SETTINGS.values():
+        dflt = f" (default: {st.none_means})" if st.default is None and st.none_means else ""
+        s.add_argument(st.option, dest=st.name, metavar=st.option[2:].upper().replace("-", "_"),
+                       type=_setting_type(st), default=st.default, help=f"{st.label}, {st.range_text()}{dflt}")
+
+
+def _search_settings(args: argparse.Namespace) -> dict:
+    """The search settings of the command line, as keywords of optimize()."""
+    return {name: getattr(args, name) for name in SETTINGS}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -37,7 +37,7 @@ from ..executors import check_workers
 from .evaluators import ProcessEvaluator
 from .interrupt import InterruptGuard, OptimizationInterrupted, critical_section
 from .journal import Journal
-from .optimisers import SearchSettings
+from .optimisers import SETTINGS, SearchSettings
 from .problems import DIVERGED_COST
 
 __all__ = ["optimize", "OptimizationResult", "EvaluationLog", "evaluation_log_path", "checkpoint_path",
@@ -356,9 +356,9 @@ def _plan(problem, search: SearchSettings, out, x0, evaluator, progress: bool, l
     """Check everything a run needs (nothing is created) and record its settings."""
     lo, hi, start = _check_start(problem, x0)
     out = check_output(out)
-    settings = {"problem": _problem_settings(problem), "method": search.method, "max_iter": search.max_iter,
-                "x0": start.tolist(), "sigma0": search.sigma0, "popsize": search.popsize, "seed": search.seed,
-                "fd_step": search.fd_step}
+    rest = search.record()
+    settings = {"problem": _problem_settings(problem), "method": search.method, "max_iter": rest.pop("max_iter"),
+                "x0": start.tolist(), **rest}  # this order and these keys: the fingerprint of existing logs
     described = getattr(evaluator, "describe", None)
     if callable(described):  # an evaluator whose costs differ from the exact pool's (the batch)
         settings["evaluator"] = described()
@@ -380,10 +380,11 @@ def _release(held: dict) -> tuple[Path | None, int]:
 
 
 def optimize(problem, *, method: str = "cmaes", out: str | os.PathLike, resume: bool = False,
-             max_iter: int = 50, evaluator: Callable | None = None, workers: int | None = None,
-             x0=None, sigma0: float = 0.1, popsize: int | None = None, seed: int = 1,
-             fd_step: float = 1e-3, progress: bool = True, log: Callable[[str], None] | None = print
-             ) -> OptimizationResult:
+             max_iter: int = SETTINGS["max_iter"].default, evaluator: Callable | None = None,
+             workers: int | None = None, x0=None, sigma0: float = SETTINGS["sigma0"].default,
+             popsize: int | None = SETTINGS["popsize"].default, seed: int = SETTINGS["seed"].default,
+             fd_step: float = SETTINGS["fd_step"].default, progress: bool = True,
+             log: Callable[[str], None] | None = print, **more_settings) -> OptimizationResult:
     """Run an optimisation and write ``out`` (result JSON) plus ``out``.evals.jsonl and .checkpoint.json.
 
     Args:
@@ -398,7 +399,7 @@ def optimize(problem, *, method: str = "cmaes", out: str | os.PathLike, resume: 
         resume: continue the run recorded in ``out``.evals.jsonl (only ``max_iter`` may differ, to
             extend or cut short a run); with no log there, a new run starts (the command line
             refuses that case instead).
-        max_iter: optimiser iterations, ≥ 1 (CMA-ES generations / trust-constr iterations).
+        max_iter: optimiser iterations, ≥ 1 (CMA-ES generations / trust-constr iterations; default 40).
         evaluator: maps a list of parameter vectors to costs (default: a
             :class:`~aerobat_mj.optimize.ProcessEvaluator` over ``problem.cost``).
         workers: processes of the default pool, ≥ 1 (default: all CPUs).
@@ -409,6 +410,8 @@ def optimize(problem, *, method: str = "cmaes", out: str | os.PathLike, resume: 
         fd_step: finite-difference step, a fraction of each bound's width, in (0, 0.5].
         progress: show a progress bar.
         log: called with one line per iteration (None: silent).
+        more_settings: any further setting registered in
+            :data:`aerobat_mj.optimize.optimisers.SETTINGS` (for an optimiser added there).
 
     Raises:
         ValueError: a bad argument (named, with its range), before anything is created.
@@ -417,7 +420,8 @@ def optimize(problem, *, method: str = "cmaes", out: str | os.PathLike, resume: 
             ``resume=True`` continues.
         FileExistsError: the log exists and ``resume`` is False.
     """
-    search = SearchSettings(method, max_iter, sigma0, popsize, seed, fd_step)
+    search = SearchSettings(method=method, max_iter=max_iter, sigma0=sigma0, popsize=popsize, seed=seed,
+                            fd_step=fd_step, **more_settings)
     workers = check_workers(workers)
     plan = _plan(problem, search, out, x0, evaluator, progress, log)
     held: dict = {}  # what to release if the run fails: "log", and "pool" if we made one

@@ -10,9 +10,11 @@ after ``settings.max_iter`` iterations).  Adaptors must be deterministic given t
 a resume replays the logged costs into the same adaptor, which must then ask for the same
 points again.
 
-The command line (``aerobat optimize --method``) reads its choices and their help from
-:data:`OPTIMISERS`, and its option checks and ``--help`` ranges from :data:`BOUNDS`, so adding
-an optimiser is one function and one :func:`register` call here.
+The command line (``aerobat optimize``) reads its ``--method`` choices and their help from
+:data:`OPTIMISERS`, and its search options (checks, defaults and ``--help`` ranges) from
+:data:`SETTINGS`; :func:`aerobat_mj.optimize.optimize` takes every setting as a keyword.  So adding
+an optimiser is one function with a :func:`register` decorator here, and a setting of its own one
+:class:`Setting` and one :class:`SearchSettings` field, also here.
 
 Imports only the standard library and numpy at load time (``cma`` and ``scipy.optimize`` are
 loaded by the adaptor that needs them), so the command line can read the registry before
@@ -29,7 +31,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Bound", "BOUNDS", "SearchSettings", "Search", "Optimiser", "OPTIMISERS", "register"]
+__all__ = ["Setting", "SETTINGS", "SearchSettings", "Search", "Optimiser", "OPTIMISERS", "register"]
 
 
 # --------------------------------------------------------------------------
@@ -37,25 +39,36 @@ __all__ = ["Bound", "BOUNDS", "SearchSettings", "Search", "Optimiser", "OPTIMISE
 # --------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class Bound:
-    """The admissible values of one search setting (an integer or a finite number in a range).
+class Setting:
+    """One search setting: its argument, its command-line option, its default and its admissible values
+    (an integer or a finite number in a range; None where ``none_means`` says what None means).
 
     Attributes:
-        name: the argument of :func:`aerobat_mj.optimize.optimize` it checks.
+        name: the argument of :func:`aerobat_mj.optimize.optimize` (and the :class:`SearchSettings` field).
+        option: the command-line option (``aerobat optimize``).
         kind: ``int`` or ``float``.
+        default: the default of both.
+        label: what it is, for ``--help`` (the range is appended).
         low, high: the range (``high`` None: no upper end).
         low_open: ``low`` itself is excluded.
-        why: the reason for the range, appended to messages and ``--help``.
-        none_means: what ``None`` means where it is allowed ("" : not allowed).
+        why: the reason for the range, in error messages.
+        none_means: what ``None`` means where it is allowed ("": not allowed).
+        always_recorded: part of every run's recorded settings (hence of its fingerprint).  Settings
+            added later are recorded only when they differ from their default, so adding one leaves
+            the fingerprint of every existing log, and its resume, unchanged.
     """
 
     name: str
+    option: str
     kind: type
+    default: object
+    label: str
     low: float
     high: float | None = None
     low_open: bool = False
     why: str = ""
     none_means: str = ""
+    always_recorded: bool = False
 
     def range_text(self) -> str:
         """The range alone, e.g. ``≥ 2``, ``1 … 4294967295`` or ``(0, 1]``."""
@@ -93,24 +106,30 @@ class Bound:
         return self.kind(value)
 
 
-BOUNDS: dict[str, Bound] = {b.name: b for b in (
-    Bound("max_iter", int, 1, why="optimiser iterations: CMA-ES generations or trust-constr iterations"),
-    Bound("sigma0", float, 0.0, 1.0, low_open=True,
-          why="the CMA-ES initial step as a fraction of each bound's width; the search box is the unit cube"),
-    Bound("popsize", int, 2, why="CMA-ES recombines at least two samples a generation",
-          none_means="the library's 4 + 3 ln n"),
-    Bound("seed", int, 1, 2**32 - 1,
-          why="cma takes 0 as 'seed from the clock', which would make the run unrepeatable and unresumable"),
-    Bound("fd_step", float, 0.0, 0.5, low_open=True,
-          why="the trust-constr finite-difference step as a fraction of each bound's width; up to 0.5 the "
-              "forward or backward step stays inside the bounds"),
+SETTINGS: dict[str, Setting] = {s.name: s for s in (
+    Setting("max_iter", "--max-iter", int, 40, "optimiser iterations: CMA-ES generations or trust-constr "
+            "iterations", 1, why="the optimiser must be allowed one iteration", always_recorded=True),
+    Setting("sigma0", "--sigma", float, 0.1, "CMA-ES initial step, a fraction of each bound's width", 0.0, 1.0,
+            low_open=True, why="a fraction of each bound's width: the search box is the unit cube",
+            always_recorded=True),
+    Setting("popsize", "--popsize", int, None, "CMA-ES population", 2,
+            why="CMA-ES recombines at least two samples a generation",
+            none_means="the library's 4 + 3 ln n: 11 for the gait, 8 for perching", always_recorded=True),
+    Setting("seed", "--seed", int, 1, "CMA-ES random seed (the run is deterministic given it)", 1, 2**32 - 1,
+            why="cma takes 0 as 'seed from the clock', which would make the run unrepeatable and unresumable",
+            always_recorded=True),
+    Setting("fd_step", "--fd-step", float, 1e-3, "trust-constr finite-difference step, a fraction of each "
+            "bound's width", 0.0, 0.5, low_open=True,
+            why="a fraction of each bound's width; up to 0.5 the forward or backward step stays inside the bounds",
+            always_recorded=True),
 )}
-"""Every search setting's range, by argument name (the command line's checks and ``--help`` use these)."""
+"""Every search setting, by argument name: the checks of :class:`SearchSettings`, the command line's options
+(with their ranges in ``--help``) and the run record are made from these."""
 
 
 @dataclass(frozen=True)
 class SearchSettings:
-    """What an optimiser is asked to do (every field checked against :data:`BOUNDS` and the registry).
+    """What an optimiser is asked to do: the method and one field per entry of :data:`SETTINGS` (checked).
 
     Attributes:
         method: a name in :data:`OPTIMISERS`.
@@ -125,17 +144,23 @@ class SearchSettings:
     """
 
     method: str = "cmaes"
-    max_iter: int = 50
-    sigma0: float = 0.1
-    popsize: int | None = None
-    seed: int = 1
-    fd_step: float = 1e-3
+    max_iter: int = SETTINGS["max_iter"].default
+    sigma0: float = SETTINGS["sigma0"].default
+    popsize: int | None = SETTINGS["popsize"].default
+    seed: int = SETTINGS["seed"].default
+    fd_step: float = SETTINGS["fd_step"].default
 
     def __post_init__(self) -> None:
         if self.method not in OPTIMISERS:
             raise ValueError(f"method must be one of {', '.join(map(repr, OPTIMISERS))}, got {self.method!r}")
-        for name, bound in BOUNDS.items():
-            object.__setattr__(self, name, bound.check(getattr(self, name)))
+        for name, setting in SETTINGS.items():
+            object.__setattr__(self, name, setting.check(getattr(self, name)))
+
+    def record(self) -> dict:
+        """The settings as a run records them (after ``method``; ``max_iter`` first): every
+        ``always_recorded`` setting, and the others where they differ from their default."""
+        return {n: getattr(self, n) for n, st in SETTINGS.items()
+                if st.always_recorded or getattr(self, n) != st.default}
 
     @property
     def optimiser(self) -> Optimiser:
