@@ -12,7 +12,9 @@ Determinism: case k's perturbation is a function of (seed, k) only
 copy, so every field of a row except ``wall_s`` is identical whatever the executor,
 the number of workers and the chunk size.  Units: s, m/s, rad/s, deg where named ``_deg``.
 
-MuJoCo and Ray are imported inside the functions that use them (``aerobat --help`` stays fast).
+The perturbations and how a case changes a run are :mod:`aerobat_mj.perturbation` (``Distribution`` and
+``features`` are re-exported here, their former home); the judge is the flip-and-hold criterion
+(:class:`aerobat_mj.control.FlipAndHold`).  Ray is imported inside the functions that use it.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import perturbation
 from ._atomic import atomic_output, check_output_path, create_new, write_all
-from .model import BODY_NAMES
-from .params import PAPER_K2
+from .control.criterion import FlipAndHold
+from .perturbation import Distribution, features
 
 __all__ = [
     "Distribution",
@@ -45,6 +48,7 @@ __all__ = [
     "ResultsFile",
     "control_study",
     "run_case",
+    "judge",
     "run_chunk",
     "resolve_controller",
     "check_ray_address",
@@ -58,9 +62,6 @@ __all__ = [
 FILE_FORMAT = "aerobat-study-1"
 """The ``format`` field of a results file's header line."""
 
-CONTROLLERS = ("attitude", "pid")
-"""Built-in controllers; anything else must be ``module:callable``."""
-
 DEFAULT_CHUNK_SIZE = 2
 """Cases per task (docs/SCALING.md: a full-horizon case costs seconds, a Ray task ~ms, so
 Ray's overhead is below 1 % already at 1; 2 halves the task count while keeping ≥ 4 chunks per
@@ -73,120 +74,6 @@ NONDETERMINISTIC_KEYS = ("wall_s",)
 
 
 @dataclass(frozen=True)
-class Distribution:
-    """The perturbation distribution of the control study and of the Gymnasium env's domain randomisation.
-
-    This is the one definition of the ranges, their validation and the sampling rule:
-    :meth:`sample` draws one perturbation from a given generator, :meth:`draw` is case ``k`` of
-    a study, and :class:`aerobat_mj.envs.PerchEnv` (``randomize=``) draws its episodes with
-    :meth:`sample` from its own seeded generator.  :meth:`sample` draws, in this order:
-
-    * ``mass_scale`` (5,): each body's mass *and* inertia × U(1 − mass_spread, 1 + mass_spread),
-      in :data:`aerobat_mj.model.BODY_NAMES` order;
-    * ``wind`` (3,): ``wind`` + U(−wind_spread, wind_spread)³ m/s (air velocity, world frame);
-    * ``phase_shift``: the gait is shifted by U(0, phase_spread) wingbeats, so the manoeuvre starts
-      at t0 in an arbitrary phase of the beat;
-    * ``noise_seed`` ∈ [0, 2³¹ − 1): the seed of the sensor noise (attitude σ = noise_attitude_deg
-      deg per axis, body rate σ = noise_rate rad/s per axis, white, at every control update);
-    * ``t0``: t0 + U(−t0_spread, t0_spread) s (the manoeuvre's start; 0 spread: always t0).
-
-    Every draw is made even when its spread is 0 (U(a, a) = a exactly), so the generator's
-    stream, and hence every later field, does not depend on which spreads are zero.
-
-    Case 0 of a study is the nominal scenario (paper k1 gait, t0, wind, no noise); case k ≥ 1 is
-    :meth:`sample` of ``numpy.random.default_rng([seed, k])``.  With the defaults these are the
-    cases of ``scripts/control_study.py`` (which uses this class).  ``seed`` is only the study's:
-    the env seeds its generator with ``reset(seed=...)``.
-    """
-
-    seed: int = 2024
-    mass_spread: float = 0.1
-    wind: tuple[float, float, float] = (-2.0, 0.0, 0.0)
-    wind_spread: float = 1.0
-    phase_spread: float = 1.0
-    noise_attitude_deg: float = 1.0
-    noise_rate: float = 0.1
-    t0: float = float(PAPER_K2[0])
-    t0_spread: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool) and self.seed >= 0):
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        for name in ("mass_spread", "wind_spread", "phase_spread", "noise_attitude_deg", "noise_rate",
-                     "t0_spread"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
-        if self.mass_spread >= 1:
-            raise ValueError(f"mass_spread must be below 1 (masses stay positive), got {self.mass_spread!r}")
-        try:
-            w = tuple(float(v) for v in self.wind)
-        except (TypeError, ValueError):
-            w = ()
-        if len(w) != 3 or not all(math.isfinite(v) for v in w):
-            raise ValueError(f"wind must be 3 finite numbers (m/s), got {self.wind!r}")
-        object.__setattr__(self, "wind", w)
-        if not (math.isfinite(self.t0) and self.t0 - self.t0_spread > 0):
-            raise ValueError(f"t0 − t0_spread must be positive (s), got t0 = {self.t0!r}, spread {self.t0_spread!r}")
-
-    @classmethod
-    def nominal(cls, **fields) -> Distribution:
-        """The distribution without perturbation or noise (every draw is the nominal scenario).
-
-        ``fields`` (e.g. ``wind``, ``t0``) are passed on; the spreads and noise σ are 0.
-        """
-        return cls(**({"mass_spread": 0.0, "wind_spread": 0.0, "phase_spread": 0.0, "noise_attitude_deg": 0.0,
-                       "noise_rate": 0.0, "t0_spread": 0.0} | fields))
-
-    def sample(self, rng: np.random.Generator) -> dict:
-        """One perturbation drawn from ``rng`` (the rule of the class docstring).
-
-        Returns:
-            ``mass_scale`` (5,) and ``wind`` (3,, m/s) as float arrays; ``phase_shift`` (wingbeats),
-            ``noise_attitude_deg`` (deg), ``noise_rate`` (rad/s) and ``t0`` (s) as floats;
-            ``noise_seed`` as an int.
-        """
-        s = self.mass_spread
-        return {"mass_scale": rng.uniform(1.0 - s, 1.0 + s, len(BODY_NAMES)),
-                "wind": np.array(self.wind) + rng.uniform(-self.wind_spread, self.wind_spread, 3),
-                "phase_shift": float(rng.uniform(0.0, self.phase_spread)),
-                "noise_attitude_deg": float(self.noise_attitude_deg), "noise_rate": float(self.noise_rate),
-                "noise_seed": int(rng.integers(0, 2**31 - 1)),
-                "t0": float(self.t0 + rng.uniform(-self.t0_spread, self.t0_spread))}
-
-    def draw(self, k: int) -> dict:
-        """The perturbation of case ``k`` (JSON-serialisable; case 0 is nominal).
-
-        Case k ≥ 1 is ``{"case": k, **sample(numpy.random.default_rng([seed, k]))}`` with the
-        arrays as lists.
-        """
-        if k == 0:
-            return {"case": 0, "mass_scale": [1.0] * len(BODY_NAMES), "wind": list(self.wind),
-                    "phase_shift": 0.0, "noise_attitude_deg": 0.0, "noise_rate": 0.0, "noise_seed": 0,
-                    "t0": self.t0}
-        case = self.sample(np.random.default_rng([int(self.seed), int(k)]))
-        return {"case": int(k), **case, "mass_scale": case["mass_scale"].tolist(), "wind": case["wind"].tolist()}
-
-    def ranges(self) -> dict[str, tuple[float, float]]:
-        """The support of each scalar perturbation feature (for binning), feature → (lo, hi)."""
-        out = {f"mass_scale_{b}": (1.0 - self.mass_spread, 1.0 + self.mass_spread) for b in BODY_NAMES}
-        for i, ax in enumerate("xyz"):
-            out[f"wind_{ax}"] = (self.wind[i] - self.wind_spread, self.wind[i] + self.wind_spread)
-        out["phase_shift"] = (0.0, self.phase_spread)
-        out["t0"] = (self.t0 - self.t0_spread, self.t0 + self.t0_spread)
-        return out
-
-
-def features(row: dict) -> dict[str, float]:
-    """A row's scalar perturbation features (the keys of :meth:`Distribution.ranges`)."""
-    out = {f"mass_scale_{b}": float(v) for b, v in zip(BODY_NAMES, row["mass_scale"], strict=True)}
-    out.update({f"wind_{ax}": float(v) for ax, v in zip("xyz", row["wind"], strict=True)})
-    out["phase_shift"] = float(row["phase_shift"])
-    out["t0"] = float(row["t0"])
-    return out
-
-
-@dataclass(frozen=True)
 class StudySpec:
     """Everything that determines a study's rows (the results file's header ``settings``).
 
@@ -196,7 +83,7 @@ class StudySpec:
     returning a controller for :func:`~aerobat_mj.control.simulate_controlled` (``case`` is a
     row of :meth:`Distribution.draw`; ``model`` the nominal model, which does not know the
     perturbed masses).  Each case simulates 0 … t0 + ``horizon`` s and is judged by
-    :func:`~aerobat_mj.control.perching_outcome` (``RollTarget(t0, sign=-1)``, hold ``hold`` s).
+    :func:`judge` (the flip-and-hold criterion with a hold of ``hold`` s).
     """
 
     controller: str = "attitude"
@@ -232,7 +119,7 @@ def resolve_controller(spec: str) -> Callable:
         ValueError: ``spec`` is none of these, or its module/attribute does not import (one line).
     """
     if spec in CONTROLLERS:
-        return {"attitude": _attitude, "pid": _pid}[spec]
+        return CONTROLLERS[spec]
     if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
         raise ValueError(f"controller {spec!r} is not one of {', '.join(CONTROLLERS)} or 'module:callable'")
     mod_name, attr = spec.split(":")
@@ -251,37 +138,24 @@ def resolve_controller(spec: str) -> Callable:
     return obj
 
 
-def _shifted_gait(case: dict):
-    from .gait import FlappingGait, PhaseShiftedGait
-
-    base = FlappingGait.paper()
-    return PhaseShiftedGait(base, case["phase_shift"] * base.period)
-
-
 def _attitude(case: dict, model):
     from .control import PerchingAttitudeController
 
-    return PerchingAttitudeController(_shifted_gait(case), case["t0"], model=model,
-                                      noise_attitude=np.deg2rad(case["noise_attitude_deg"]),
-                                      noise_rate=case["noise_rate"], seed=case["noise_seed"])
+    return PerchingAttitudeController(perturbation.shifted_gait(case), case["t0"], model=model,
+                                      **perturbation.sensor_noise(case))
 
 
 def _pid(case: dict, model):
     from .control import PID_PAPER_GAINS, JointPID
-    from .gait import PerchingGait, PerchingOffset, PhaseShiftedGait
+    from .gait import PerchingGait, PerchingOffset
 
-    class _Shifted(PhaseShiftedGait):
-        # engine.describe_gait reads base.k1_degrees of a PerchingGait's base, which a
-        # PhaseShiftedGait lacks (reported to the lead): the metadata gets the base gait's k1
-        @property
-        def k1_degrees(self) -> np.ndarray:
-            return self.base.k1_degrees
-
-    g = _shifted_gait(case)
     off = PerchingOffset.paper()
     off = PerchingOffset(d=off.d, t0=case["t0"])
-    return JointPID(PerchingGait(_Shifted(g.base, g.shift), off), **PID_PAPER_GAINS)
+    return JointPID(PerchingGait(perturbation.shifted_gait(case), off), **PID_PAPER_GAINS)
 
+
+CONTROLLERS: dict[str, Callable] = {"attitude": _attitude, "pid": _pid}
+"""The built-in controllers, name → factory(case, model); anything else must be ``module:callable``."""
 
 _CACHE: dict = {}
 
@@ -298,19 +172,6 @@ def _models():
     return _CACHE["models"]
 
 
-def _perturbed(base, mass_scale: Sequence[float]):
-    import copy
-
-    import mujoco
-
-    m = copy.copy(base)
-    for name, s in zip(BODY_NAMES, mass_scale, strict=True):
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-        m.body_mass[b] *= s
-        m.body_inertia[b] *= s
-    return m
-
-
 def _clean(v):
     """JSON value: NaN/inf → None, numpy → Python."""
     if v is None or isinstance(v, bool):
@@ -321,10 +182,28 @@ def _clean(v):
     return v if math.isfinite(v) else None
 
 
-def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
-    """Simulate and judge case ``k`` of ``spec``: the row that goes into the results file."""
-    from .control import perching_outcome, simulate_controlled
+def judge(spec: StudySpec, traj, t0: float) -> dict:
+    """The outcome fields of a row: the flip-and-hold criterion (:class:`~aerobat_mj.control.FlipAndHold`,
+    hold ``spec.hold`` s) on the case's trajectory, ``RollTarget(t0, sign=-1)``, t0 in s."""
     from .gait import RollTarget
+
+    out = FlipAndHold(hold=spec.hold).judge(traj, RollTarget(t0=t0, sign=-1.0))
+    return {"success": bool(out.success), "reached": bool(out.reached),
+            "t_reached_after_t0": _clean(out.t_reached - t0) if out.reached else None, "held": bool(out.held),
+            "max_rate_after": _clean(out.max_rate_after) if out.reached else None,
+            "max_tilt_after_deg": _clean(out.max_tilt_after) if out.reached else None,
+            "tracking_rms": _clean(out.tracking_rms), "diverged_at": _clean(traj.meta.get("diverged_at"))}
+
+
+def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
+    """Simulate and judge case ``k`` of ``spec``: the row that goes into the results file.
+
+    The case (:meth:`Distribution.draw`) changes the run through :mod:`aerobat_mj.perturbation`:
+    the robot's model (:func:`~aerobat_mj.perturbation.perturbed_model`), the air
+    (:func:`~aerobat_mj.perturbation.wind`), and the controller's gait and sensor noise (built by
+    the factory from the case); 0 … t0 + ``spec.horizon`` s are simulated, then :func:`judge`.
+    """
+    from .control import simulate_controlled
 
     factory = factory or resolve_controller(spec.controller)
     case = spec.distribution.draw(k)
@@ -332,17 +211,11 @@ def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
     ctrl = factory(case, nominal)
     t0 = case["t0"]
     wall = time.perf_counter()
-    tr = simulate_controlled(ctrl, t0 + spec.horizon, wind=case["wind"], model=_perturbed(base, case["mass_scale"]),
-                             stop_on_divergence=False)
+    tr = simulate_controlled(ctrl, t0 + spec.horizon, wind=perturbation.wind(case),
+                             model=perturbation.perturbed_model(base, case), stop_on_divergence=False)
     wall = time.perf_counter() - wall
-    out = perching_outcome(tr, RollTarget(t0=t0, sign=-1.0), hold=spec.hold)
-    row = {**case, "controller": spec.controller, "success": bool(out.success), "reached": bool(out.reached),
-           "t_reached_after_t0": _clean(out.t_reached - t0) if out.reached else None, "held": bool(out.held),
-           "max_rate_after": _clean(out.max_rate_after) if out.reached else None,
-           "max_tilt_after_deg": _clean(out.max_tilt_after) if out.reached else None,
-           "tracking_rms": _clean(out.tracking_rms), "diverged_at": _clean(tr.meta.get("diverged_at")),
-           "sim_s": float(tr.time[-1] - tr.time[0]), "wall_s": wall}
-    return row
+    return {**case, "controller": spec.controller, **judge(spec, tr, t0),
+            "sim_s": float(tr.time[-1] - tr.time[0]), "wall_s": wall}
 
 
 def run_chunk(settings: dict, cases: Sequence[int]) -> list[dict]:

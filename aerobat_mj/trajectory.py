@@ -7,7 +7,6 @@ kg·m²/s, N, N·m.  Joint vectors are in the paper's order (``gait.JOINT_ORDER`
 from __future__ import annotations
 
 import json
-import math
 import zipfile
 import zlib
 from dataclasses import dataclass, field, fields
@@ -17,65 +16,11 @@ import numpy as np
 
 from ._atomic import atomic_output, check_output_path, json_default
 from .params import COST_WEIGHTS
+from .so3 import euler_zyx, euler_zyx_continuous, quat_to_mat
+
+# euler_zyx, euler_zyx_continuous and quat_to_mat live in aerobat_mj.so3; re-exported here (their former home)
 
 __all__ = ["Trajectory", "euler_zyx", "euler_zyx_continuous", "quat_to_mat"]
-
-
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (…, 3, 3) from unit quaternions (…, 4) in MuJoCo's (w, x, y, z) order."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
-def euler_zyx(R: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (…, 3) in rad of R = Rz(yaw)·Ry(pitch)·Rx(roll) (for plots only)."""
-    R = np.asarray(R)
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return np.stack([roll, pitch, yaw], axis=-1)
-
-
-def euler_zyx_continuous(R: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (N, 3), rad, continuous along a sequence of rotations (N, 3, 3).
-
-    ZYX angles have two solutions, (φ, θ, ψ) and (φ + π, π − θ, ψ + π); the
-    principal one jumps by 180° in roll and yaw whenever the pitch passes ±90°.
-    This picks, sample by sample, the solution nearest the previous one and
-    unwraps, so a flip or a steep pitch plots as a continuous curve (pitch may
-    then leave [−90°, 90°]).
-    """
-    a = euler_zyx(R)
-    if a.ndim == 1 or len(a) == 0:
-        return a
-    b = np.stack([a[:, 0] + np.pi, np.pi - a[:, 1], a[:, 2] + np.pi], axis=1)
-    pi, tau = math.pi, 2.0 * math.pi
-
-    def wrap(x: np.ndarray) -> np.ndarray:  # the 2π-equivalent nearest 0
-        return (x + pi) % tau - pi
-
-    # The nearest-solution choice depends only on which solution the previous sample took (the
-    # wrapped differences do not see the unwrapping), so the four distances are vectorised and
-    # only a boolean chain is sequential; ties keep the principal solution.
-    def dist(x: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return np.abs(wrap(x[1:] - p[:-1])).sum(axis=1)
-
-    b_after_a = (dist(b, a) < dist(a, a)).tolist()
-    b_after_b = (dist(b, b) < dist(a, b)).tolist()
-    take_b = [False]  # sample 0: the principal solution is its own nearest
-    for ba, bb in zip(b_after_a, b_after_b, strict=True):
-        take_b.append(bb if take_b[-1] else ba)
-    x = np.where(np.array(take_b)[:, None], b, a)
-    out = np.empty_like(x)
-    out[0] = x[0]
-    out[1:] = x[0] + np.cumsum(wrap(np.diff(x, axis=0)), axis=0)
-    return out
 
 
 @dataclass

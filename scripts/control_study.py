@@ -9,7 +9,7 @@
 
 Case 0 is the nominal scenario of the paper (paper k1 gait, t0 = 1.0724 s,
 quasi-steady aero, v_air = [−2, 0, 0] m/s, no noise).  Case k is
-:meth:`aerobat_mj.studies.Distribution.draw` (``Distribution(seed=--seed,
+:meth:`aerobat_mj.perturbation.Distribution.draw` (``Distribution(seed=--seed,
 noise_attitude_deg=--noise-attitude, noise_rate=--noise-rate)``, the distribution of
 ``aerobat study control`` and of the Gymnasium env), drawn from
 ``numpy.random.default_rng([seed, k])``, independently per case:
@@ -26,6 +26,8 @@ noise_attitude_deg=--noise-attitude, noise_rate=--noise-rate)``, the distributio
 JSON-lines results); this script keeps its own JSON file, the PHASE_TABLE
 calibration and the videos.
 
+A case changes the run through :mod:`aerobat_mj.perturbation` (the perturbed
+model, the shifted gait, the wind, the sensor noise), as in the study and the env.
 The controller is built on the *nominal* model (it does not know the
 perturbed masses).  Every run simulates from t = 0 to t0 + 1.45 s and is
 judged by :func:`aerobat_mj.control.perching_outcome` with
@@ -45,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aerobat_mj import perturbation
 from aerobat_mj.control import (
     PHASE_TABLE,
     PID_PAPER_GAINS,
@@ -58,9 +61,9 @@ from aerobat_mj.control import (
 )
 from aerobat_mj.control.controllers import _gait_phase
 from aerobat_mj.gait import FlappingGait, PerchingGait, PerchingOffset, RollTarget
-from aerobat_mj.model import BODY_NAMES, load_model
+from aerobat_mj.model import load_model
 from aerobat_mj.params import PAPER_K2
-from aerobat_mj.studies import Distribution
+from aerobat_mj.perturbation import Distribution
 
 T0 = PAPER_K2[0]
 WIND = np.array(Distribution().wind)
@@ -78,36 +81,20 @@ def draw_case(k: int, seed: int, noise_attitude_deg: float, noise_rate: float) -
     return case
 
 
-def perturbed_model(mass_scale):
-    """The bundled model with each body's mass and inertia scaled (BODY_NAMES order)."""
-    import mujoco
-
-    m = load_model()
-    for name, s in zip(BODY_NAMES, mass_scale, strict=True):
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-        m.body_mass[b] *= s
-        m.body_inertia[b] *= s
-    return m
-
-
 def make_controller(name: str, case: dict, nominal_model):
-    base = FlappingGait.paper()
-    shift = case["phase_shift"] * base.period
+    gait = perturbation.shifted_gait(case)
     if name == "attitude":
-        return PerchingAttitudeController(PhaseShiftedGait(base, shift), T0, model=nominal_model,
-                                          noise_attitude=np.deg2rad(case["noise_attitude_deg"]),
-                                          noise_rate=case["noise_rate"], seed=case["noise_seed"])
+        return PerchingAttitudeController(gait, T0, model=nominal_model, **perturbation.sensor_noise(case))
     if name == "pid":
-        ref = PerchingGait(PhaseShiftedGait(base, shift), PerchingOffset.paper())
-        return JointPID(ref, **PID_PAPER_GAINS)
+        return JointPID(PerchingGait(gait, PerchingOffset.paper()), **PID_PAPER_GAINS)
     raise ValueError(f"unknown controller {name!r}; choose 'attitude' or 'pid'")
 
 
 def run_case(name: str, case: dict, nominal_model) -> dict:
     ctrl = make_controller(name, case, nominal_model)
-    model = perturbed_model(case["mass_scale"])
+    model = perturbation.perturbed_model(load_model(), case)
     wall = time.perf_counter()
-    tr = simulate_controlled(ctrl, DURATION, wind=case["wind"], model=model, stop_on_divergence=False)
+    tr = simulate_controlled(ctrl, DURATION, wind=perturbation.wind(case), model=model, stop_on_divergence=False)
     wall = time.perf_counter() - wall
     out = perching_outcome(tr, RollTarget(t0=T0, sign=-1.0))
     row = {"controller": name, **case, "success": out.success, "reached": out.reached,

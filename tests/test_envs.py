@@ -13,11 +13,12 @@ from gymnasium.utils.env_checker import check_env
 
 import aerobat_mj.envs  # noqa: F401  (registers aerobat_mj/Perch-v0)
 from aerobat_mj.control import simulate_controlled
-from aerobat_mj.envs import ENV_ID, PerchEnv, Randomization
+from aerobat_mj.envs import ENV_ID, PerchConfig, PerchEngine, PerchEnv, Randomization, base_target
+from aerobat_mj.envs.engine import ramp_command
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.model import BODY_NAMES, load_aero_model
 from aerobat_mj.native import available
-from aerobat_mj.studies import Distribution
+from aerobat_mj.perturbation import Distribution
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
@@ -221,8 +222,6 @@ def test_env_randomization_is_the_study_distribution():
 
 def test_randomization_is_an_adapter_onto_distribution():
     """The former parametrisation maps field by field; (0.9, 1.1) is mass_spread 0.1 exactly."""
-    from aerobat_mj.envs.perch import PerchConfig
-
     assert Randomization().distribution() == Distribution()
     assert Randomization.nominal().distribution() == Distribution.nominal()
     r = Randomization(mass_scale=(0.8, 1.2), wind=(1, 2, 3), wind_halfwidth=0.5, phase=False,
@@ -275,16 +274,12 @@ def test_engine_fast_paths_equal_the_reference_formulas():
 
     ``PerchEngine.commands`` (shared rows for equal (step, phase shift), θ̄ rows after t0 + t_stop,
     four-column gait) against ramp_command(pd_command(base_target(...))) on members spread over
-    every phase (before t0, across t0, in the fade-out, across its end, after it, duplicates);
-    ``_quat_mat`` against ``quat_to_mat`` on non-unit quaternions.  No physics: only arithmetic.
+    every phase (before t0, across t0, in the fade-out, across its end, after it, duplicates).
+    No physics: only arithmetic.  (The attitude code is aerobat_mj.so3's: tests/test_so3.py.)
     """
     from aerobat_mj.constraint import pd_command
-    from aerobat_mj.envs.perch import PerchConfig, PerchEngine, _quat_mat, base_target, ramp_command
-    from aerobat_mj.trajectory import quat_to_mat
 
     rng = np.random.default_rng(0)
-    q = rng.normal(size=(7, 5, 4)) * rng.uniform(0.1, 3.0, (7, 5, 1))
-    assert np.array_equal(_quat_mat(q), quat_to_mat(q))
     for after in ("stop", "flap"):
         cfg = PerchConfig.make(after_t0=after)
         eng = PerchEngine(7, cfg)

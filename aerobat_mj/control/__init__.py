@@ -5,9 +5,10 @@ One package, three concerns:
 * :mod:`.controllers`: :class:`JointPID` (the paper's PID, through the servos),
   :class:`PerchingAttitudeController` (stop, flip and hold) with
   :class:`AttitudeParams`, :data:`PHASE_TABLE` (``PhaseShiftedGait`` now lives in :mod:`aerobat_mj.gait`);
-* :mod:`.criterion`: the flip-and-hold success criterion,
-  :func:`perching_outcome` / :class:`PerchingOutcome`, :func:`relative_attitude`
-  (numpy on a trajectory, no simulator);
+* :mod:`.criterion`: the flip-and-hold success criterion as one object, :class:`FlipAndHold`
+  (:data:`FLIP_AND_HOLD`: its thresholds), judged on a trajectory (:func:`perching_outcome` /
+  :class:`PerchingOutcome`, :func:`relative_attitude`) or sample by sample
+  (:class:`FlipAndHoldTracker`, the env's); numpy, no simulator;
 * :mod:`.runs`: :func:`simulate_controlled`, a closed-loop run on MuJoCo.
 
 Every public name is importable from ``aerobat_mj.control`` as before the split.
@@ -25,7 +26,15 @@ from .controllers import (
     anti,
     sym,
 )
-from .criterion import PerchingOutcome, perching_outcome, relative_attitude
+from .criterion import (
+    FLIP_AND_HOLD,
+    FlipAndHold,
+    FlipAndHoldTracker,
+    PerchingOutcome,
+    perching_outcome,
+    relative_attitude,
+    tilt_from_inverted,
+)
 from .runs import simulate_controlled
 
 __all__ = [
@@ -35,6 +44,10 @@ __all__ = [
     "perching_outcome",
     "relative_attitude",
     "PerchingOutcome",
+    "FlipAndHold",
+    "FLIP_AND_HOLD",
+    "FlipAndHoldTracker",
+    "tilt_from_inverted",
     "PerchingAttitudeController",
     "AttitudeParams",
     "PHASE_TABLE",

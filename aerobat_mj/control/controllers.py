@@ -41,10 +41,11 @@ import mujoco
 import numpy as np
 
 from ..constraint import pd_command, pd_gains
-from ..gait import PhaseShiftedGait, smoothstep  # noqa: F401 - PhaseShiftedGait: its former home
+from ..gait import FlappingGait, PhaseShiftedGait, flapping_of, smoothstep  # noqa: F401 - PhaseShiftedGait: its former home
 from ..model import AerobatIndex, load_model
 from ..momentum import momentum_connection
 from ..params import PAPER_T0, PID_PAPER_GAINS
+from ..so3 import quat_to_mat, rotvec_to_mat
 
 __all__ = [
     "JointPID",
@@ -206,22 +207,6 @@ class AttitudeParams:
             raise ValueError("AttitudeParams.phase_table phases must increase strictly within [0, 1)")
 
 
-def _quat_to_mat1(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.sqrt(q @ q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def _rotvec_to_mat(v: np.ndarray) -> np.ndarray:
-    a = float(np.sqrt(v @ v))
-    if a < 1e-12:
-        return np.eye(3)
-    k = v / a
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K)
-
-
 # joint combinations (paper order) through which the feedback acts
 _CH_ROLL_TRIM = sym([0.0, 0.0, 0.0, 1.0])      # symmetric feathering: aerodynamic roll trim
 _CH_PITCH_GIMBAL = anti([1.0, 0.0, 0.0, 0.0])  # antisymmetric plunge: inertial pitch gimbal
@@ -248,9 +233,9 @@ class PerchingAttitudeController:
     acceleration feed-forward).
 
     Args:
-        reference: the gait flown before t0, ``reference(t) -> (θ, θ̇, θ̈)``, with
-            ``mean`` and ``frequency_hz`` (a FlappingGait, PerchingGait or
-            :class:`PhaseShiftedGait`).
+        reference: the gait flown before t0, ``reference(t) -> (θ, θ̇, θ̈)``, with a
+            :class:`~aerobat_mj.gait.FlappingGait` underneath (the gait protocol's ``flapping``:
+            a FlappingGait, PerchingGait or PhaseShiftedGait), whose mean pose and frequency it uses.
         t0: start of the manoeuvre, s.
         params: :class:`AttitudeParams`.
         model: the model the controller is designed on (servo gains, gimbal
@@ -290,7 +275,7 @@ class PerchingAttitudeController:
         self.kp, self.kd, self.inertia = pd_gains(m)
         self.noise_attitude, self.noise_rate, self.seed = float(noise_attitude), float(noise_rate), seed
         self.update_every = int(update_every)
-        self._mean = _mean_pose(reference)
+        self._mean = sym(_flapping(reference).mean)
         sweep = anti([0.0, -p.roll_sign * p.sweep, 0.0, 0.0])
         self._flip = sym(p.flip_sym) + anti(p.flip_anti) + sweep
         self._hold = sym(p.hold_sym) + anti(p.hold_anti) + sweep
@@ -318,10 +303,10 @@ class PerchingAttitudeController:
 
     def _measure(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The torso attitude R_B (3, 3) and body rate ω_B (3,) rad/s as the sensors report them."""
-        R = _quat_to_mat1(np.asarray(qpos[3:7], dtype=float))
+        R = quat_to_mat(qpos[3:7])
         w = np.array(qvel[3:6], dtype=float)
         if self.noise_attitude > 0:
-            R = R @ _rotvec_to_mat(self.rng.normal(0.0, self.noise_attitude, 3))
+            R = R @ rotvec_to_mat(self.rng.normal(0.0, self.noise_attitude, 3))
         if self.noise_rate > 0:
             w = w + self.rng.normal(0.0, self.noise_rate, 3)
         return R, w
@@ -416,35 +401,23 @@ class PerchingAttitudeController:
                 "command_us": 1e6 * self._t_command / max(self._n_command, 1), "commands": self._n_command}
 
 
-def _base_gait(reference):
-    base = getattr(reference, "base", reference)
-    return getattr(base, "gait", base)
-
-
-def _gait_frequency(reference) -> float:
-    f = getattr(_base_gait(reference), "frequency_hz", None)
-    if f is None:
-        raise ValueError("the reference gait must expose frequency_hz (a FlappingGait or PerchingGait)")
-    return float(f)
+def _flapping(reference) -> FlappingGait:
+    """The :class:`~aerobat_mj.gait.FlappingGait` under the reference (the gait protocol's ``flapping``)."""
+    flap = flapping_of(reference)
+    if flap is None:
+        raise ValueError("the reference gait must have a flapping gait underneath (a FlappingGait, PerchingGait "
+                         "or PhaseShiftedGait of one): its mean pose and frequency set the controller")
+    return flap
 
 
 def _gait_phase(reference, t: float) -> float:
     """Wingbeat phase of the reference at t as a fraction of a beat in [0, 1): plunge = A·cos(2π·phase)."""
-    base = _base_gait(reference)
+    flap = _flapping(reference)
     th, thd, _ = reference(float(t))
-    w = 2.0 * np.pi * _gait_frequency(reference)
-    x = float(th[0] - base.mean[0])
+    w = 2.0 * np.pi * flap.frequency_hz
+    x = float(th[0] - flap.mean[0])
     v = float(thd[0])
     return float((np.arctan2(-v / w, x) / (2.0 * np.pi)) % 1.0)
-
-
-def _mean_pose(reference) -> np.ndarray:
-    base = getattr(reference, "base", reference)
-    base = getattr(base, "gait", base)
-    mean = getattr(base, "mean", None)
-    if mean is None:
-        raise ValueError("the reference gait must expose its mean joint angles (a FlappingGait or PerchingGait)")
-    return sym(mean)
 
 
 def _connection(model: mujoco.MjModel, theta: np.ndarray) -> np.ndarray:

@@ -1,34 +1,48 @@
-"""The flip-and-hold criterion of the perching manoeuvre (docs/CONTROL.md).
+"""The flip-and-hold criterion of the perching manoeuvre (docs/CONTROL.md): one object, two evaluations.
 
-:func:`perching_outcome` judges a trajectory, whichever controller (or none)
-produced it: within 0.4 s of t0 a roll of 180° ± 10° relative to the attitude
-at t0, then 1 s held inverted.  Pure numpy on a :class:`~aerobat_mj.trajectory.Trajectory`:
-no simulator import.  Units: s, rad (angles in degrees where named ``_deg``/tilt).
+:class:`FlipAndHold` holds the criterion's thresholds (defined here only) and its rules:
+within ``reach_window`` (0.4 s) of t0 a roll of 180° ± 10° relative to the attitude at t0
+(|roll| ≥ 170° with |pitch| ≤ 10°), then ``hold`` (1 s) held inverted: |ω_B| < 2 rad/s
+(strict) and a tilt from inverted ≤ 15° at every sample.  It is evaluated
+
+* on a recorded :class:`~aerobat_mj.trajectory.Trajectory` by :meth:`FlipAndHold.judge`
+  (:func:`perching_outcome`), whichever controller (or none) produced it: the study's judge,
+  the CLI, the env's episode outcome;
+* sample by sample on n runs at once by :class:`FlipAndHoldTracker` (the Gymnasium env's
+  ``terminated``), which decides as soon as the outcome is certain and, on the same samples,
+  reaches the same decisions at the same sample times.
+
+Pure numpy (no simulator import).  Units: s, rad, rad/s; angles named ``_deg`` and the tilt in deg.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..so3 import quat_to_mat, relative_row, roll_pitch
 from ..trajectory import Trajectory
 
-__all__ = ["PerchingOutcome", "perching_outcome", "relative_attitude"]
+__all__ = ["FlipAndHold", "FLIP_AND_HOLD", "FlipAndHoldTracker", "PerchingOutcome", "perching_outcome",
+           "relative_attitude", "tilt_from_inverted"]
+
+_COVER_TOL = 1e-9
+"""s: a run covers the hold if its last sample is at ≥ t_reached + hold − this (sample-time round-off)."""
 
 
 @dataclass(frozen=True)
 class PerchingOutcome:
-    """The success criterion of the controller issue, evaluated on a trajectory.
+    """The flip-and-hold criterion evaluated on a trajectory (:meth:`FlipAndHold.judge`).
 
     Attributes:
-        reached: within 0.4 s of t0 the torso's attitude relative to t0 became a
-            roll of 180° ± 10° (|roll| ≥ 170° with |pitch| ≤ 10°, see :func:`perching_outcome`).
+        reached: within the reach window of t0 the torso's attitude relative to t0 entered the
+            roll band (180° ± 10° of roll with |pitch| ≤ 10°).
         t_reached: the first such sample, s (nan if never).
-        held: after reaching, |ω_B| < 2 rad/s and the attitude within 15° of
-            inverted for the following 1 s.
-        max_rate_after, max_tilt_after: the worst rate (rad/s) and tilt from
-            inverted (deg) over that second.
+        held: after reaching, |ω_B| < 2 rad/s and the attitude within 15° of inverted for the
+            following hold time (1 s), covered without diverging.
+        max_rate_after, max_tilt_after: the worst rate (rad/s) and tilt from inverted (deg) over
+            that time.
         tracking_rms: RMS of ω_B,x − φ̇_r over [t0, t0 + 2T], rad/s.
     """
 
@@ -44,15 +58,129 @@ class PerchingOutcome:
         return self.reached and self.held
 
 
+def tilt_from_inverted(rel22):
+    """Angle between the body z axis and −z of the t0 attitude, deg, from R_rel[2, 2] (R_rel = R(t0)ᵀ·R)."""
+    return np.rad2deg(np.arccos(np.clip(-rel22, -1.0, 1.0)))
+
+
+def _positive(name: str, v) -> float:
+    if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+    return float(v)
+
+
+@dataclass(frozen=True)
+class FlipAndHold:
+    """The flip-and-hold success criterion: its thresholds and its rules (see the module docstring).
+
+    Attributes:
+        reach_window: s after t0 within which the roll band must be entered.
+        roll_band_deg: |roll| relative to t0 at or above which the torso has flipped, deg.
+        pitch_band_deg: |pitch| relative to t0 at or below which the roll angle counts, deg.
+        hold: s the inverted hold is judged over, after the first sample in the band.
+        hold_rate: |ω_B| must stay strictly below this during the hold, rad/s.
+        hold_tilt_deg: the tilt from inverted must stay at or below this during the hold, deg.
+    """
+
+    reach_window: float = 0.4
+    roll_band_deg: float = 170.0
+    pitch_band_deg: float = 10.0
+    hold: float = 1.0
+    hold_rate: float = 2.0
+    hold_tilt_deg: float = 15.0
+
+    def __post_init__(self) -> None:
+        for name in ("reach_window", "roll_band_deg", "pitch_band_deg", "hold", "hold_rate", "hold_tilt_deg"):
+            _positive(name, getattr(self, name))
+        if self.roll_band_deg > 180.0:
+            raise ValueError(f"roll_band_deg must be at most 180, got {self.roll_band_deg!r}")
+
+    # -- the rules (elementwise on arrays; shared by judge and the tracker) ---------------
+    def in_band(self, roll, pitch):
+        """Whether attitudes relative to t0 (roll, pitch, rad) are flipped: |roll| ≥ band, |pitch| ≤ band."""
+        return (np.abs(roll) >= np.deg2rad(self.roll_band_deg)) & (np.abs(pitch) <= np.deg2rad(self.pitch_band_deg))
+
+    def in_reach_window(self, t, t0):
+        """Whether sample times t (s) lie in [t0, t0 + reach_window]."""
+        return (t >= t0) & (t <= t0 + self.reach_window)
+
+    def reach_expired(self, t, t0):
+        """Whether at time t (s) the reach window of t0 has passed."""
+        return t > t0 + self.reach_window
+
+    def in_hold(self, t, t_reached):
+        """Whether sample times t (s) lie in the hold (t_reached, t_reached + hold]."""
+        return (t > t_reached) & (t <= t_reached + self.hold)
+
+    def holds(self, max_rate, max_tilt):
+        """Whether the worst rate (rad/s) and tilt (deg) so far keep the hold."""
+        return (max_rate < self.hold_rate) & (max_tilt <= self.hold_tilt_deg)
+
+    def hold_covered(self, t_last, t_reached):
+        """Whether samples up to t_last (s) cover the whole hold after t_reached (s)."""
+        return t_last >= t_reached + self.hold - _COVER_TOL
+
+    # -- text for reports -----------------------------------------------------------------
+    def reach_text(self) -> str:
+        """The reach rule in words."""
+        return f"roll 180±{180.0 - self.roll_band_deg:g} deg within {self.reach_window:g} s of t0"
+
+    def hold_text(self) -> str:
+        """The hold rule in words."""
+        return (f"held for {self.hold:g} s (|ω| < {self.hold_rate:g} rad/s, within {self.hold_tilt_deg:g} deg "
+                f"of inverted)")
+
+    # -- evaluations ----------------------------------------------------------------------
+    def judge(self, traj: Trajectory, roll_target) -> PerchingOutcome:
+        """The criterion on a recorded trajectory, from ``roll_target.t0`` (s).
+
+        "Reached" is the first sample in the reach window at which the attitude relative to t0
+        (:func:`relative_attitude`) is in the roll band (either direction of roll counts, extra
+        full turns are not distinguished); the hold is then judged over the following ``hold`` s,
+        which the run must cover without diverging (``traj.meta["diverged_at"]`` None).
+
+        The roll is measured relative to the t0 attitude, not as a difference of world-frame
+        Euler angles: in this model the torso pitches by ~100° within every wingbeat, through ±90°
+        where the world ZYX roll jumps by 180°, which a difference of Euler angles would score as a
+        completed flip.
+        """
+        t = traj.time
+        t0 = roll_target.t0
+        roll, pitch, tilt, _ = relative_attitude(traj, t0)
+        hit = np.flatnonzero(self.in_reach_window(t, t0) & self.in_band(roll, pitch))
+        reached = hit.size > 0
+        t_reached = float(t[hit[0]]) if reached else float("nan")
+        w = roll_target.window(t)
+        rms = float(np.sqrt(np.mean((traj.omega_body[w, 0] - roll_target.rate(t[w])) ** 2))) if w.any() \
+            else float("nan")
+        if not reached:
+            return PerchingOutcome(False, t_reached, False, float("nan"), float("nan"), rms)
+        after = self.in_hold(t, t_reached)
+        covered = self.hold_covered(t[-1], t_reached) and (traj.meta.get("diverged_at") is None)
+        rate = np.linalg.norm(traj.omega_body[after], axis=1)
+        max_rate = float(rate.max()) if rate.size else float("inf")
+        max_tilt = float(tilt[after].max()) if rate.size else float("inf")
+        held = bool(covered and self.holds(max_rate, max_tilt))
+        return PerchingOutcome(True, t_reached, held, max_rate, max_tilt, rms)
+
+    def tracker(self, n: int, t0: float) -> FlipAndHoldTracker:
+        """A :class:`FlipAndHoldTracker` of this criterion for n runs with manoeuvre start t0 (s)."""
+        return FlipAndHoldTracker(n, t0, self)
+
+
+FLIP_AND_HOLD = FlipAndHold()
+"""The criterion of the controller issue, the study and the env (the defaults of :class:`FlipAndHold`)."""
+
+
 def relative_attitude(traj: Trajectory, t0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Roll, pitch and tilt of the torso relative to its attitude at t0.
 
     The relative rotation R_rel(t) = R_B(t0)ᵀ·R_B(t) is split in the ZYX order
-    of :func:`aerobat_mj.trajectory.euler_zyx` (yaw about the t0 body z, then
+    of :func:`aerobat_mj.so3.euler_zyx` (yaw about the t0 body z, then
     pitch, then roll): roll = atan2(R_rel[2, 1], R_rel[2, 2]) ∈ (−π, π] is the
     rotation about the t0 body x axis and pitch = −asin(R_rel[2, 0]).  The tilt
     is the angle between the body z axis and −z_B(t0) ("inverted relative to
-    t0"), deg.
+    t0"), deg.  "At t0" is the first sample at or after t0.
 
     Returns:
         (roll (N,) rad, pitch (N,) rad, tilt (N,) deg, i0) with i0 the first sample at or after t0.
@@ -62,47 +190,132 @@ def relative_attitude(traj: Trajectory, t0: float) -> tuple[np.ndarray, np.ndarr
         raise ValueError(f"t0 = {t0!r} s is outside the trajectory's time span [{t[0]}, {t[-1]}] s")
     i0 = int(np.searchsorted(t, t0))
     R = traj.rotation
-    rel = np.einsum("ji,njk->nik", R[i0], R)
-    roll = np.arctan2(rel[:, 2, 1], rel[:, 2, 2])
-    pitch = -np.arcsin(np.clip(rel[:, 2, 0], -1.0, 1.0))
-    tilt = np.rad2deg(np.arccos(np.clip(-rel[:, 2, 2], -1.0, 1.0)))
-    return roll, pitch, tilt, i0
+    r20, r21, r22 = relative_row(R[i0], R, 2)
+    roll, pitch = roll_pitch(r20, r21, r22)
+    return roll, pitch, tilt_from_inverted(r22), i0
 
 
-def perching_outcome(traj: Trajectory, roll_target, *, hold: float = 1.0) -> PerchingOutcome:
-    """Judge a perching run against the success criterion (see :class:`PerchingOutcome`).
+def perching_outcome(traj: Trajectory, roll_target, *, hold: float | None = None,
+                     criterion: FlipAndHold = FLIP_AND_HOLD) -> PerchingOutcome:
+    """Judge a perching run: ``criterion.judge(traj, roll_target)`` (see :meth:`FlipAndHold.judge`).
 
-    "Reached" is the first sample in [t0, t0 + 0.4 s] at which the torso's
-    attitude relative to t0 (:func:`relative_attitude`) is a roll of 180° ± 10°:
-    |roll| ≥ 170° with |pitch| ≤ 10° (so that the roll angle is meaningful;
-    either direction of roll counts, extra full turns are not distinguished).
-    The hold is then judged over the following ``hold`` s: |ω_B| < 2 rad/s and
-    a tilt from inverted ≤ 15° at every sample, and the run must cover it
-    without diverging.
-
-    The roll is measured relative to the t0 attitude, not as a difference of
-    world-frame Euler angles: in this model the torso pitches by ~100° within
-    every wingbeat, through ±90° where the world ZYX roll jumps by 180°, which
-    the earlier difference-of-Euler-angles test scored as a completed flip.
+    Args:
+        roll_target: its ``t0`` (s) is the manoeuvre's start; its rate gives ``tracking_rms``.
+        hold: s of the hold, if other than the criterion's (1 s).
+        criterion: the thresholds (default :data:`FLIP_AND_HOLD`).
     """
-    if not (np.isfinite(hold) and hold > 0):
-        raise ValueError(f"hold must be a positive number of seconds, got {hold!r}")
-    t = traj.time
-    t0 = roll_target.t0
-    roll, pitch, tilt, i0 = relative_attitude(traj, t0)
-    win = (t >= t0) & (t <= t0 + 0.4)
-    ok = (np.abs(roll) >= np.deg2rad(170.0)) & (np.abs(pitch) <= np.deg2rad(10.0))
-    hit = np.flatnonzero(win & ok)
-    reached = hit.size > 0
-    t_reached = float(t[hit[0]]) if reached else float("nan")
-    w = roll_target.window(t)
-    rms = float(np.sqrt(np.mean((traj.omega_body[w, 0] - roll_target.rate(t[w])) ** 2))) if w.any() else float("nan")
-    if not reached:
-        return PerchingOutcome(False, t_reached, False, float("nan"), float("nan"), rms)
-    after = (t > t_reached) & (t <= t_reached + hold)
-    covered = t[-1] >= t_reached + hold - 1e-9 and (traj.meta.get("diverged_at") is None)
-    rate = np.linalg.norm(traj.omega_body[after], axis=1)
-    max_rate = float(rate.max()) if rate.size else float("inf")
-    max_tilt = float(tilt[after].max()) if rate.size else float("inf")
-    held = bool(covered and max_rate < 2.0 and max_tilt <= 15.0)
-    return PerchingOutcome(True, t_reached, held, max_rate, max_tilt, rms)
+    if hold is not None:
+        if isinstance(hold, bool) or not (isinstance(hold, (int, float)) and np.isfinite(hold) and hold > 0):
+            raise ValueError(f"hold must be a positive number of seconds, got {hold!r}")
+        criterion = replace(criterion, hold=float(hold))
+    return criterion.judge(traj, roll_target)
+
+
+class FlipAndHoldTracker:
+    """:class:`FlipAndHold` sample by sample, for n runs at once (the env's incremental criterion).
+
+    Per run: R0 = R_B at the first sample with time ≥ t0; "reached" at the first sample in the
+    reach window whose attitude relative to R0 is in the roll band; then the running maxima of
+    |ω_B| and of the tilt from inverted over the hold after t_reached; "success" once a sample
+    covering the hold exists with the hold kept; "failed" as soon as success is impossible
+    (the reach window passed unreached, the hold broken, or the run diverged).  These are the
+    rules and the numbers of :meth:`FlipAndHold.judge` on the same samples (tests/test_envs.py).
+
+    Attributes (per run, arrays of n): R0 (n, 3, 3), has_R0, reached, t_reached (s, nan before),
+    max_rate (rad/s), max_tilt (deg), success, failed.
+    """
+
+    def __init__(self, n: int, t0: float, criterion: FlipAndHold = FLIP_AND_HOLD) -> None:
+        self.t0, self.criterion = float(t0), criterion
+        self.R0 = np.tile(np.eye(3), (n, 1, 1))
+        self.has_R0 = np.zeros(n, dtype=bool)
+        self.reached = np.zeros(n, dtype=bool)
+        self.t_reached = np.full(n, np.nan)
+        self.max_rate = np.full(n, -np.inf)
+        self.max_tilt = np.full(n, -np.inf)
+        self.success = np.zeros(n, dtype=bool)
+        self.failed = np.zeros(n, dtype=bool)
+
+    def reset(self, ids: np.ndarray) -> None:
+        """Start runs ``ids`` afresh."""
+        self.R0[ids] = np.eye(3)
+        self.has_R0[ids] = False
+        self.reached[ids] = False
+        self.t_reached[ids] = np.nan
+        self.max_rate[ids] = -np.inf
+        self.max_tilt[ids] = -np.inf
+        self.success[ids] = False
+        self.failed[ids] = False
+
+    def update(self, ids: np.ndarray, times: np.ndarray, quat: np.ndarray, omega: np.ndarray,
+               diverged: np.ndarray) -> dict:
+        """Advance runs ``ids`` over their new samples; returns their success, failed, reached, t_reached.
+
+        times (m, k) s, torso quaternions quat (m, k, 4) (w, x, y, z), body rates omega (m, k, 3)
+        rad/s, diverged (m,) bool.  All runs at once: every quantity is computed row by row with
+        elementwise operations (the same numbers as run by run), and the decisions follow the
+        rules of the class docstring in order (R0, reached, then the hold).
+        """
+        ids = np.asarray(ids, dtype=int)
+        live = ~(self.success[ids] | self.failed[ids])
+        self.failed[ids[live & diverged]] = True
+        after0 = times >= self.t0
+        sel = np.flatnonzero(live & ~diverged & after0.any(axis=1))
+        if sel.size:
+            self._update_rows(ids[sel], times[sel], after0[sel], quat[sel], omega[sel])
+        return {"success": self.success[ids].copy(), "failed": self.failed[ids].copy(),
+                "reached": self.reached[ids].copy(), "t_reached": self.t_reached[ids].copy()}
+
+    def relative_row2(self, ids: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row 2 of R0ᵀ·R for runs ``ids`` and their attitudes R (m, …, 3, 3)."""
+        R0 = self.R0[ids].reshape((len(ids),) + (1,) * (R.ndim - 3) + (3, 3))
+        return relative_row(R0, R, 2)
+
+    def _update_rows(self, mem: np.ndarray, t: np.ndarray, after0: np.ndarray, quat: np.ndarray,
+                     omega: np.ndarray) -> None:
+        """The rules on runs ``mem`` (live, finite, with samples at ≥ t0): t (m, k) s."""
+        R = quat_to_mat(quat)
+        new = ~self.has_R0[mem]
+        if new.any():
+            rows = np.flatnonzero(new)
+            self.R0[mem[rows]] = R[rows, np.argmax(after0[rows], axis=1)]
+            self.has_R0[mem[rows]] = True
+        rel20, rel21, rel22 = self.relative_row2(mem, R)
+        todo = ~self.reached[mem]
+        if todo.any():
+            self._reach(mem, np.flatnonzero(todo), t, after0, rel20, rel21, rel22)
+        rows = np.flatnonzero(self.reached[mem])
+        if rows.size:
+            self._hold(mem, rows, t, omega, tilt_from_inverted(rel22))
+
+    def _reach(self, mem, rows, t, after0, rel20, rel21, rel22) -> None:
+        """Rows not reached yet: the first sample in the window and the band, or failure once it has passed."""
+        crit = self.criterion
+        roll, pitch = roll_pitch(rel20[rows], rel21[rows], rel22[rows])
+        tr = t[rows]
+        ok = after0[rows] & crit.in_reach_window(tr, self.t0) & crit.in_band(roll, pitch)
+        hit = ok.any(axis=1)
+        if hit.any():
+            h = rows[hit]
+            self.reached[mem[h]] = True
+            self.t_reached[mem[h]] = tr[hit, np.argmax(ok[hit], axis=1)]
+        self.failed[mem[rows[~hit & crit.reach_expired(tr[:, -1], self.t0)]]] = True
+
+    def _hold(self, mem, rows, t, omega, tilt) -> None:
+        """Reached rows: the running maxima over their hold window, then broken or covered."""
+        crit = self.criterion
+        m = mem[rows]
+        t_r = self.t_reached[m]
+        th = t[rows]
+        after = crit.in_hold(th, t_r[:, None])
+        if after.any():
+            rate = np.linalg.norm(omega[rows], axis=-1)
+            # max over the samples in the window, then Python's max(old, new): new only if new > old
+            r_new = np.where(after, rate, -np.inf).max(axis=1)
+            g_new = np.where(after, tilt[rows], -np.inf).max(axis=1)
+            r_old, g_old = self.max_rate[m], self.max_tilt[m]
+            self.max_rate[m] = np.where(r_new > r_old, r_new, r_old)
+            self.max_tilt[m] = np.where(g_new > g_old, g_new, g_old)
+        broke = ~crit.holds(self.max_rate[m], self.max_tilt[m])
+        self.failed[m[broke]] = True
+        self.success[m[~broke & crit.hold_covered(th[:, -1], t_r)]] = True

@@ -13,7 +13,7 @@
   law (base target + held offset, observation every control period), so that
   an env episode can be checked against the package's own controlled runs.
 
-Units: rad, rad/s, s (observation layout: :data:`aerobat_mj.envs.perch.OBS_LAYOUT`).
+Units: rad, rad/s, s.  Observations are read by entry name (:data:`aerobat_mj.envs.observation.OBS_LAYOUT`).
 """
 
 from __future__ import annotations
@@ -26,14 +26,24 @@ import numpy as np
 from ..constraint import pd_command
 from ..control import AttitudeParams, PerchingAttitudeController
 from ..gait import FlappingGait, PhaseShiftedGait
-from ..model import AerobatIndex
-from .perch import PerchConfig, _Shifted, base_target, check_action, nominal_gains, observation, ramp_command
+from ..model import AerobatIndex, load_model
+from ..so3 import quat_to_mat
+from .config import PerchConfig
+from .engine import base_target, nominal_gains, ramp_command
+from .env import check_action
+from .observation import OBS_DIM, OBS_LAYOUT, observation
+
+_PHASE = OBS_LAYOUT["phase_sin_cos"]
+_TIME = OBS_LAYOUT["time_since_t0"]
+_ATTITUDE = OBS_LAYOUT["attitude"]
+_BODY_RATE = OBS_LAYOUT["body_rate"]
+_JOINTS = OBS_LAYOUT["joints"]
 
 __all__ = ["AttitudeControllerPolicy", "zero_policy", "LinearPolicy", "EnvLawController", "N_FEATURES"]
 
 
 def zero_policy(obs: np.ndarray) -> np.ndarray:
-    """No joint offset, for one (31,) or a batch (n, 31) of observations."""
+    """No joint offset, for one (OBS_DIM,) or a batch (n, OBS_DIM) of observations."""
     obs = np.asarray(obs)
     return np.zeros(obs.shape[:-1] + (8,), dtype=np.float32)
 
@@ -53,7 +63,7 @@ class AttitudeControllerPolicy:
     the control rate (200 Hz by default, 1 kHz in the controller's own runs).
 
     Args:
-        config: the env's :class:`~aerobat_mj.envs.perch.PerchConfig` (``env.unwrapped.config``).
+        config: the env's :class:`~aerobat_mj.envs.PerchConfig` (``env.unwrapped.config``).
         params: :class:`~aerobat_mj.control.AttitudeParams` (default the package's).
     """
 
@@ -74,7 +84,7 @@ class AttitudeControllerPolicy:
         self.controller = None
 
     def _start(self, obs: np.ndarray, t: float) -> None:
-        s, c = float(obs[28]), float(obs[29])
+        s, c = (float(x) for x in obs[_PHASE])
         phi = float(np.arctan2(s, c))
         period = self.gait.period
         self.shift = float((phi / self.gait.omega - t) % period)
@@ -83,11 +93,11 @@ class AttitudeControllerPolicy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=float)
-        if obs.shape != (31,):
-            raise ValueError(f"AttitudeControllerPolicy takes one observation of shape (31,), got {obs.shape}")
+        if obs.shape != (OBS_DIM,):
+            raise ValueError(f"AttitudeControllerPolicy takes one observation of shape ({OBS_DIM},), got {obs.shape}")
         cfg = self.config
         T = cfg.control_period
-        t = cfg.t0 + round(float(obs[30]) / T) * T
+        t = cfg.t0 + round(float(obs[_TIME][0]) / T) * T
         if self.controller is None:
             self._start(obs, t)
         ctl = self.controller
@@ -95,11 +105,11 @@ class AttitudeControllerPolicy:
             qpos = np.zeros(15)
             qvel = np.zeros(14)
             quat = np.zeros(4)
-            mujoco.mju_mat2Quat(quat, obs[0:9].copy())
+            mujoco.mju_mat2Quat(quat, obs[_ATTITUDE].copy())
             qpos[3:7] = quat
-            qvel[3:6] = obs[9:12]
+            qvel[3:6] = obs[_BODY_RATE]
             ctl.observe(t, qpos, qvel)
-        ctl.advance(t, obs[12:20], T)
+        ctl.advance(t, obs[_JOINTS], T)
         te = t + T                       # the env's offset ramp reaches the action at the period's end
         target = ctl.target(te)[0]
         base = base_target(self.gait, np.array([te]), self.shift, cfg)[0][0]
@@ -139,12 +149,12 @@ class LinearPolicy:
 
     @classmethod
     def features(cls, obs: np.ndarray) -> np.ndarray:
-        """φ (…, 9) of observations (…, 31)."""
+        """φ (…, N_FEATURES) of observations (…, OBS_DIM)."""
         obs = np.asarray(obs, dtype=float)
-        tau = obs[..., 30:31]
+        tau = obs[..., _TIME]
         on = (tau >= -1e-9).astype(float)
         bumps = np.exp(-0.5 * ((tau - cls.centres) / cls.widths) ** 2)
-        R = obs[..., 0:9].reshape(obs.shape[:-1] + (3, 3))
+        R = obs[..., _ATTITUDE].reshape(obs.shape[:-1] + (3, 3))
         # inverted target −e3 of the t0 frame, in body axes: b = −R_relᵀ e3 = −R_rel[2, :]
         b = -R[..., 2, :]
         e = np.stack([-b[..., 1], b[..., 0]], axis=-1)
@@ -161,15 +171,15 @@ class EnvLawController:
     Before t_start = t0 − pre_t0 the offset is zero (the warm-up); from then on,
     every ``config.nsub`` steps, the policy is given the env's observation of the
     state (noise-free); each step's servo command is ``pd_command`` of
-    :func:`~aerobat_mj.envs.perch.base_target` at the step's middle plus the
+    :func:`~aerobat_mj.envs.engine.base_target` at the step's middle plus the
     offset ramp from the previous action to the new one
-    (:func:`~aerobat_mj.envs.perch.ramp_command`).  Run it with
+    (:func:`~aerobat_mj.envs.engine.ramp_command`).  Run it with
     ``simulate_controlled(ctl, duration, aero=None, model=prepared aero model)``
     for the env's physics path (the native plugin), or with the defaults for the
     Python aerodynamics.
 
     Args:
-        policy: obs (31,) → action (8,).
+        policy: obs (OBS_DIM,) → action (8,).
         config: the env's PerchConfig.
         phase_shift: the gait's phase shift, wingbeats (``env.unwrapped.case["phase_shift"]``).
     """
@@ -182,9 +192,7 @@ class EnvLawController:
         self.gait = FlappingGait.paper()
         self.shift = float(phase_shift) * self.gait.period
         self.kp, self.kd, self.inertia = nominal_gains()
-        self.reference = _Shifted(self.gait, self.shift)
-        from ..model import load_model
-
+        self.reference = PhaseShiftedGait(self.gait, self.shift)
         self.ix = AerobatIndex(load_model())
         self._bound = np.asarray(config.action_bound, dtype=float)
         self.reset()
@@ -202,8 +210,6 @@ class EnvLawController:
     def observe(self, t: float, qpos: np.ndarray, qvel: np.ndarray) -> None:
         cfg = self.config
         if not self._has[0] and t >= cfg.t0:
-            from ..trajectory import quat_to_mat
-
             self._R0 = quat_to_mat(qpos[None, 3:7])
             self._has = np.array([True])
         i = self._i

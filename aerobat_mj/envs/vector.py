@@ -5,7 +5,7 @@
 ``step`` computes the servo commands of all N members for all physics substeps
 of the control period in numpy ((N, nsub, 8)) and runs them in **one** native
 ``Batch.rollout`` call on ``nthread`` threads; members are bit-identical to
-single :class:`~aerobat_mj.envs.perch.PerchEnv` instances with the same seeds
+single :class:`~aerobat_mj.envs.PerchEnv` instances with the same seeds
 (member i of ``reset(seed=s)`` is ``PerchEnv.reset(seed=s + i)``, and each
 member's random stream continues through its autoresets as a single env's does).
 
@@ -22,14 +22,24 @@ gymnasium ``_key`` mask).  Rendering is not offered here (use a single env).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .perch import PerchConfig, PerchEngine, _env_nthread, _obs_space, check_action
+from .config import PerchConfig
+from .engine import PerchEngine
+from .env import action_space, check_action
+from .observation import observation_space
 
 __all__ = ["PerchVectorEnv"]
+
+
+def _nthread(n: int, nthread: int | None) -> int:
+    """The batch's threads: ``nthread``, or min(n, CPUs)."""
+    return max(1, min(n, os.cpu_count() or 1)) if nthread is None else int(nthread)
 
 
 class PerchVectorEnv(VectorEnv):
@@ -40,7 +50,7 @@ class PerchVectorEnv(VectorEnv):
         nthread: threads of the batch (default: min(N, CPUs)).
         max_episode_steps: accepted for ``make_vec`` and ignored unless given:
             then it must not be less than the episode's own length.
-        **kwargs: those of :class:`~aerobat_mj.envs.perch.PerchEnv` but
+        **kwargs: those of :class:`~aerobat_mj.envs.PerchEnv` but
             ``render_mode`` (None only) and ``record``.
     """
 
@@ -65,12 +75,9 @@ class PerchVectorEnv(VectorEnv):
             raise ValueError(f"max_episode_steps = {max_episode_steps} is shorter than an episode "
                              f"({self.config.n_steps} steps); use horizon= to shorten episodes")
         self.num_envs = int(num_envs)
-        self.engine = PerchEngine(self.num_envs, self.config, nthread=_env_nthread(self.num_envs, nthread))
-        from gymnasium import spaces
-
-        b = np.asarray(self.config.action_bound, dtype=np.float32)
-        self.single_action_space = spaces.Box(-b, b, dtype=np.float32)
-        self.single_observation_space = _obs_space()
+        self.engine = PerchEngine(self.num_envs, self.config, nthread=_nthread(self.num_envs, nthread))
+        self.single_action_space = action_space(self.config)
+        self.single_observation_space = observation_space()
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.render_mode = None
