@@ -4,6 +4,9 @@ Matplotlib's Agg canvas is used directly (no pyplot, no display, no global
 backend switch).  Every file is written atomically (temporary name in the same
 directory, then ``os.replace``).
 
+Each figure is built by a ``*_figure`` function (a :class:`~matplotlib.figure.Figure`) and written
+by its ``plot_*`` function.
+
 * :func:`plot_gait` — Fig. 5: torso Euler angles, angular momentum Π, torso
   linear velocity and joint angles during the flapping gait.
 * :func:`plot_perching` — Fig. 6: roll rate ω_B,x against its target φ̇_r,
@@ -28,7 +31,8 @@ from ._atomic import atomic_output, check_output_path
 from .gait import JOINT_ORDER, FlappingGait, Gait, RollTarget
 from .trajectory import Trajectory
 
-__all__ = ["plot_gait", "plot_perching", "plot_control", "joint_offsets", "roll_target_of"]
+__all__ = ["plot_gait", "plot_perching", "plot_control", "gait_figure", "perching_figure", "control_figure",
+           "joint_offsets", "roll_target_of"]
 
 _XYZ = ("x", "y", "z")
 _EULER = ("roll φ", "pitch θ", "yaw ψ")
@@ -66,8 +70,7 @@ def _euler_deg(traj: Trajectory) -> np.ndarray:
     return np.rad2deg(np.unwrap(np.asarray(traj.euler, dtype=float), axis=0))
 
 
-def _save(fig: Figure, path: str | os.PathLike) -> Path:
-    p = check_output_path(path, (".png",))
+def _save(fig: Figure, p: Path) -> Path:
     FigureCanvasAgg(fig)
     with atomic_output(p) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
@@ -122,12 +125,11 @@ def _plot_roll_reference(ax, traj: Trajectory, target: RollTarget) -> None:
     ax.legend(loc="best", fontsize="small", ncol=2)
 
 
-def plot_gait(traj: Trajectory, path: str | os.PathLike) -> Path:
-    """Fig. 5: four panels over time — torso Euler angles (deg), Π = angular momentum
-    about the CoM (kg·m²/s, world frame), torso linear velocity ṗ_B (m/s, world frame)
-    and the joint angles (deg; left solid, right dashed).  Writes a PNG; returns its path."""
+def gait_figure(traj: Trajectory) -> Figure:
+    """Fig. 5 as a matplotlib :class:`~matplotlib.figure.Figure`: four panels over time — torso Euler
+    angles (deg), Π = angular momentum about the CoM (kg·m²/s, world frame), torso linear velocity
+    ṗ_B (m/s, world frame) and the joint angles (deg; left solid, right dashed)."""
     _check_traj(traj)
-    p = check_output_path(path, (".png",))
     fig, ax = _new_figure(4, "Flapping gait (paper Fig. 5)")
     _panel_euler(ax[0], traj)
     for j in range(3):
@@ -141,31 +143,30 @@ def plot_gait(traj: Trajectory, path: str | os.PathLike) -> Path:
     ax[2].set_ylabel("velocity [m/s]")
     ax[2].legend(loc="best", fontsize="small", ncol=3)
     _panel_joints(ax[3], traj.time, traj.joints, "joint angle [deg]")
-    return _save(fig, p)
+    return fig
 
 
-def plot_perching(traj: Trajectory, path: str | os.PathLike, roll_target: RollTarget | None = None) -> Path:
-    """Fig. 6: roll rate ω_B,x (deg/s) against the target φ̇_r of
+def perching_figure(traj: Trajectory, roll_target: RollTarget | None = None) -> Figure:
+    """Fig. 6 as a Figure: roll rate ω_B,x (deg/s) against the target φ̇_r of
     :class:`~aerobat_mj.gait.RollTarget` (shaded: its cost window [t0, t0 + 2T]), and the
     torso Euler angles (deg) with the target roll φ_r (shifted to start at the run's
-    initial roll, since φ_r itself runs from −90° to +90°).  Writes a PNG; returns its path.
+    initial roll, since φ_r itself runs from −90° to +90°).
 
     Args:
         roll_target: default :func:`roll_target_of` (``traj.meta`` or the paper's).
     """
     _check_traj(traj)
-    p = check_output_path(path, (".png",))
     target = roll_target_of(traj, roll_target)
     fig, ax = _new_figure(2, "Perching roll (paper Fig. 6)")
     _panel_roll_rate(ax[0], traj, target)
     _panel_euler(ax[1], traj)
     _plot_roll_reference(ax[1], traj, target)
-    return _save(fig, p)
+    return fig
 
 
-def plot_control(traj: Trajectory, path: str | os.PathLike, roll_target: RollTarget | None = None, *,
-                 base_gait: Gait | None = None, offsets: np.ndarray | None = None) -> Path:
-    """Fig. 7: the closed-loop (PID) roll — roll rate vs target (deg/s), Euler angles
+def control_figure(traj: Trajectory, roll_target: RollTarget | None = None, *, base_gait: Gait | None = None,
+                   offsets: np.ndarray | None = None) -> Figure:
+    """Fig. 7 as a Figure: the closed-loop (PID) roll — roll rate vs target (deg/s), Euler angles
     (deg) and the joint offsets (deg) the controller adds to the base gait.
 
     Args:
@@ -173,11 +174,8 @@ def plot_control(traj: Trajectory, path: str | os.PathLike, roll_target: RollTar
         base_gait: the gait the offsets are taken from (default ``FlappingGait.paper()``).
         offsets: (N, 8) joint offsets in rad, paper order, to plot instead of
             :func:`joint_offsets` ``(traj, base_gait)``.
-
-    Writes a PNG; returns its path.
     """
     _check_traj(traj)
-    p = check_output_path(path, (".png",))
     target = roll_target_of(traj, roll_target)
     d = joint_offsets(traj, base_gait) if offsets is None else np.asarray(offsets, dtype=float)
     if d.shape != (len(traj), len(JOINT_ORDER)):
@@ -187,4 +185,26 @@ def plot_control(traj: Trajectory, path: str | os.PathLike, roll_target: RollTar
     _panel_euler(ax[1], traj)
     _plot_roll_reference(ax[1], traj, target)
     _panel_joints(ax[2], traj.time, d, "joint offset [deg]")
-    return _save(fig, p)
+    return fig
+
+
+def plot_gait(traj: Trajectory, path: str | os.PathLike) -> Path:
+    """:func:`gait_figure` (Fig. 5) written as a PNG; returns its path."""
+    _check_traj(traj)
+    p = check_output_path(path, (".png",))
+    return _save(gait_figure(traj), p)
+
+
+def plot_perching(traj: Trajectory, path: str | os.PathLike, roll_target: RollTarget | None = None) -> Path:
+    """:func:`perching_figure` (Fig. 6) written as a PNG; returns its path."""
+    _check_traj(traj)
+    p = check_output_path(path, (".png",))
+    return _save(perching_figure(traj, roll_target), p)
+
+
+def plot_control(traj: Trajectory, path: str | os.PathLike, roll_target: RollTarget | None = None, *,
+                 base_gait: Gait | None = None, offsets: np.ndarray | None = None) -> Path:
+    """:func:`control_figure` (Fig. 7) written as a PNG; returns its path."""
+    _check_traj(traj)
+    p = check_output_path(path, (".png",))
+    return _save(control_figure(traj, roll_target, base_gait=base_gait, offsets=offsets), p)

@@ -36,7 +36,7 @@ import numpy as np
 
 from . import perturbation
 from ._atomic import atomic_output, check_output_path, create_new, write_all
-from .control.criterion import FlipAndHold
+from .control.criterion import FLIP_AND_HOLD, FlipAndHold
 from .perturbation import Distribution, features
 
 __all__ = [
@@ -56,6 +56,7 @@ __all__ = [
     "format_summary",
     "wilson_interval",
     "plot_study",
+    "study_figure",
     "RayEvaluator",
 ]
 
@@ -588,20 +589,21 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Distribution | None = None) -> Path:
-    """Outcome against each perturbation feature (max tilt after reaching, deg; failures in red,
-    cases that never reached the flip at the top), written atomically to ``path`` (.png/.pdf/.svg)."""
-    p = check_output_path(path, (".png", ".pdf", ".svg"))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def study_figure(rows: Sequence[dict], distribution: Distribution | None = None):
+    """The outcome against each perturbation feature, a matplotlib :class:`~matplotlib.figure.Figure`:
+    per feature of ``distribution.ranges()`` that varies, the max tilt after reaching the flip (deg)
+    against the feature, successes green, failures red; cases that never reached the flip are drawn at
+    the top of each panel; the dashed line is the criterion's hold tilt."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: only the figure needs matplotlib
+    from matplotlib.figure import Figure
 
     names = [n for n, (lo, hi) in (distribution or Distribution()).ranges().items() if hi > lo]
     pert = [r for r in rows if r["case"] != 0] or list(rows)
     ncol = 4
     nrow = max(1, math.ceil(len(names) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.6 * nrow), squeeze=False)
+    fig = Figure(figsize=(3.2 * ncol, 2.6 * nrow))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     tilts = [r["max_tilt_after_deg"] for r in pert if r["max_tilt_after_deg"] is not None]
     top = max([30.0] + tilts) * 1.1
     for ax, name in zip(axes.flat, names, strict=False):
@@ -610,17 +612,24 @@ def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Dist
             x = [features(r)[name] for r in sel]
             y = [r["max_tilt_after_deg"] if r["max_tilt_after_deg"] is not None else top for r in sel]
             ax.scatter(x, y, s=12, c=colour, marker=marker, label="success" if ok else "failure")
-        ax.axhline(15.0, color="0.6", lw=0.8, ls="--")
+        ax.axhline(FLIP_AND_HOLD.hold_tilt_deg, color="0.6", lw=0.8, ls="--")
         ax.set_xlabel(name)
         ax.set_ylabel("max tilt after flip, deg")
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle("perching study: outcome against each perturbation (top row: flip not reached)")
+    fig.suptitle("perching study: outcome against each perturbation (flip never reached: drawn at the top of "
+                 "each panel)")
     fig.tight_layout()
+    return fig
+
+
+def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Distribution | None = None) -> Path:
+    """:func:`study_figure` written atomically to ``path`` (.png/.pdf/.svg); returns the path."""
+    p = check_output_path(path, (".png", ".pdf", ".svg"))
+    fig = study_figure(rows, distribution)
     with atomic_output(p) as tmp:
         fig.savefig(tmp, format=p.suffix[1:])
-    plt.close(fig)
     return p
 
 

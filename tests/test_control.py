@@ -309,3 +309,96 @@ def test_paper_pid_fails_on_the_same_scenario(model):
     # the joints track poorly (the paper: large tracking errors), unlike the servo-tracked 15° of the
     # attitude controller
     assert np.rad2deg(np.abs(tr.joints - tr.target).max()) > 30.0
+
+
+# --------------------------------------------------------------------------
+# the criterion as one object: the judge on a trajectory and the sample-by-sample tracker
+# --------------------------------------------------------------------------
+
+CASES = {
+    "success": lambda t: _rot("x", -_soft_roll(t)),
+    "either direction": lambda t: _rot("x", _soft_roll(t)),
+    "too late": lambda t: _rot("x", _soft_roll(t, T0 + 0.3)),
+    "spinning": lambda t: _rot("x", -10.0 * max(t - T0, 0.0)),
+    "fast arrival": lambda t: _rot("x", -_smooth_angle(t, T0, 0.3, np.pi)),
+    "wobble": lambda t: _rot("x", -_soft_roll(t)) @ _rot("y", np.deg2rad(20.0) * np.sin(1.5 * max(t - T0 - 0.6, 0))),
+    "pitch wobble": lambda t: _rot("y", np.deg2rad(100.0) * np.sin(2 * np.pi * 10.0 * (t - T0))),
+}
+
+
+def _track(tr: Trajectory, criterion, chunk: int) -> dict:
+    """Feed a trajectory to a FlipAndHoldTracker ``chunk`` samples at a time, as the env does; the time of
+    its decision is the last sample of the chunk in which success or failure was first set."""
+    trk = criterion.tracker(1, T0)
+    ids = np.array([0])
+    decided = None
+    for k in range(0, len(tr.time), chunk):
+        sl = slice(k, k + chunk)
+        out = trk.update(ids, tr.time[None, sl], tr.qpos[None, sl, 3:7], tr.qvel[None, sl, 3:6], np.array([False]))
+        if decided is None and (out["success"][0] or out["failed"][0]):
+            decided = tr.time[sl][-1]
+    return {"success": bool(trk.success[0]), "failed": bool(trk.failed[0]), "reached": bool(trk.reached[0]),
+            "t_reached": float(trk.t_reached[0]), "decided": decided}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("chunk", [1, 50, 997])
+def test_tracker_decides_as_the_judge_on_the_same_samples(name, chunk):
+    """Two evaluations of FLIP_AND_HOLD, independent in their code paths (whole arrays vs running state
+    over chunks): the same reached, the same t_reached (bit for bit: the same sample), the same verdict,
+    whatever the chunking; a success is decided at the sample that covers the hold, a failure no later than
+    the sample that makes success impossible (the hold broken, or the reach window passed)."""
+    crit = criterion.FLIP_AND_HOLD
+    tr = synthetic(TIME, CASES[name], R0=TILTED)
+    want = crit.judge(tr, TARGET)
+    got = _track(tr, crit, chunk)
+    assert got["reached"] == want.reached
+    assert (got["t_reached"] == want.t_reached) if want.reached else np.isnan(got["t_reached"])
+    assert got["success"] == want.success and got["failed"] == (not want.success)
+    step = TIME[1] - TIME[0]
+    if want.success:
+        first_cover = TIME[np.argmax(TIME >= want.t_reached + crit.hold - 1e-9)]
+        assert got["decided"] - first_cover < chunk * step + 1e-9
+    elif not want.reached:
+        assert got["decided"] <= T0 + crit.reach_window + chunk * step + 1e-9
+    else:  # broken hold: decided before the hold ended
+        assert got["decided"] <= want.t_reached + crit.hold + chunk * step + 1e-9
+
+
+def test_thresholds_are_the_criterion_objects_and_both_evaluations_use_them():
+    """FLIP_AND_HOLD holds the thresholds of the controller issue once; a criterion with other
+    thresholds changes the verdict of the judge and of the tracker alike."""
+    c = criterion.FLIP_AND_HOLD
+    assert (c.reach_window, c.roll_band_deg, c.pitch_band_deg, c.hold, c.hold_rate, c.hold_tilt_deg) == \
+        (0.4, 170.0, 10.0, 1.0, 2.0, 15.0)
+    assert control.FLIP_AND_HOLD is c and c.tracker(2, T0).criterion is c
+    wobble = synthetic(TIME, CASES["wobble"])          # max tilt ≈ 20° after reaching
+    late = synthetic(TIME, CASES["too late"])          # enters the band ≈ 0.5 s after t0
+    fast = synthetic(TIME, CASES["fast arrival"])      # ≈ 7 rad/s when entering the band
+    loose = criterion.FlipAndHold(hold_tilt_deg=25.0, reach_window=0.7, hold_rate=8.0, hold=0.8)
+    for tr in (wobble, late, fast):
+        assert not c.judge(tr, TARGET).success and not _track(tr, c, 50)["success"]
+        assert loose.judge(tr, TARGET).success and _track(tr, loose, 50)["success"]
+    assert perching_outcome(wobble, TARGET, criterion=loose).success
+    # a shorter hold is judged over a shorter window
+    assert perching_outcome(synthetic(TIME[TIME < T0 + 0.8], CASES["success"]), TARGET, hold=0.3).success
+    for bad in ({"hold": 0.0}, {"reach_window": -1.0}, {"roll_band_deg": 190.0}, {"hold_rate": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            criterion.FlipAndHold(**bad)
+
+
+def test_tracker_fails_a_diverged_run_at_once():
+    tr = synthetic(TIME, CASES["success"])
+    trk = criterion.FLIP_AND_HOLD.tracker(2, T0)
+    sl = slice(0, 1200)  # up to ≈ t0 + 0.13 s: not yet decided
+    out = trk.update(np.array([0, 1]), np.repeat(tr.time[None, sl], 2, 0), np.repeat(tr.qpos[None, sl, 3:7], 2, 0),
+                     np.repeat(tr.qvel[None, sl, 3:6], 2, 0), np.array([False, True]))
+    assert out["failed"].tolist() == [False, True] and not out["success"].any()
+
+
+def test_cli_controllers_are_the_study_registry():
+    """``aerobat control <name>`` and ``aerobat study control --controller`` offer the study's built-in
+    controllers (aerobat_mj.studies.CONTROLLERS), no more, no fewer."""
+    from aerobat_mj import studies
+
+    assert set(CONTROLLERS) == set(studies.CONTROLLERS)

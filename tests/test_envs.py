@@ -7,15 +7,29 @@ warm-up from t = 0 is short; physics, control law and criterion are the same.
 from __future__ import annotations
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import aerobat_mj.envs  # noqa: F401  (registers aerobat_mj/Perch-v0)
 from aerobat_mj.control import simulate_controlled
-from aerobat_mj.envs import ENV_ID, PerchConfig, PerchEngine, PerchEnv, Randomization, base_target
+from aerobat_mj.envs import (
+    ENV_ID,
+    OBS_DIM,
+    OBS_LAYOUT,
+    PerchConfig,
+    PerchEngine,
+    PerchEnv,
+    Randomization,
+    RewardWeights,
+    base_target,
+    reward,
+)
 from aerobat_mj.envs.engine import ramp_command
+from aerobat_mj.envs.observation import ENTRIES
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
+from aerobat_mj.gait import JOINT_ORDER
 from aerobat_mj.model import BODY_NAMES, load_aero_model
 from aerobat_mj.native import available
 from aerobat_mj.perturbation import Distribution
@@ -23,6 +37,7 @@ from aerobat_mj.perturbation import Distribution
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
 SHORT = {"t0": 0.2, "pre_t0": 0.02, "horizon": 0.03}
+EPS = float(np.finfo(float).eps)
 
 
 def test_registered_and_check_env_passes():
@@ -117,8 +132,12 @@ def test_env_episode_equals_simulate_controlled_with_the_same_law():
     assert np.array_equal(tr_sc.time[k0:], tr_env.time)
     assert np.array_equal(tr_sc.qpos[k0:], tr_env.qpos)
     assert np.array_equal(tr_sc.qvel[k0:], tr_env.qvel)
-    # the policy acted: the hinges left the base target by more than the servo error of the gait
-    assert np.abs(tr_sc.target[k0:] - tr_sc.joints[k0:]).max() < 1.0
+    # the policy acted: the commanded target left the env's base target by radians (a policy without effect
+    # gives exactly 0 there: target = base + 0), and the hinges followed it, far beyond the servos' own
+    # tracking error of the base target (0.06 rad on this case with the zero policy)
+    base = base_target(ctl.gait, tr_sc.time[k0:], ctl.shift, cfg)[0]
+    assert np.abs(tr_sc.target[k0:] - base).max() > 1.0
+    assert np.abs(tr_sc.joints[k0:] - base).max() > 1.0
 
 
 def test_attitude_controller_succeeds_and_zero_policy_fails_on_the_nominal_case():
@@ -318,3 +337,164 @@ def test_render_rgb_array():
         pytest.skip(f"no EGL: {err}")
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
     env.close()
+
+
+# --------------------------------------------------------------------------
+# the observation, entry by entry, and the reward, term by term
+# --------------------------------------------------------------------------
+
+F32 = float(np.finfo(np.float32).eps)
+
+
+def _quat2mat(q):
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q / np.linalg.norm(q))
+    return R.reshape(3, 3)
+
+
+def test_observation_layout_is_the_entries_in_order():
+    """OBS_LAYOUT: contiguous slices covering 0 … OBS_DIM − 1, one per entry, in the table's order; the
+    observation space bounds exactly the bounded entries (attitude, sin/cos) to ±1."""
+    assert [e.name for e in ENTRIES] == list(OBS_LAYOUT)
+    ends = [0] + [sl.stop for sl in OBS_LAYOUT.values()]
+    assert [sl.start for sl in OBS_LAYOUT.values()] == ends[:-1] and ends[-1] == OBS_DIM == 31
+    assert [sl.stop - sl.start for sl in OBS_LAYOUT.values()] == [e.size for e in ENTRIES]
+    space = PerchEnv(**SHORT, record=False).observation_space
+    bounded = np.zeros(OBS_DIM, bool)
+    bounded[OBS_LAYOUT["attitude"]] = bounded[OBS_LAYOUT["phase_sin_cos"]] = True
+    assert np.all(space.high[bounded] == 1) and np.all(space.low[bounded] == -1)
+    assert np.all(np.isinf(space.high[~bounded]))
+
+
+def test_every_observation_entry_is_the_state_it_names():
+    """Each OBS_LAYOUT slice against the state, computed independently of the env's code.
+
+    Noise off (nominal env).  The references: the attitude R(t0)ᵀ·R(t) from MuJoCo's ``mju_quat2Mat``
+    of the recorded quaternions, R(t0) at the first recorded sample with time ≥ t0 (the identity
+    before); ω_B = qvel[3:6]; the hinges at their qpos/dof addresses looked up by name in paper order;
+    the phase from 2π·f·(t + phase shift) with f from Table I; t − t0 from the env's clock.  Error
+    model: the observation is float32 of a float64 value, and the float64 references differ from the
+    env's by ≤ 10 roundings of unit-scale numbers (the attitude, sin/cos; the phase argument,
+    2π·10·t ≈ 90 rad, by ≤ 4 roundings of 90), far below one float32 rounding: |obs − ref| ≤
+    eps32·|ref| + 1e-13 (for the phase 1e-13 + 90·4·eps64 < 1e-12).
+    """
+    from aerobat_mj.params import PAPER
+
+    env = PerchEnv(**SHORT, randomize=False)
+    model = env.engine.model
+    qadr = [model.jnt_qposadr[model.joint(n).id] for n in JOINT_ORDER]
+    dadr = [model.jnt_dofadr[model.joint(n).id] for n in JOINT_ORDER]
+    obs, _ = env.reset(seed=0, options={"case": {"phase_shift": 0.3}})
+    shift = 0.3 / PAPER.flap_frequency_hz
+    rng = np.random.default_rng(4)
+    seen_after_t0 = 0
+    for _ in range(env.config.n_steps):
+        traj = env.trajectory()
+        t, qpos, qvel = env.time, traj.qpos[-1], traj.qvel[-1]
+        after = traj.time >= env.config.t0
+        R0 = _quat2mat(traj.qpos[np.argmax(after), 3:7]) if after.any() else None
+        rel = np.eye(3) if R0 is None else R0.T @ _quat2mat(qpos[3:7])
+        phi = 2 * np.pi * PAPER.flap_frequency_hz * (t + shift)
+        want = {"attitude": rel.ravel(), "body_rate": qvel[3:6], "joints": qpos[qadr], "joint_rates": qvel[dadr],
+                "phase_sin_cos": np.array([np.sin(phi), np.cos(phi)]), "time_since_t0": np.array([t - env.config.t0])}
+        assert set(want) == set(OBS_LAYOUT)
+        for name, ref in want.items():
+            got = obs[OBS_LAYOUT[name]].astype(float)
+            assert np.all(np.abs(got - ref) <= F32 * np.abs(ref) + 1e-12), (name, t, got - ref)
+        seen_after_t0 += R0 is not None
+        obs, _, te, tr, _ = env.step(rng.uniform(-0.2, 0.2, 8))
+        if te or tr:
+            break
+    assert seen_after_t0 >= 3  # the relative attitude was checked after t0, not only the identity before
+
+
+def test_reward_terms_on_constructed_situations():
+    """Each term of aerobat_mj.envs.reward on situations whose value is known in closed form."""
+    w = RewardWeights(progress=2.0, rate=0.5, tilt=3.0, success=7.0, fail=4.0, diverge=9.0)
+    # progress: the potential u = (1 − R_rel[2, 2])/2 is 0 upright, 1/2 on the side, 1 inverted
+    assert reward.inversion(np.array([1.0, 0.0, -1.0])).tolist() == [0.0, 0.5, 1.0]
+    assert reward.progress(np.array([1.0, 0.25]), np.array([0.0, 0.75]), w).tolist() == [2.0, -1.0]
+    # hold penalty: at the criterion's limits (2 rad/s, 15 deg) a control period costs T·(w.rate + w.tilt);
+    # half the rate and twice the tilt: T·(w.rate/4 + 4·w.tilt); nothing before the band is reached
+    T = 0.005
+    pen = reward.hold_penalty(np.array([True, True, False]), np.array([2.0, 1.0, 2.0]), np.array([15.0, 30.0, 15.0]),
+                              T, w)
+    assert pen == pytest.approx([T * 3.5, T * (0.125 + 12.0), 0.0], rel=4 * EPS)
+    assert pen[2] == 0.0
+    assert reward.success_bonus(np.array([True, False]), w).tolist() == [7.0, 0.0]
+    # fail: only when it ends the episode and the run did not diverge (that is the diverge term's)
+    failed, div = np.array([True, True, False]), np.array([False, True, False])
+    assert reward.fail_penalty(failed, div, True, w).tolist() == [4.0, 0.0, 0.0]
+    assert reward.fail_penalty(failed, div, False, w).tolist() == [0.0, 0.0, 0.0]
+    assert reward.diverge_penalty(div, w).tolist() == [0.0, 9.0, 0.0]
+    # the sum, in order; a NaN (a diverged state's attitude) counts as −w.diverge
+    r = reward.step_reward(np.array([1.0, np.nan]), np.array([0.5, 0.0]), np.array([False, False]),
+                           np.zeros(2), np.zeros(2), np.array([True, False]), np.array([False, True]),
+                           np.array([False, True]), T, w, True)
+    assert r.tolist() == [2.0 * 0.5 + 7.0, -9.0]
+
+
+def test_engine_feeds_each_reward_term_its_quantity():
+    """PerchEngine's reward from a constructed state: R0 = I, the torso rolled π − 0.1 rad about x (tilt
+    0.1 rad from inverted, u = (1 + cos 0.1)/2), ω_B = (1.2, −0.5, 0.3) rad/s, the band reached, u_prev =
+    0.3: reward = w.progress·(u − 0.3) − T·(w.rate·(|ω|/2)² + w.tilt·(5.73°/15°)²), computed here from
+    the definitions (≤ 20 roundings of numbers ≤ 1: 20 eps)."""
+    env = PerchEnv(**SHORT, randomize=False)
+    env.reset(seed=0)
+    eng, cfg, w = env.engine, env.config, env.config.reward
+    ids = np.array([0])
+    a = np.pi - 0.1
+    R = np.array([[[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]]])
+    eng.tracker.R0[0], eng.tracker.has_R0[0] = np.eye(3), True
+    eng.qvel[0, 3:6] = [1.2, -0.5, 0.3]
+    eng.u_prev[0] = 0.3
+    out = {"reached": np.array([True]), "success": np.array([False]), "failed": np.array([False])}
+    got = eng._reward(ids, R, out, np.array([False]))[0]
+    u = (1.0 - np.cos(a)) / 2.0
+    rate2 = 1.2 ** 2 + 0.5 ** 2 + 0.3 ** 2
+    want = w.progress * (u - 0.3) - cfg.control_period * (w.rate * rate2 / 4.0 + w.tilt * (np.rad2deg(0.1) / 15.0) ** 2)
+    assert got == pytest.approx(want, abs=20 * EPS)
+    assert eng.u_prev[0] == u
+    # diverged: no hold penalty, the diverge penalty instead
+    eng.u_prev[0] = 0.3
+    got = eng._reward(ids, R, out, np.array([True]))[0]
+    assert got == pytest.approx(w.progress * (u - 0.3) - w.diverge, abs=20 * EPS)
+
+
+def test_progress_rewards_sum_to_the_final_inversion():
+    """Without success, failure penalty or hold (zero policy: the flip is never reached; no termination on
+    failure), the return is Σ w.progress·(u_k − u_{k−1}) = u at the end, u from the recorded episode's
+    R(t0)ᵀ·R(t_end) (MuJoCo's quat2Mat).  Error model: a telescoping sum of n ≤ 300 terms of size ≤ 1,
+    each rounded, plus the references' 10 roundings: (n + 10)·eps."""
+    env = PerchEnv(t0=0.2, pre_t0=0.02, horizon=0.5, randomize=False, terminate_on_failure=False)
+    obs, _ = env.reset(seed=0)
+    total, n = 0.0, 0
+    while True:
+        obs, r, te, tr, info = env.step(zero_policy(obs))
+        total, n = total + r, n + 1
+        if te or tr:
+            break
+    assert tr and not info["reached"]
+    traj = env.trajectory()
+    i0 = int(np.searchsorted(traj.time, env.config.t0))
+    rel = _quat2mat(traj.qpos[i0, 3:7]).T @ _quat2mat(traj.qpos[-1, 3:7])
+    u_end = (1.0 - rel[2, 2]) / 2.0
+    assert u_end > 0.05  # the torso did turn: the test is not 0 = 0
+    assert abs(total - env.config.reward.progress * u_end) <= (n + 10) * EPS
+
+
+def test_env_members_fly_the_perturbed_model():
+    """The env writes each member's case into its batch: the members' body masses and inertias are those of
+    ``perturbation.perturbed_model`` (the study's model of the case), checked against an independent
+    scaling by body name."""
+    venv = gym.make_vec(ENV_ID, num_envs=3, **SHORT)
+    venv.reset(seed=2)
+    eng = venv.unwrapped.engine
+    base = load_aero_model()
+    for i in range(3):
+        case = eng.case[i]
+        for name, s in zip(BODY_NAMES, case["mass_scale"], strict=True):
+            b = base.body(name).id
+            assert eng.member_fields["body_mass"][i, b] == base.body_mass[b] * s
+            assert np.array_equal(eng.member_fields["body_inertia"][i, b], base.body_inertia[b] * s)
+    venv.close()

@@ -1,4 +1,5 @@
-"""The paper's figures: files are written atomically as non-empty PNGs, errors are clear."""
+"""The paper's figures: each panel draws the trajectory's own numbers in the stated units, with its title
+and labels; files are written atomically as non-empty PNGs, errors are clear."""
 
 from __future__ import annotations
 
@@ -65,6 +66,78 @@ def test_figures_written(traj, tmp_path, kind):
     p = fn(traj, tmp_path / f"{kind}.png")
     _assert_png(p)
     assert os.listdir(tmp_path) == [f"{kind}.png"]  # no temp file left behind
+
+
+def _lines(ax):
+    """The panel's lines that carry data (legend proxies have none)."""
+    return [ln for ln in ax.get_lines() if len(ln.get_xdata())]
+
+
+def _assert_line(line, x, y, label=None):
+    """A plotted line is exactly (x, y): the plot converts units with the same single operation
+    (rad → deg: one product) as the expected values here, so equality is exact."""
+    assert np.array_equal(line.get_xdata(), x) and np.array_equal(line.get_ydata(), y)
+    if label is not None:
+        assert line.get_label() == label
+
+
+def _check_euler(ax, traj):
+    e = np.rad2deg(np.unwrap(traj.euler, axis=0))
+    lines = _lines(ax)
+    for j, name in enumerate(("roll φ", "pitch θ", "yaw ψ")):
+        _assert_line(lines[j], traj.time, e[:, j], name)
+    assert ax.get_ylabel() == "Euler angle [deg]"
+
+
+def _check_joints(ax, t, theta, ylabel):
+    lines = _lines(ax)
+    assert len(lines) == 8 and ax.get_ylabel() == ylabel
+    for j in range(4):   # left wing solid, then its right-wing twin dashed
+        _assert_line(lines[2 * j], t, np.rad2deg(theta[:, j]))
+        _assert_line(lines[2 * j + 1], t, np.rad2deg(theta[:, j + 4]))
+        assert lines[2 * j].get_linestyle() == "-" and lines[2 * j + 1].get_linestyle() == "--"
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"plunge θp", "mediolateral θm", "elbow θe", "feathering θf", "left wing", "right wing"} == set(labels)
+
+
+def _check_roll_rate(ax, traj, target):
+    lines = _lines(ax)
+    _assert_line(lines[0], traj.time, np.rad2deg(traj.omega_body[:, 0]), "ω_B,x (simulated)")
+    _assert_line(lines[1], traj.time, np.rad2deg(target.rate(traj.time)), "φ̇_r (target)")
+    assert ax.get_ylabel() == "roll rate [deg/s]"
+
+
+def test_gait_figure_draws_the_trajectory(traj):
+    fig = plots.gait_figure(traj)
+    assert fig._suptitle.get_text() == "Flapping gait (paper Fig. 5)"
+    ax = fig.axes
+    assert len(ax) == 4 and ax[-1].get_xlabel() == "time t [s]"
+    _check_euler(ax[0], traj)
+    for j, c in enumerate("xyz"):
+        _assert_line(_lines(ax[1])[j], traj.time, traj.angular_momentum[:, j], f"Π_{c}")
+        _assert_line(_lines(ax[2])[j], traj.time, traj.body_vel[:, j], f"ṗ_B,{c}")
+    assert ax[1].get_ylabel() == "Π [kg·m²/s]" and ax[2].get_ylabel() == "velocity [m/s]"
+    _check_joints(ax[3], traj.time, traj.joints, "joint angle [deg]")
+
+
+def test_perching_and_control_figures_draw_the_trajectory(traj):
+    target = plots.roll_target_of(traj)
+    fig = plots.perching_figure(traj)
+    assert fig._suptitle.get_text() == "Perching roll (paper Fig. 6)" and len(fig.axes) == 2
+    _check_roll_rate(fig.axes[0], traj, target)
+    _check_euler(fig.axes[1], traj)
+    # the target roll, shifted to start at the run's initial roll
+    ref = target.angle(traj.time) - target.angle(traj.time[0]) + np.unwrap(traj.euler[:, 0])[0]
+    _assert_line(_lines(fig.axes[1])[3], traj.time, np.rad2deg(ref), "φ_r target (from initial roll)")
+    offsets = np.random.default_rng(0).normal(0.0, 0.2, (len(traj), 8))
+    fig = plots.control_figure(traj, offsets=offsets)
+    assert fig._suptitle.get_text() == "Closed-loop roll control (paper Fig. 7)" and len(fig.axes) == 3
+    _check_roll_rate(fig.axes[0], traj, target)
+    _check_joints(fig.axes[2], traj.time, offsets, "joint offset [deg]")
+    # by default the offsets are the target minus the paper's gait: zero for this trajectory of that gait
+    fig = plots.control_figure(traj)
+    for line in _lines(fig.axes[2]):
+        assert np.all(line.get_ydata() == 0.0)
 
 
 def test_roll_target_from_meta_and_override(traj):

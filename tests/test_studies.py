@@ -472,6 +472,25 @@ def test_plot_and_summary(tmp_path, reference):
     png = st.plot_study(rows, tmp_path / "s.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["s.png"]  # no temporary left behind
+    # the figure's content: one panel per perturbation feature that varies, each the cases' own numbers
+    dist = SHORT["distribution"]
+    fig = st.study_figure(rows, dist)
+    names = [n for n, (lo, hi) in dist.ranges().items() if hi > lo]
+    used = [ax for ax in fig.axes if ax.axison]
+    assert [ax.get_xlabel() for ax in used] == names and len(names) == 9  # 5 masses, 3 wind components, phase
+    pert = rows[1:]
+    tilts = [r["max_tilt_after_deg"] for r in pert if r["max_tilt_after_deg"] is not None]
+    top = max([30.0] + tilts) * 1.1
+    for ax, name in zip(used, names, strict=True):
+        assert ax.get_ylabel() == "max tilt after flip, deg"
+        ok, bad = ax.collections
+        for coll, want in ((ok, True), (bad, False)):
+            sel = [r for r in pert if r["success"] == want]
+            xy = np.array([[st.features(r)[name], top if r["max_tilt_after_deg"] is None else r["max_tilt_after_deg"]]
+                           for r in sel]).reshape(-1, 2)
+            assert np.array_equal(np.asarray(coll.get_offsets()), xy), (name, want)
+        assert [ln.get_ydata()[0] for ln in ax.get_lines()] == [15.0]  # the criterion's hold tilt
+    assert "outcome against each perturbation" in fig._suptitle.get_text()
 
 
 @pytest.mark.parametrize(("args", "needle"), [

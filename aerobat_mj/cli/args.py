@@ -165,3 +165,28 @@ def output_file(suffixes: tuple[str, ...], what: str) -> Callable[[str], Path]:
     check.__name__ = f"{what} file"
     return check
 
+
+
+class RegistryChoices:
+    """argparse ``choices`` read from a registry of the package (``module.name``: a tuple of names or a dict),
+    plus ``extra`` names; the module is imported only when a given value is checked or the choices are
+    listed (an error, ``--help``), so that building the parser and parsing stay free of what the registry's
+    module imports (e.g. MuJoCo)."""
+
+    def __init__(self, module: str, name: str, extra: tuple[str, ...] = ()) -> None:
+        self.module, self.name, self.extra = module, name, tuple(extra)
+
+    def names(self) -> tuple[str, ...]:
+        """The registry's names, then ``extra``."""
+        import importlib  # lazy: the registry's module is imported on first use (see the class docstring)
+
+        return tuple(getattr(importlib.import_module(self.module), self.name)) + self.extra
+
+    def __contains__(self, value) -> bool:
+        return value in self.names()
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __len__(self) -> int:
+        return len(self.names())

@@ -11,6 +11,7 @@ from ..gaitfile import load_gait, load_perching
 from ..params import PAPER_T0, PID_PAPER_GAINS
 from .args import (
     DefaultsHelpFormatter,
+    RegistryChoices,
     add_wind_arg,
     finite_float,
     nonnegative_float,
@@ -21,7 +22,8 @@ from .args import (
 __all__ = ["register", "CONTROLLERS", "make_controller"]
 
 CONTROLLERS: dict = {}
-"""name → factory(args) returning a controller; extended by other controller modules."""
+"""name → factory(args) returning a controller; extended by other controller modules.  The built-in names
+are those of the study's registry, :data:`aerobat_mj.studies.CONTROLLERS` (tests/test_control.py checks it)."""
 
 
 def _base_gait(args):
@@ -84,13 +86,13 @@ def _manoeuvre_start(ctrl) -> float:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    from ..control import perching_outcome, relative_attitude, simulate_controlled  # lazy: imports MuJoCo
+    from ..control import FLIP_AND_HOLD, relative_attitude, simulate_controlled  # lazy: imports MuJoCo
 
     ctrl = make_controller(args.name, args)
     t0 = _manoeuvre_start(ctrl)
     if args.duration <= t0:
         raise ValueError(f"--duration {args.duration:g} s ends before the manoeuvre starts at t0 = {t0:.4f} s; "
-                         f"use at least {t0 + 1.4:.1f} s (t0 + 0.4 s to flip + 1 s to hold)")
+                         f"use at least {t0 + 1.4:.1f} s (t0 + 0.4 s to flip + 1 s to hold, the criterion's)")
     tr = simulate_controlled(ctrl, args.duration, aero=None if args.aero == "none" else args.aero,
                              wind=tuple(args.wind), stop_on_divergence=False)
     target = RollTarget(t0=t0, sign=args.roll_sign)
@@ -103,18 +105,19 @@ def _cmd(args: argparse.Namespace) -> int:
         if saved is not None:
             print(f"saved {saved}")
         return 0
-    out = perching_outcome(tr, target)
+    crit = FLIP_AND_HOLD
+    out = crit.judge(tr, target)
     roll, _, tilt, i0 = relative_attitude(tr, t0)
     print(f"controller {args.name}: simulated {tr.time[-1]:.3f} s"
           + (f" (diverged at {tr.meta['diverged_at']:.3f} s)" if tr.meta.get("diverged_at") else ""))
     print(f"  roll relative to t0 = {t0:.4f} s: final {np.rad2deg(roll[-1]):+.1f} deg, "
           f"min tilt from inverted {tilt[i0:].min():.1f} deg")
-    print(f"  reached 180±10 deg within 0.4 s: {out.reached}" + (f" at t = {out.t_reached:.3f} s" if out.reached else ""))
+    print(f"  reached {crit.reach_text()}: {out.reached}" + (f" at t = {out.t_reached:.3f} s" if out.reached else ""))
     if out.reached:
-        print(f"  held for 1 s (|ω| < 2 rad/s, within 15 deg of inverted): {out.held} "
+        print(f"  {crit.hold_text()}: {out.held} "
               f"(max rate {out.max_rate_after:.2f} rad/s, max tilt {out.max_tilt_after:.1f} deg)")
     else:
-        print("  held for 1 s (|ω| < 2 rad/s, within 15 deg of inverted): False (the flip was never reached)")
+        print(f"  {crit.hold_text()}: False (not judged: the flip was not reached within {crit.reach_window:g} s)")
     print(f"  success: {out.success}")
     if np.isfinite(out.tracking_rms):
         print(f"  roll-rate tracking RMS over [t0, t0+2T]: {out.tracking_rms:.3f} rad/s")
@@ -148,8 +151,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--seed", type=int, default=0, help="attitude: noise seed")
     s.add_argument("--phase", type=finite_float, default=0.0, help="start the gait this many wingbeats ahead")
     add_wind_arg(s)
-    s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
-                   help="wing aerodynamics reading")
+    s.add_argument("--aero", choices=RegistryChoices("aerobat_mj.aero", "AERO_MODELS", ("none",)),
+                   default="quasi-steady", metavar="AERO",
+                   help="wing aerodynamics reading: %(choices)s (aerobat_mj.aero.AERO_MODELS, or none)")
     s.add_argument("--roll-sign", type=float, choices=[-1.0, 1.0], default=-1.0,
                    help="direction of the flip: -1 or 1")
     s.add_argument("--out", type=output_file((".npz",), "a trajectory"), default=None,

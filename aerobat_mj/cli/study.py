@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import signal
 from pathlib import Path
@@ -12,12 +13,14 @@ from ..params import PAPER_T0
 from .args import (
     DefaultsHelpFormatter,
     Vector3Action,
+    alternatives,
     nonnegative_float,
     nonnegative_int,
     output_file,
     positive_float,
     positive_int,
 )
+from .control import CONTROLLERS
 
 __all__ = ["register"]
 
@@ -49,10 +52,8 @@ def _cmd(args: argparse.Namespace) -> int:
     if args.executor == "local" and args.ray_address is not None:
         raise ValueError("--ray-address needs --executor ray")
     studies.resolve_controller(args.controller)  # a spec that does not import: one line, exit 2
-    dist = studies.Distribution(seed=args.seed, mass_spread=args.mass_spread, wind=tuple(args.wind),
-                                wind_spread=args.wind_spread, phase_spread=args.phase_spread,
-                                noise_attitude_deg=args.noise_attitude, noise_rate=args.noise_rate,
-                                t0=args.t0, t0_spread=args.t0_spread)
+    # one option per field of the distribution, each with the field's name as its dest
+    dist = studies.Distribution(**{f.name: getattr(args, f.name) for f in dataclasses.fields(studies.Distribution)})
     out = args.out
     if out == DEFAULT_OUT and not out.parent.is_dir():
         out.parent.mkdir(parents=True)
@@ -81,7 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description="Distribution, file format and cluster use: docs/SCALING.md.")
     c.add_argument("--cases", type=positive_int, default=100, help="cases including the nominal case 0")
     c.add_argument("--controller", default="attitude",
-                   help="attitude, pid, or module:callable (a factory(case, model) returning a controller)")
+                   help=f"{alternatives((*CONTROLLERS, 'module:callable'))} (a factory(case, model) returning a "
+                        f"controller; the built-in ones are aerobat_mj.studies.CONTROLLERS)")
     c.add_argument("--seed", type=nonnegative_int, default=2024, help="the distribution's seed")
     c.add_argument("--mass-spread", type=nonnegative_float, default=0.1,
                    help="each body's mass and inertia × U(1 − s, 1 + s)")
@@ -89,7 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--wind-spread", type=nonnegative_float, default=1.0, help="wind + U(−s, s)³ m/s")
     c.add_argument("--phase-spread", type=nonnegative_float, default=1.0,
                    help="gait shifted by U(0, s) wingbeats (the phase at t0)")
-    c.add_argument("--noise-attitude", type=nonnegative_float, default=1.0, help="attitude sensor noise σ, deg per axis")
+    c.add_argument("--noise-attitude", dest="noise_attitude_deg", type=nonnegative_float, default=1.0,
+                   help="attitude sensor noise σ, deg per axis")
     c.add_argument("--noise-rate", type=nonnegative_float, default=0.1, help="rate sensor noise σ, rad/s per axis")
     c.add_argument("--t0", type=positive_float, default=PAPER_T0, help="manoeuvre start, s")
     c.add_argument("--t0-spread", type=nonnegative_float, default=0.0, help="t0 + U(−s, s) s")

@@ -197,7 +197,8 @@ class PerchEngine:
         self.gait = FlappingGait.paper()
         self.kp, self.kv, self.inertia = nominal_gains()
         self.batch = mujoco.batch.Batch(self.model, nsim=self.n, nthread=max(1, min(int(nthread), self.n)))
-        self._fields = {name: self.batch.expand(name) for name in perturbation.MODEL_FIELDS}
+        self.member_fields = {name: self.batch.expand(name) for name in perturbation.MODEL_FIELDS}
+        """The batch's per-member model arrays a case changes, name → (n, …) (:data:`aerobat_mj.perturbation.MODEL_FIELDS`)."""
         adr = int(self.model.plugin_stateadr[aero_instance(self.model)])
         self._wind_slice = slice(adr, adr + 3)
         n_end = cfg.n_start + cfg.n_steps * cfg.nsub
@@ -264,7 +265,7 @@ class PerchEngine:
         self.case[i] = case
         self.shift[i] = case["phase_shift"] * self.gait.period
         for name, value in perturbation.model_fields(self.model, case).items():
-            self._fields[name][i] = value
+            self.member_fields[name][i] = value
         self.noise[i] = np.random.default_rng(case["noise_seed"])
         rnd = self.cfg.randomization
         self.noise_sigma[i] = (case.get("noise_attitude_deg", rnd.noise_attitude_deg),
