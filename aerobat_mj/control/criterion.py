@@ -63,12 +63,6 @@ def tilt_from_inverted(rel22):
     return np.rad2deg(np.arccos(np.clip(-rel22, -1.0, 1.0)))
 
 
-def _positive(name: str, v) -> float:
-    if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-    return float(v)
-
-
 @dataclass(frozen=True)
 class FlipAndHold:
     """The flip-and-hold success criterion: its thresholds and its rules (see the module docstring).
@@ -91,7 +85,10 @@ class FlipAndHold:
 
     def __post_init__(self) -> None:
         for name in ("reach_window", "roll_band_deg", "pitch_band_deg", "hold", "hold_rate", "hold_tilt_deg"):
-            _positive(name, getattr(self, name))
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                unit = "deg" if name.endswith("_deg") else ("rad/s" if name == "hold_rate" else "s")
+                raise ValueError(f"{name} must be a positive finite number ({unit}), got {v!r}")
         if self.roll_band_deg > 180.0:
             raise ValueError(f"roll_band_deg must be at most 180, got {self.roll_band_deg!r}")
 
@@ -205,9 +202,7 @@ def perching_outcome(traj: Trajectory, roll_target, *, hold: float | None = None
         criterion: the thresholds (default :data:`FLIP_AND_HOLD`).
     """
     if hold is not None:
-        if isinstance(hold, bool) or not (isinstance(hold, (int, float)) and np.isfinite(hold) and hold > 0):
-            raise ValueError(f"hold must be a positive number of seconds, got {hold!r}")
-        criterion = replace(criterion, hold=float(hold))
+        criterion = replace(criterion, hold=hold)  # validated by FlipAndHold
     return criterion.judge(traj, roll_target)
 
 
