@@ -36,7 +36,7 @@ import numpy as np
 
 from . import perturbation
 from ._atomic import atomic_output, check_output_path, create_new, write_all
-from .control.criterion import FLIP_AND_HOLD, FlipAndHold
+from .control import FLIP_AND_HOLD, FlipAndHold
 from .perturbation import Distribution, features
 
 __all__ = [
@@ -68,8 +68,6 @@ DEFAULT_CHUNK_SIZE = 2
 Ray's overhead is below 1 % already at 1; 2 halves the task count while keeping ≥ 4 chunks per
 worker for load balance in studies of ≥ 8·workers cases, and a lost node costs ≤ 2 cases each)."""
 
-_OUTCOME_KEYS = ("success", "reached", "t_reached_after_t0", "held", "max_rate_after", "max_tilt_after_deg",
-                 "tracking_rms", "diverged_at")
 NONDETERMINISTIC_KEYS = ("wall_s",)
 """Row fields that depend on the machine (everything else is a function of the settings and the case)."""
 

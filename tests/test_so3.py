@@ -196,3 +196,16 @@ def test_euler_angles_rebuild_the_matrix(rng):
                               s(yaw) * s(pitch) * c(roll) - c(yaw) * s(roll)], -1)
     rebuilt[:, 2] = np.stack([-s(pitch), c(pitch) * s(roll), c(pitch) * c(roll)], -1)
     assert np.abs(rebuilt - R[keep]).max() <= 300 * EPS   # 1/√(1 − 0.99²) ≈ 7 amplifies the asin
+
+
+def test_the_reference_simulator_keeps_its_own_rotations():
+    """aerobat_mj.reference has its own reference/so3.py on purpose: importing (and running) it loads
+    neither this module nor MuJoCo (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, aerobat_mj.reference, aerobat_mj.reference.simulate\n"
+            "print([m for m in ('aerobat_mj.so3', 'aerobat_mj.trajectory', 'mujoco') if m in sys.modules])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
