@@ -188,9 +188,10 @@ def model_fields(model: mujoco.MjModel, case: dict) -> dict[str, np.ndarray]:
     """The model arrays of the robot perturbed by ``case``: {name: array} for each name of :data:`MODEL_FIELDS`.
 
     Each of the five bodies' mass (kg) and principal inertia (kg·m²) of ``model`` times its
-    ``case["mass_scale"]`` factor (one product each); other bodies as in ``model``.  The model's
-    derived constants (``mj_setConst``: e.g. ``body_subtreemass``) are not recomputed, as the
-    committed results were computed.
+    ``case["mass_scale"]`` factor (one product each); other bodies as in ``model``.  A model given
+    these arrays must have its derived constants recomputed (``mj_setConst``: ``body_subtreemass``,
+    which the CoM, the subtree momenta and the momentum-consistent start use), as
+    :func:`perturbed_model` does.
     """
     mass, inertia = model.body_mass.copy(), model.body_inertia.copy()
     for name, s in zip(BODY_NAMES, case["mass_scale"], strict=True):
@@ -201,10 +202,13 @@ def model_fields(model: mujoco.MjModel, case: dict) -> dict[str, np.ndarray]:
 
 
 def perturbed_model(base: mujoco.MjModel, case: dict) -> mujoco.MjModel:
-    """A copy of ``base`` with the arrays of :func:`model_fields` (``base`` itself is not changed)."""
+    """A copy of ``base`` with the arrays of :func:`model_fields` and its derived constants
+    recomputed (``mj_setConst``, so its subtree masses, CoM and momenta are the perturbed robot's);
+    ``base`` itself is not changed."""
     m = copy.copy(base)
     for name, value in model_fields(base, case).items():
         getattr(m, name)[:] = value
+    mujoco.mj_setConst(m, mujoco.MjData(m))
     return m
 
 

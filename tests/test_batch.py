@@ -303,3 +303,30 @@ def test_models_are_not_modified():
     for f in ("actuator_gainprm", "dof_damping", *(f"body_{x}" for x in ("mass", "inertia", "ipos", "iquat"))):
         assert np.array_equal(getattr(m, f), getattr(before, f)), f  # exact: untouched, not recomputed
     assert len(BODY_NAMES) == 5
+
+
+@needs_native
+def test_per_member_models_report_their_own_centre_of_mass_and_momentum():
+    """A given model whose masses were changed without mj_setConst (stale subtree masses) still runs
+    as the perturbed robot: both engines recompute its derived constants, so Π(0) = 0, the CoM starts
+    at rest, and the recorded Π and CoM are the per-body sums of momentum.py (an independent evaluation
+    from body poses and velocities) on the perturbed masses.  Round-off: Π is a sum of 5 bodies' terms
+    of ~|I ω| + |m r v| each, MOMENTUM_OPS = 64 roundings of the largest (tests/test_momentum.py)."""
+    from aerobat_mj import momentum
+
+    stale = _heavy(load_model())          # body_mass changed, body_subtreemass not
+    ref = copy.copy(stale)
+    mujoco.mj_setConst(ref, mujoco.MjData(ref))
+    for backend in (None, "python"):
+        tr = simulate_batch([G], 0.02, models=[stale], backend=backend)[0]
+        d = mujoco.MjData(ref)
+        for i in (0, len(tr) - 1):
+            d.qpos[:], d.qvel[:] = tr.qpos[i], tr.qvel[i]
+            mujoco.mj_forward(ref, d)
+            pi = momentum.angular_momentum(ref, d)
+            com = momentum.center_of_mass(ref, d)
+            scale = float(np.sum(ref.body_mass) * np.abs(tr.qvel).max() + np.abs(pi).max() + 1e-6)
+            assert np.abs(tr.angular_momentum[i] - pi).max() <= roundoff(64, scale), (backend, i)
+            assert np.abs(tr.com_pos[i] - com).max() <= roundoff(64, np.abs(com).max()), (backend, i)
+        assert np.abs(tr.angular_momentum[0]).max() <= roundoff(64, scale)  # the momentum-consistent start
+        assert np.abs(tr.com_vel[0]).max() <= roundoff(64, np.abs(tr.qvel[0]).max())

@@ -17,6 +17,7 @@ Units: s, m, rad, N, N·m.
 from __future__ import annotations
 
 import contextlib
+import copy
 import time as _time
 from collections.abc import Callable
 
@@ -115,6 +116,9 @@ class ReferenceSetup:
                  t_start: float = 0.0, gains: tuple | None = None) -> None:
         self.plan = plan
         self.wind = np.array(cfg.wind if wind is None else wind, dtype=float)
+        if model is not None:  # a given model's derived constants (subtree masses) follow its own masses
+            model = copy.copy(model)
+            mujoco.mj_setConst(model, mujoco.MjData(model))
         base = aero_base_model(cfg.aero, cfg.n_strips) if (plan.air == "plugin" and model is None) else model
         self.m, self.kp, self.kv, self.inertia = reference_variant(base, cfg, gains=gains)
         self.ix = AerobatIndex(self.m)

@@ -169,7 +169,8 @@ def robot_difference(model: mujoco.MjModel) -> str | None:
 
 def member_variants(variant: mujoco.MjModel, given: Sequence[mujoco.MjModel | None]) -> list[mujoco.MjModel]:
     """One model per member: ``variant`` itself where ``given`` is None, else a copy of it carrying
-    that given model's body inertial parameters (:data:`INERTIAL_FIELDS`, matched by body name).
+    that given model's body inertial parameters (:data:`INERTIAL_FIELDS`, matched by body name), its
+    derived constants recomputed (``mj_setConst``).
     Members that share a given model share its variant.  Every given model must be the bundled
     robot up to those (:func:`robot_difference`)."""
     out, made = [], {}
@@ -184,6 +185,7 @@ def member_variants(variant: mujoco.MjModel, given: Sequence[mujoco.MjModel | No
                 bg = mujoco.mj_name2id(g, mujoco.mjtObj.mjOBJ_BODY, name)
                 for f in INERTIAL_FIELDS:
                     getattr(m, f)[bv] = getattr(g, f)[bg]
+            mujoco.mj_setConst(m, mujoco.MjData(m))  # the subtree masses behind the CoM and Π sensors
             made[id(g)] = m
         out.append(made[id(g)])
     return out

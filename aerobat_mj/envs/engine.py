@@ -266,6 +266,7 @@ class PerchEngine:
         self.shift[i] = case["phase_shift"] * self.gait.period
         for name, value in perturbation.model_fields(self.model, case).items():
             self.member_fields[name][i] = value
+        self.batch.set_const([i])  # the member's subtree masses (its CoM and momenta) follow its masses
         self.noise[i] = np.random.default_rng(case["noise_seed"])
         rnd = self.cfg.randomization
         self.noise_sigma[i] = (case.get("noise_attitude_deg", rnd.noise_attitude_deg),

@@ -111,6 +111,7 @@ class Journal:
         self.records: dict = {}
         self.torn = False
         self.n_appended = 0
+        self._header_bytes = -1  # the size of the header this object created (-1: it continues a file)
         self._fd = -1
         self.created = not self.path.exists()
         if not self.created:
@@ -128,12 +129,14 @@ class Journal:
             raise FileNotFoundError(f"output directory {parent} does not exist; create it first "
                                     f"(mkdir -p {parent})")
         line = json.dumps(header, allow_nan=False) + "\n"
+        data = line.encode()
         try:
-            create_new(self.path, line.encode())
+            create_new(self.path, data)
         except FileExistsError:  # another process created it since the check above
             raise FileExistsError(f"{self.path} exists; pass --resume (resume=True) to continue it, "
                                   f"or choose a new --out") from None
         self.header = json.loads(line)
+        self._header_bytes = len(data)
 
     def _load(self, check_header: HeaderCheck) -> None:
         data = self.path.read_bytes()
@@ -188,10 +191,17 @@ class Journal:
             True if the file was removed.
         """
         self.close()
-        if self.created and self.n_appended == 0 and not self.records:
+        # judged by the file itself, not by the counters: an interrupt that lands between a record's
+        # write and its bookkeeping (during the fsync) must not remove a file that holds the record
+        if not self.created or self.records:
+            return False
+        try:
+            empty = self.path.stat().st_size <= self._header_bytes
+        except FileNotFoundError:
+            return False
+        if empty:
             self.path.unlink(missing_ok=True)
-            return True
-        return False
+        return empty
 
     def __enter__(self) -> Journal:
         return self
