@@ -31,6 +31,7 @@ _EXPORTS = {
     "Trajectory": "trajectory",
     "simulate_batch": "batch",
     "validate": "validate",
+    "limit_cycle": "limit_cycle",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -11,6 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..gaitfile import load_gait
+from ..limit_cycle import limit_cycle
 from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
@@ -20,14 +21,46 @@ from .args import (
     positive_int,
 )
 
-__all__ = ["register", "summary", "REFERENCE_STEP"]
+__all__ = ["register", "summary", "REFERENCE_STEP", "LIMIT_CYCLE_MIN_DURATION"]
 
 REFERENCE_STEP = 2e-4
 """The step (s) the printed gait cost is normalised to: the paper's 0.2 ms."""
 
 
+LIMIT_CYCLE_MIN_DURATION = 2.0
+"""Runs at least this long (s) get the limit-cycle lines in :func:`summary` (a shorter run of the
+paper's gait is still in its transient)."""
+
+
+def _limit_cycle_lines(traj) -> list[str]:
+    """The limit-cycle lines of :func:`summary` (:func:`aerobat_mj.limit_cycle.limit_cycle` over its
+    default window, the run's last second), or none for a run shorter than
+    :data:`LIMIT_CYCLE_MIN_DURATION`."""
+    if traj.time[-1] - traj.time[0] < LIMIT_CYCLE_MIN_DURATION - 1e-9:
+        return []
+    try:
+        lc = limit_cycle(traj)
+    except ValueError as err:
+        return [f"limit cycle       not analysed: {err}"]
+    verdict = (f"settled since {lc.settling_time_s:.1f} s" if lc.settled else "not settled")
+    cmp = "<=" if lc.settled else ">"
+    pi, v = lc.mean_angular_momentum, lc.mean_com_velocity_m_s
+    return [
+        f"limit cycle       {verdict}: per-wingbeat state spread {lc.spread:.2e} {cmp} tolerance "
+        f"{lc.tolerance:.2e} (relative; pitch spread {lc.pitch_spread_deg:.2g} deg)",
+        f"                  over [{lc.start_s:.2f}, {lc.end_s:.2f}] s ({lc.n_wingbeats} wingbeats of {lc.period_s * 1e3:.1f} ms): "
+        f"mean pitch {lc.mean_pitch_deg:+.2f} deg continuous, {lc.mean_pitch_other_branch_deg:+.2f} deg on the "
+        f"other ZYX branch (range {lc.pitch_range_deg:.1f} deg)",
+        f"                  mean Π [{pi[0]:+.3e}, {pi[1]:+.3e}, {pi[2]:+.3e}] kg·m²/s, mean CoM velocity "
+        f"[{v[0]:+.3f}, {v[1]:+.3f}, {v[2]:+.3f}] m/s, "
+        + (f"planar (out of plane {lc.out_of_plane_deg:.1e} deg)" if lc.planar
+           else f"not planar (out of plane {lc.out_of_plane_deg:.2g} deg)"),
+    ]
+
+
 def summary(traj) -> str:
-    """The run summary printed by ``aerobat simulate``."""
+    """The run summary printed by ``aerobat simulate`` (with the limit-cycle lines for runs of
+    :data:`LIMIT_CYCLE_MIN_DURATION` or more)."""
     pi = traj.angular_momentum.mean(axis=0)
     pitch = np.rad2deg(traj.euler[:, 1])
     dt = traj.meta.get("timestep") or 0.0
@@ -42,6 +75,7 @@ def summary(traj) -> str:
         f"gait cost         {traj.gait_cost(reference_step=REFERENCE_STEP):.6g}   "
         f"(Σ zᵀQz normalised to 0.2-ms steps: sum over steps × dt/0.2 ms; "
         f"z = [Π; ṗ_B,z], Q = diag(5, 5, 5, 1e-5))",
+        *_limit_cycle_lines(traj),
     ])
 
 
