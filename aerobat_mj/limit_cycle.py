@@ -27,10 +27,11 @@ show: twice (a spread compares two samples) the sum of three bounds on one sampl
   each step adds up over a wingbeat (a bound on the accumulated error's largest relative
   component, since the components are coupled), and an error made in an earlier wingbeat persists,
   shrinking by the cycle's contraction ρ per wingbeat (its slowest Floquet multiplier), so a
-  sample's error is the one-wingbeat sum × 1/(1 − ρ).  ρ is measured from the run: the ratio of
-  successive wingbeat differences over the run's last geometrically shrinking stretch (the paper's
-  k1 under quasi-steady air: 0.665); where the run shows no such stretch (it has reached its noise
-  floor, or it is not contracting) ρ = :data:`DEFAULT_CONTRACTION`, and ρ is capped at
+  sample's error is the one-wingbeat sum × 1/(1 − ρ).  ρ is measured from the run: the decay rate
+  of the wingbeat-to-wingbeat differences over the run's last stretch above the noise floor, a
+  least-squares fit of their logarithm (the paper's k1 under quasi-steady air: 0.665); where the
+  run shows no clear decay (it has reached its noise floor, or it is not contracting)
+  ρ = :data:`DEFAULT_CONTRACTION`, and ρ is capped at
   :data:`MAX_CONTRACTION`.  The term is the largest such sum over the window's wingbeats, applied
   to every group.  When the period is a whole number of
   steps the one-period map is the same map every time and the numerical cycle repeats exactly
@@ -81,6 +82,7 @@ __all__ = [
     "LimitCycle",
     "limit_cycle",
     "wingbeat_samples",
+    "wingbeat_distances",
     "wrap_deg",
     "STATE_GROUPS",
     "INTEGRATOR_ORDER",
@@ -129,7 +131,15 @@ _SNAP = 1e-6
 time's round-off is about 1e-9 steps over a 4-s run)."""
 
 _MIN_RATIOS = 3
-"""Successive shrinking wingbeat differences needed to measure the contraction ρ."""
+"""Wingbeat-to-wingbeat ratios (one fewer than the differences) needed to measure ρ."""
+
+_RHO_FIT = (20, 40)
+"""The lengths, in wingbeats, of the run's last differences above the noise floor that ρ is fitted
+to, the shorter first: 20 (2 s at 10 Hz) leaves out the early transient of a run that settles in
+about 2 s, 40 averages a decay that oscillates (the optimised gait's, period about 5 wingbeats)."""
+
+_RHO_T = 5.0
+"""A measured decay must be this many standard errors of its fitted slope below zero."""
 
 
 @dataclass(frozen=True)
@@ -144,9 +154,9 @@ class LimitCycle:
         tolerance: twice the sum of the three error terms below (dimensionless).
         truncation_term, grid_term, roundoff_term: bounds on one sample's error relative to its
             group's scale (dimensionless).
-        contraction_per_wingbeat: ρ, the factor by which successive wingbeat differences shrink,
-            measured from the run (dimensionless), or None when the run shows no geometrically
-            shrinking stretch.
+        contraction_per_wingbeat: ρ, the factor by which successive wingbeat differences shrink
+            per wingbeat, measured from the run (dimensionless), or None when the run shows no
+            clear decay.
         error_memory_wingbeats: 1/(1 − ρ) as used by the truncation term (ρ measured, else
             :data:`DEFAULT_CONTRACTION`; capped at :data:`MAX_CONTRACTION`).
         spread_by_group: each group's relative spread, keyed by :data:`STATE_GROUPS`' names.
@@ -407,21 +417,105 @@ def _scale(window: np.ndarray) -> float:
 
 
 def _contraction(diffs: np.ndarray, floor: float) -> float | None:
-    """ρ from the relative wingbeat differences D_k (K − 1,): over the run's last stretch where they
-    stay above ``floor`` (what round-off and interpolation alone would give) and shrink at every
-    wingbeat, the mean ratio of its last (at most five) steps; None without at least
-    :data:`_MIN_RATIOS` such ratios."""
+    """ρ from the relative wingbeat differences D_k (K − 1,): the slope of log D_k against k, fitted
+    by least squares over the run's last stretch of wingbeats whose differences all exceed
+    ``floor`` (what round-off and interpolation alone would give), at most the last
+    :data:`_RHO_FIT` wingbeats of it, the shorter first; exp of the slope of the first fit that is
+    negative by at least :data:`_RHO_T` standard errors, else None (no stretch, too short, or no
+    clear decay: a run at its noise floor, or not contracting).  A least-squares slope also
+    measures a decay that oscillates (complex Floquet multipliers)."""
     above = np.flatnonzero(diffs > floor)
     if len(above) == 0:
         return None
     end = int(above[-1])
     k = end
-    while k > 0 and diffs[k - 1] > diffs[k] > floor:
+    while k > 0 and end - k + 1 < max(_RHO_FIT) and diffs[k - 1] > floor:
         k -= 1
-    m = min(5, end - k)
-    if m < _MIN_RATIOS:
-        return None
-    return float((diffs[end] / diffs[end - m]) ** (1.0 / m))
+    for n_fit in _RHO_FIT:
+        y = np.log(diffs[max(k, end + 1 - n_fit):end + 1])
+        m = len(y)
+        if m < _MIN_RATIOS + 1:
+            return None
+        j = np.arange(m) - (m - 1) / 2.0
+        sxx = float(j @ j)
+        slope = float(j @ (y - y.mean())) / sxx
+        resid = y - y.mean() - slope * j
+        se = math.sqrt(float(resid @ resid) / (m - 2) / sxx)
+        if slope < 0 and -slope >= _RHO_T * se:
+            return math.exp(slope)
+        if m < n_fit:  # the stretch is shorter than this fit: a longer one would add nothing
+            return None
+    return None
+
+
+@dataclass(frozen=True, eq=False)
+class _Section:
+    """The run sampled once per wingbeat up to the window's end, and the window's scales."""
+
+    T: float                 # s
+    h: float                 # s
+    start_s: float
+    n_beats: int
+    x: np.ndarray            # (N, 25) the state at every step
+    times: np.ndarray        # (K,) s, the wingbeat samples from the run's start to the window's end
+    samples: np.ndarray      # (K, 25)
+    first: np.ndarray        # (K,) cubic stencil start, −1 for a recorded sample
+    win_k: slice             # the window's n_beats + 1 samples
+    ua: float                # fractional step indices of the window's ends
+    ub: float
+    ia: int                  # steps covering the window
+    ib: int
+    win: np.ndarray          # x[ia:ib + 1]
+    groups: list
+    scale: list              # each group's scale, its unit
+
+    @classmethod
+    def of(cls, traj: Trajectory, start, end, period) -> _Section:
+        T = _period(traj, period)
+        h = _step(traj)
+        start_s, n_beats = _window(traj, T, h, start, end)
+        x = _state(traj)
+        times, u = _section_indices(traj, T, h, start_s)
+        k_win = int(np.argmin(np.abs(times - start_s)))
+        times, u = times[:k_win + n_beats + 1], u[:k_win + n_beats + 1]
+        samples, first = _sample(x, u)
+        win_k = slice(k_win, k_win + n_beats + 1)
+        ua, ub = float(u[win_k][0]), float(u[win_k][-1])
+        ia, ib = max(0, math.floor(ua + _SNAP)), min(len(x) - 1, math.ceil(ub - _SNAP))
+        win = x[ia:ib + 1]
+        groups = _groups()
+        return cls(T, h, start_s, n_beats, x, times, samples, first, win_k, ua, ub, ia, ib, win, groups,
+                   [_scale(win[:, g]) for g in groups])
+
+    def relative(self, a: np.ndarray) -> np.ndarray:
+        """Per row of a (K, 25): the largest |component| / its group's scale (dimensionless)."""
+        return np.max([np.abs(a[:, g]).max(axis=1) / s for g, s in zip(self.groups, self.scale, strict=True)],
+                      axis=0)
+
+
+def wingbeat_distances(traj: Trajectory, start: float | None = None, *, end: float | None = None,
+                       period: float | None = None, relative_to: str = "last") -> tuple[np.ndarray, np.ndarray]:
+    """How far apart the wingbeat samples are: the settling curve.
+
+    Arguments as :func:`limit_cycle`, and ``relative_to``: ``"last"``, each sample's distance to
+    the window's last one (``settling_time_s`` is where this curve last rises above the
+    ``tolerance``), or ``"previous"``, each sample's change since the wingbeat before (a
+    contracting cycle's changes shrink by its ``contraction_per_wingbeat``).
+
+    Returns:
+        times (K,) s of the wingbeat samples from the run's start to the window's end (from the
+        second one for ``"previous"``), and the distances (K,): the largest component difference
+        relative to its group's scale over the window (dimensionless, as ``spread``).
+
+    Raises:
+        ValueError: as :func:`limit_cycle`, or an unknown ``relative_to``.
+    """
+    if relative_to not in ("last", "previous"):
+        raise ValueError(f"relative_to must be 'last' or 'previous', got {relative_to!r}")
+    sec = _Section.of(traj, start, end, period)
+    if relative_to == "last":
+        return sec.times, sec.relative(sec.samples - sec.samples[-1])
+    return sec.times[1:], sec.relative(np.diff(sec.samples, axis=0))
 
 
 def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | None = None,
@@ -446,28 +540,13 @@ def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | No
             wingbeats; a ``start`` or ``end`` outside the run, or a window of fewer than 2 whole
             wingbeats.
     """
-    T = _period(traj, period)
-    h = _step(traj)
-    start_s, n_beats = _window(traj, T, h, start, end)
-    t = np.asarray(traj.time, dtype=float)
-    n = len(t)
-    x = _state(traj)
-    groups = _groups()
+    sec = _Section.of(traj, start, end, period)
+    T, h, start_s, n_beats = sec.T, sec.h, sec.start_s, sec.n_beats
+    times, samples, first, win_k = sec.times, sec.samples, sec.first, sec.win_k
+    ua, ub, ia, ib, win = sec.ua, sec.ub, sec.ia, sec.ib, sec.win
+    groups, scale, relative = sec.groups, sec.scale, sec.relative
+    x, t = sec.x, np.asarray(traj.time, dtype=float)
     steps = T / h
-
-    times, u = _section_indices(traj, T, h, start_s)
-    k_win = int(np.argmin(np.abs(times - start_s)))
-    times, u = times[:k_win + n_beats + 1], u[:k_win + n_beats + 1]  # the run up to the window's end
-    samples, first = _sample(x, u)
-    win_k = slice(k_win, k_win + n_beats + 1)  # the window's n_beats + 1 wingbeat samples
-    ua, ub = float(u[win_k][0]), float(u[win_k][-1])
-    ia, ib = max(0, math.floor(ua + _SNAP)), min(n - 1, math.ceil(ub - _SNAP))
-    win = x[ia:ib + 1]
-    scale = [_scale(win[:, g]) for g in groups]
-
-    def relative(a: np.ndarray) -> np.ndarray:
-        """Per row of a (K, 25): the largest |component| / its group's scale."""
-        return np.max([np.abs(a[:, g]).max(axis=1) / s for g, s in zip(groups, scale, strict=True)], axis=0)
 
     spreads = np.ptp(samples[win_k], axis=0)
     by_group = {name: float(spreads[g].max() / s)
@@ -484,8 +563,8 @@ def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | No
             grid = max(grid, float(relative(d4[lo:hi]).max()))
 
     # round-off, before the memory factor: ε·(steps per wingbeat)·max|x| and the running time's
-    # ε·n·t phase shift times max|ẋ|
-    t_err = EPS * n * abs(float(t[-1]))
+    # ε·n·t phase shift (n steps up to the window's end) times max|ẋ|
+    t_err = EPS * ib * abs(float(t[ib]))
     rate = np.abs(np.diff(win, axis=0)).max(axis=0, keepdims=True) / h
     amax = np.abs(win).max(axis=0, keepdims=True)
     round_step = float(relative(EPS * max(steps, 1.0) * amax)[0])
