@@ -10,7 +10,8 @@ few seconds on the native engine), analysed with :func:`aerobat_mj.limit_cycle`:
   wingbeat samples (Poincaré section at the gait's phase 0);
 * the same with constant winds of −4, 0 and +2 m/s along x;
 * the literal aero reading (``aero="paper"``), 4 s, its windows [1, 2), [2, 3), [3, 4) s;
-* the optimised gait of results/gait_cmaes_native.json, quasi-steady, 4 s;
+* the optimised gait of results/gait_cmaes_native.json, quasi-steady, 4 s, and 16 s to see where
+  its slowly contracting cycle settles;
 * the paper's k1 at other steps (0.05, 0.1, 0.15, 0.3 ms; 0.15 and 0.3 ms do not divide the
   0.1-s period): the error model of the settling tolerance against what the grid does;
 * the 2-s table of REPRODUCTION.md §3 (both aero readings × both initial states, and no air).
@@ -49,6 +50,9 @@ WINDS_X = (-4.0, -2.0, 0.0, 2.0)
 STEPS = (5e-5, 1e-4, 1.5e-4, 2e-4, 3e-4)
 """Steps for the error-model check, s (0.15 and 0.3 ms are not divisors of the 0.1-s period)."""
 OPTIMISED = "results/gait_cmaes_native.json"
+OPTIMISED_LONG = 16.0
+"""s: the optimised gait's cycle contracts slowly (about 0.94 per wingbeat); this long a run shows
+where it settles."""
 
 
 def _log(msg: str) -> None:
@@ -97,7 +101,7 @@ def _two_second_row(tr: Trajectory, aero, initial: str) -> dict:
 
 def compute() -> tuple[dict, dict]:
     """(results, trajectories kept for the figures)."""
-    runs = _Runs(1 + (len(WINDS_X) - 1) + 1 + 1 + (len(STEPS) - 1) + 5)
+    runs = _Runs(1 + (len(WINDS_X) - 1) + 1 + 2 + (len(STEPS) - 1) + 5)
     paper = FlappingGait.paper()
     out: dict = {
         "settings": {"duration_s": DURATION, "constraint": "exact", "integrator": "RK4", "timestep_s": 2e-4,
@@ -142,6 +146,13 @@ def compute() -> tuple[dict, dict]:
         "gait_file": OPTIMISED, "k1_deg": load_k1_deg(OPTIMISED).tolist(),
         "windows": {f"[{a:g},{a + 1:g})": limit_cycle(opt, float(a), end=float(a + 1)).to_dict() for a in (1, 2, 3)},
         "wingbeats": _wingbeats(opt),
+    }
+    long = runs("optimised gait, quasi-steady", load_gait(OPTIMISED), OPTIMISED_LONG)
+    out["optimised"]["long_run"] = {
+        "duration_s": OPTIMISED_LONG,
+        "last_second": limit_cycle(long).to_dict(),
+        "windows": {f"[{a:g},{a + 1:g})": limit_cycle(long, float(a), end=float(a + 1)).to_dict()
+                    for a in range(4, int(OPTIMISED_LONG), 2)},
     }
 
     rows = []

@@ -29,6 +29,7 @@ from aerobat_mj.limit_cycle import (
     EPS,
     LimitCycle,
     limit_cycle,
+    wingbeat_distances,
     wingbeat_samples,
     wrap_deg,
 )
@@ -77,6 +78,16 @@ def constructed(duration: float = 4.0, h: float = 2e-4, *, pitch0_deg: float = 2
         aero_force=np.zeros((len(t), 2, 3)), aero_torque=np.zeros((len(t), 2, 3)),
         meta={"gait": g.describe() if gait is None else gait, "integrator": integrator, "timestep": h,
               "constraint": "exact", "aero": "quasi-steady"})
+
+
+def ratio_rel_tol(c_deg: float, rho: float, n: int = 40, theta_max_deg: float = 265.0) -> float:
+    """Round-off bound on the ratio of two successive wingbeat changes of :func:`constructed`'s pitch
+    with a transient C·ρ^(t/T): each sample's θ (a sum of three terms in degrees, a sine, a power and
+    the conversion to rad) is within 5 ulp of its largest magnitude, 5·ε·θ_max; a change is the
+    difference of two samples, 10·ε·θ_max; the ratio of two changes is off by at most twice that
+    over the smallest change, C·ρ^(n−1)·(1 − ρ)."""
+    smallest = math.radians(c_deg * rho ** (n - 1) * (1 - rho))
+    return 2 * 10 * EPS * math.radians(theta_max_deg) / smallest
 
 
 def test_constructed_cycle_means_and_period_are_exact():
@@ -150,11 +161,13 @@ def test_off_grid_samples_are_interpolated_within_the_grid_term():
 def test_a_transient_is_not_settled_and_its_contraction_is_measured():
     """θ gets C·ρ^(t/T) with ρ = 0.8: successive wingbeat differences are C·ρ^k·(1 − ρ), whose
     ratio is ρ exactly; over [3, 4) s the samples spread by C·ρ³⁰·(1 − ρ¹⁰) = 1.1e-3 of C = 10°,
-    far above the tolerance, so the run is not settled.  Error model for ρ: the differences
-    (≥ 1e-5 rad) carry round-off ε·|θ| ≈ 1e-15 rad, relative 1e-10."""
+    far above the tolerance, so the run is not settled.  Error model for ρ: see
+    :func:`ratio_rel_tol` (the least-squares slope of equally spaced points is a weighted mean of
+    the successive log-ratios, with positive weights, so it is no further off than the worst)."""
     lc = limit_cycle(constructed(transient_deg=10.0, rho=0.8))
-    assert lc.contraction_per_wingbeat == pytest.approx(0.8, rel=1e-9)
-    assert lc.error_memory_wingbeats == pytest.approx(5.0, rel=1e-8)
+    assert lc.contraction_per_wingbeat == pytest.approx(0.8, rel=ratio_rel_tol(10.0, 0.8))
+    # 1/(1 − ρ): a relative error δ in ρ becomes ρ·δ/(1 − ρ) in it
+    assert lc.error_memory_wingbeats == pytest.approx(5.0, rel=ratio_rel_tol(10.0, 0.8) * 0.8 / 0.2)
     assert not lc.settled and lc.settling_time_s is None
     spread = 10.0 * 0.8 ** 30 * (1 - 0.8 ** 10)
     assert lc.pitch_spread_deg == pytest.approx(spread, rel=1e-9)
@@ -302,3 +315,23 @@ def test_simulate_summary_prints_the_cycle_for_runs_of_2_s_or_more(k1_run):
     assert "limit cycle" not in summary(constructed(duration=1.9))
     no_freq = constructed(duration=2.0, gait={"type": "function"})
     assert "limit cycle       not analysed: traj.meta['gait'] (type function)" in summary(no_freq)
+
+
+def test_wingbeat_distances_measure_the_settling():
+    """The changes since the previous wingbeat of θ* + C·ρ^(t/T) are C·ρ^k·(1 − ρ) relative to the
+    attitude scale, so successive ones shrink by exactly ρ (to :func:`ratio_rel_tol`);
+    the distances to the last sample of a settled run are all within the tolerance from the
+    settling time on, and one before it is not."""
+    tr = constructed(transient_deg=10.0, rho=0.8)
+    t, d = wingbeat_distances(tr, relative_to="previous")
+    assert len(t) == 40 and t[0] == pytest.approx(T)
+    assert d[1:] / d[:-1] == pytest.approx(np.full(39, 0.8), rel=ratio_rel_tol(10.0, 0.8))
+    settled = constructed(transient_deg=1e-3, rho=0.5)
+    lc = limit_cycle(settled)
+    assert lc.settled and lc.settling_time_s is not None
+    t, d = wingbeat_distances(settled)
+    assert np.all(d[t >= lc.settling_time_s - 1e-9] <= lc.tolerance)
+    before = t < lc.settling_time_s - 1e-9
+    assert before.any() and d[before][-1] > lc.tolerance
+    with pytest.raises(ValueError, match=r"relative_to must be 'last' or 'previous', got 'first'"):
+        wingbeat_distances(tr, relative_to="first")
