@@ -5,9 +5,9 @@
 Runs (exact constraint, RK4 0.2 ms, 16 strips, momentum-consistent start unless stated; each a
 few seconds on the native engine), analysed with :func:`aerobat_mj.limit_cycle`:
 
-* the paper's k1, quasi-steady air, wind (−2, 0, 0) m/s, 4 s: the cycle over [3, 4) s and
-  [2, 3) s, the first second and the first two (the transient; the old 2-s mean), and the
-  wingbeat samples (Poincaré section at the gait's phase 0);
+* the paper's k1, quasi-steady air, wind (−2, 0, 0) m/s, 4 s: the cycle over [3, 4) s, [2, 3) s
+  and [2, 4) s, the first and the second second and the first two (the transient; the old 2-s
+  mean), and the wingbeat samples (Poincaré section at the gait's phase 0);
 * the same with constant winds of −4, 0 and +2 m/s along x;
 * the literal aero reading (``aero="paper"``), 4 s, its windows [1, 2), [2, 3), [3, 4) s;
 * the optimised gait of results/gait_cmaes_native.json, quasi-steady, 4 s, and 16 s to see where
@@ -117,6 +117,7 @@ def compute() -> tuple[dict, dict]:
         "third_second": limit_cycle(tr, 2.0, end=3.0).to_dict(),
         "from_2_s": limit_cycle(tr, 2.0).to_dict(),
         "first_second": limit_cycle(tr, 0.0, end=1.0).to_dict(),
+        "second_second": limit_cycle(tr, 1.0, end=2.0).to_dict(),
         "first_two_seconds": limit_cycle(tr, 0.0, end=2.0).to_dict(),
         "wingbeats": _wingbeats(tr),
     }
