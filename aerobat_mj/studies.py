@@ -4,15 +4,18 @@
 :class:`Distribution`, formerly ``scripts/control_study.py``'s ``draw_case``) of a
 controller, writes one JSON line per finished case, resumes a file after any kill,
 and summarises (success rate with a 95 % Wilson interval, failures by perturbation bin).
-:class:`RayEvaluator` evaluates :mod:`aerobat_mj.optimize` populations on Ray.
-docs/SCALING.md has the file format, the chunk-size measurement and cluster recipes.
+The results file is a :class:`~aerobat_mj.optimize.journal.Journal` (the optimiser's evaluation log
+is one too); pools and Ray come from :mod:`aerobat_mj.executors`.  docs/SCALING.md has the file
+format, the chunk-size measurement and cluster recipes.
 
 Determinism: case k's perturbation is a function of (seed, k) only
 (``numpy.random.default_rng([seed, k])``) and every case runs on its own fresh model
 copy, so every field of a row except ``wall_s`` is identical whatever the executor,
 the number of workers and the chunk size.  Units: s, m/s, rad/s, deg where named ``_deg``.
 
-MuJoCo and Ray are imported inside the functions that use them (``aerobat --help`` stays fast).
+The perturbations and how a case changes a run are :mod:`aerobat_mj.perturbation` (``Distribution`` and
+``features`` are re-exported here, their former home); the judge is the flip-and-hold criterion
+(:class:`aerobat_mj.control.FlipAndHold`).  Ray is imported inside the functions that use it.
 """
 
 from __future__ import annotations
@@ -22,8 +25,6 @@ import importlib
 import json
 import math
 import os
-import re
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -32,9 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_output, check_output_path, create_new, write_all
-from .model import BODY_NAMES
-from .params import PAPER_K2
+from . import perturbation
+from ._atomic import atomic_output, check_output_path
+from .control import FLIP_AND_HOLD, FlipAndHold
+from .executors import check_ray_address, kill_pool, process_pool, ray_session
+from .executors import chunks as _chunks
+from .optimize.journal import Journal
+from .perturbation import Distribution, features
 
 __all__ = [
     "Distribution",
@@ -45,6 +50,7 @@ __all__ = [
     "ResultsFile",
     "control_study",
     "run_case",
+    "judge",
     "run_chunk",
     "resolve_controller",
     "check_ray_address",
@@ -52,138 +58,19 @@ __all__ = [
     "format_summary",
     "wilson_interval",
     "plot_study",
-    "RayEvaluator",
+    "study_figure",
 ]
 
 FILE_FORMAT = "aerobat-study-1"
 """The ``format`` field of a results file's header line."""
-
-CONTROLLERS = ("attitude", "pid")
-"""Built-in controllers; anything else must be ``module:callable``."""
 
 DEFAULT_CHUNK_SIZE = 2
 """Cases per task (docs/SCALING.md: a full-horizon case costs seconds, a Ray task ~ms, so
 Ray's overhead is below 1 % already at 1; 2 halves the task count while keeping ≥ 4 chunks per
 worker for load balance in studies of ≥ 8·workers cases, and a lost node costs ≤ 2 cases each)."""
 
-_OUTCOME_KEYS = ("success", "reached", "t_reached_after_t0", "held", "max_rate_after", "max_tilt_after_deg",
-                 "tracking_rms", "diverged_at")
 NONDETERMINISTIC_KEYS = ("wall_s",)
 """Row fields that depend on the machine (everything else is a function of the settings and the case)."""
-
-
-@dataclass(frozen=True)
-class Distribution:
-    """The perturbation distribution of the control study and of the Gymnasium env's domain randomisation.
-
-    This is the one definition of the ranges, their validation and the sampling rule:
-    :meth:`sample` draws one perturbation from a given generator, :meth:`draw` is case ``k`` of
-    a study, and :class:`aerobat_mj.envs.PerchEnv` (``randomize=``) draws its episodes with
-    :meth:`sample` from its own seeded generator.  :meth:`sample` draws, in this order:
-
-    * ``mass_scale`` (5,): each body's mass *and* inertia × U(1 − mass_spread, 1 + mass_spread),
-      in :data:`aerobat_mj.model.BODY_NAMES` order;
-    * ``wind`` (3,): ``wind`` + U(−wind_spread, wind_spread)³ m/s (air velocity, world frame);
-    * ``phase_shift``: the gait is shifted by U(0, phase_spread) wingbeats, so the manoeuvre starts
-      at t0 in an arbitrary phase of the beat;
-    * ``noise_seed`` ∈ [0, 2³¹ − 1): the seed of the sensor noise (attitude σ = noise_attitude_deg
-      deg per axis, body rate σ = noise_rate rad/s per axis, white, at every control update);
-    * ``t0``: t0 + U(−t0_spread, t0_spread) s (the manoeuvre's start; 0 spread: always t0).
-
-    Every draw is made even when its spread is 0 (U(a, a) = a exactly), so the generator's
-    stream, and hence every later field, does not depend on which spreads are zero.
-
-    Case 0 of a study is the nominal scenario (paper k1 gait, t0, wind, no noise); case k ≥ 1 is
-    :meth:`sample` of ``numpy.random.default_rng([seed, k])``.  With the defaults these are the
-    cases of ``scripts/control_study.py`` (which uses this class).  ``seed`` is only the study's:
-    the env seeds its generator with ``reset(seed=...)``.
-    """
-
-    seed: int = 2024
-    mass_spread: float = 0.1
-    wind: tuple[float, float, float] = (-2.0, 0.0, 0.0)
-    wind_spread: float = 1.0
-    phase_spread: float = 1.0
-    noise_attitude_deg: float = 1.0
-    noise_rate: float = 0.1
-    t0: float = float(PAPER_K2[0])
-    t0_spread: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool) and self.seed >= 0):
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        for name in ("mass_spread", "wind_spread", "phase_spread", "noise_attitude_deg", "noise_rate",
-                     "t0_spread"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite non-negative number, got {v!r}")
-        if self.mass_spread >= 1:
-            raise ValueError(f"mass_spread must be below 1 (masses stay positive), got {self.mass_spread!r}")
-        try:
-            w = tuple(float(v) for v in self.wind)
-        except (TypeError, ValueError):
-            w = ()
-        if len(w) != 3 or not all(math.isfinite(v) for v in w):
-            raise ValueError(f"wind must be 3 finite numbers (m/s), got {self.wind!r}")
-        object.__setattr__(self, "wind", w)
-        if not (math.isfinite(self.t0) and self.t0 - self.t0_spread > 0):
-            raise ValueError(f"t0 − t0_spread must be positive (s), got t0 = {self.t0!r}, spread {self.t0_spread!r}")
-
-    @classmethod
-    def nominal(cls, **fields) -> Distribution:
-        """The distribution without perturbation or noise (every draw is the nominal scenario).
-
-        ``fields`` (e.g. ``wind``, ``t0``) are passed on; the spreads and noise σ are 0.
-        """
-        return cls(**({"mass_spread": 0.0, "wind_spread": 0.0, "phase_spread": 0.0, "noise_attitude_deg": 0.0,
-                       "noise_rate": 0.0, "t0_spread": 0.0} | fields))
-
-    def sample(self, rng: np.random.Generator) -> dict:
-        """One perturbation drawn from ``rng`` (the rule of the class docstring).
-
-        Returns:
-            ``mass_scale`` (5,) and ``wind`` (3,, m/s) as float arrays; ``phase_shift`` (wingbeats),
-            ``noise_attitude_deg`` (deg), ``noise_rate`` (rad/s) and ``t0`` (s) as floats;
-            ``noise_seed`` as an int.
-        """
-        s = self.mass_spread
-        return {"mass_scale": rng.uniform(1.0 - s, 1.0 + s, len(BODY_NAMES)),
-                "wind": np.array(self.wind) + rng.uniform(-self.wind_spread, self.wind_spread, 3),
-                "phase_shift": float(rng.uniform(0.0, self.phase_spread)),
-                "noise_attitude_deg": float(self.noise_attitude_deg), "noise_rate": float(self.noise_rate),
-                "noise_seed": int(rng.integers(0, 2**31 - 1)),
-                "t0": float(self.t0 + rng.uniform(-self.t0_spread, self.t0_spread))}
-
-    def draw(self, k: int) -> dict:
-        """The perturbation of case ``k`` (JSON-serialisable; case 0 is nominal).
-
-        Case k ≥ 1 is ``{"case": k, **sample(numpy.random.default_rng([seed, k]))}`` with the
-        arrays as lists.
-        """
-        if k == 0:
-            return {"case": 0, "mass_scale": [1.0] * len(BODY_NAMES), "wind": list(self.wind),
-                    "phase_shift": 0.0, "noise_attitude_deg": 0.0, "noise_rate": 0.0, "noise_seed": 0,
-                    "t0": self.t0}
-        case = self.sample(np.random.default_rng([int(self.seed), int(k)]))
-        return {"case": int(k), **case, "mass_scale": case["mass_scale"].tolist(), "wind": case["wind"].tolist()}
-
-    def ranges(self) -> dict[str, tuple[float, float]]:
-        """The support of each scalar perturbation feature (for binning), feature → (lo, hi)."""
-        out = {f"mass_scale_{b}": (1.0 - self.mass_spread, 1.0 + self.mass_spread) for b in BODY_NAMES}
-        for i, ax in enumerate("xyz"):
-            out[f"wind_{ax}"] = (self.wind[i] - self.wind_spread, self.wind[i] + self.wind_spread)
-        out["phase_shift"] = (0.0, self.phase_spread)
-        out["t0"] = (self.t0 - self.t0_spread, self.t0 + self.t0_spread)
-        return out
-
-
-def features(row: dict) -> dict[str, float]:
-    """A row's scalar perturbation features (the keys of :meth:`Distribution.ranges`)."""
-    out = {f"mass_scale_{b}": float(v) for b, v in zip(BODY_NAMES, row["mass_scale"], strict=True)}
-    out.update({f"wind_{ax}": float(v) for ax, v in zip("xyz", row["wind"], strict=True)})
-    out["phase_shift"] = float(row["phase_shift"])
-    out["t0"] = float(row["t0"])
-    return out
 
 
 @dataclass(frozen=True)
@@ -196,7 +83,7 @@ class StudySpec:
     returning a controller for :func:`~aerobat_mj.control.simulate_controlled` (``case`` is a
     row of :meth:`Distribution.draw`; ``model`` the nominal model, which does not know the
     perturbed masses).  Each case simulates 0 … t0 + ``horizon`` s and is judged by
-    :func:`~aerobat_mj.control.perching_outcome` (``RollTarget(t0, sign=-1)``, hold ``hold`` s).
+    :func:`judge` (the flip-and-hold criterion with a hold of ``hold`` s).
     """
 
     controller: str = "attitude"
@@ -232,7 +119,7 @@ def resolve_controller(spec: str) -> Callable:
         ValueError: ``spec`` is none of these, or its module/attribute does not import (one line).
     """
     if spec in CONTROLLERS:
-        return {"attitude": _attitude, "pid": _pid}[spec]
+        return CONTROLLERS[spec]
     if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
         raise ValueError(f"controller {spec!r} is not one of {', '.join(CONTROLLERS)} or 'module:callable'")
     mod_name, attr = spec.split(":")
@@ -251,37 +138,24 @@ def resolve_controller(spec: str) -> Callable:
     return obj
 
 
-def _shifted_gait(case: dict):
-    from .gait import FlappingGait, PhaseShiftedGait
-
-    base = FlappingGait.paper()
-    return PhaseShiftedGait(base, case["phase_shift"] * base.period)
-
-
 def _attitude(case: dict, model):
     from .control import PerchingAttitudeController
 
-    return PerchingAttitudeController(_shifted_gait(case), case["t0"], model=model,
-                                      noise_attitude=np.deg2rad(case["noise_attitude_deg"]),
-                                      noise_rate=case["noise_rate"], seed=case["noise_seed"])
+    return PerchingAttitudeController(perturbation.shifted_gait(case), case["t0"], model=model,
+                                      **perturbation.sensor_noise(case))
 
 
 def _pid(case: dict, model):
     from .control import PID_PAPER_GAINS, JointPID
-    from .gait import PerchingGait, PerchingOffset, PhaseShiftedGait
+    from .gait import PerchingGait, PerchingOffset
 
-    class _Shifted(PhaseShiftedGait):
-        # engine.describe_gait reads base.k1_degrees of a PerchingGait's base, which a
-        # PhaseShiftedGait lacks (reported to the lead): the metadata gets the base gait's k1
-        @property
-        def k1_degrees(self) -> np.ndarray:
-            return self.base.k1_degrees
-
-    g = _shifted_gait(case)
     off = PerchingOffset.paper()
     off = PerchingOffset(d=off.d, t0=case["t0"])
-    return JointPID(PerchingGait(_Shifted(g.base, g.shift), off), **PID_PAPER_GAINS)
+    return JointPID(PerchingGait(perturbation.shifted_gait(case), off), **PID_PAPER_GAINS)
 
+
+CONTROLLERS: dict[str, Callable] = {"attitude": _attitude, "pid": _pid}
+"""The built-in controllers, name → factory(case, model); anything else must be ``module:callable``."""
 
 _CACHE: dict = {}
 
@@ -298,19 +172,6 @@ def _models():
     return _CACHE["models"]
 
 
-def _perturbed(base, mass_scale: Sequence[float]):
-    import copy
-
-    import mujoco
-
-    m = copy.copy(base)
-    for name, s in zip(BODY_NAMES, mass_scale, strict=True):
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-        m.body_mass[b] *= s
-        m.body_inertia[b] *= s
-    return m
-
-
 def _clean(v):
     """JSON value: NaN/inf → None, numpy → Python."""
     if v is None or isinstance(v, bool):
@@ -321,10 +182,28 @@ def _clean(v):
     return v if math.isfinite(v) else None
 
 
-def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
-    """Simulate and judge case ``k`` of ``spec``: the row that goes into the results file."""
-    from .control import perching_outcome, simulate_controlled
+def judge(spec: StudySpec, traj, t0: float) -> dict:
+    """The outcome fields of a row: the flip-and-hold criterion (:class:`~aerobat_mj.control.FlipAndHold`,
+    hold ``spec.hold`` s) on the case's trajectory, ``RollTarget(t0, sign=-1)``, t0 in s."""
     from .gait import RollTarget
+
+    out = FlipAndHold(hold=spec.hold).judge(traj, RollTarget(t0=t0, sign=-1.0))
+    return {"success": bool(out.success), "reached": bool(out.reached),
+            "t_reached_after_t0": _clean(out.t_reached - t0) if out.reached else None, "held": bool(out.held),
+            "max_rate_after": _clean(out.max_rate_after) if out.reached else None,
+            "max_tilt_after_deg": _clean(out.max_tilt_after) if out.reached else None,
+            "tracking_rms": _clean(out.tracking_rms), "diverged_at": _clean(traj.meta.get("diverged_at"))}
+
+
+def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
+    """Simulate and judge case ``k`` of ``spec``: the row that goes into the results file.
+
+    The case (:meth:`Distribution.draw`) changes the run through :mod:`aerobat_mj.perturbation`:
+    the robot's model (:func:`~aerobat_mj.perturbation.perturbed_model`), the air
+    (:func:`~aerobat_mj.perturbation.wind`), and the controller's gait and sensor noise (built by
+    the factory from the case); 0 … t0 + ``spec.horizon`` s are simulated, then :func:`judge`.
+    """
+    from .control import simulate_controlled
 
     factory = factory or resolve_controller(spec.controller)
     case = spec.distribution.draw(k)
@@ -332,17 +211,11 @@ def run_case(spec: StudySpec, k: int, factory: Callable | None = None) -> dict:
     ctrl = factory(case, nominal)
     t0 = case["t0"]
     wall = time.perf_counter()
-    tr = simulate_controlled(ctrl, t0 + spec.horizon, wind=case["wind"], model=_perturbed(base, case["mass_scale"]),
-                             stop_on_divergence=False)
+    tr = simulate_controlled(ctrl, t0 + spec.horizon, wind=perturbation.wind(case),
+                             model=perturbation.perturbed_model(base, case), stop_on_divergence=False)
     wall = time.perf_counter() - wall
-    out = perching_outcome(tr, RollTarget(t0=t0, sign=-1.0), hold=spec.hold)
-    row = {**case, "controller": spec.controller, "success": bool(out.success), "reached": bool(out.reached),
-           "t_reached_after_t0": _clean(out.t_reached - t0) if out.reached else None, "held": bool(out.held),
-           "max_rate_after": _clean(out.max_rate_after) if out.reached else None,
-           "max_tilt_after_deg": _clean(out.max_tilt_after) if out.reached else None,
-           "tracking_rms": _clean(out.tracking_rms), "diverged_at": _clean(tr.meta.get("diverged_at")),
-           "sim_s": float(tr.time[-1] - tr.time[0]), "wall_s": wall}
-    return row
+    return {**case, "controller": spec.controller, **judge(spec, tr, t0),
+            "sim_s": float(tr.time[-1] - tr.time[0]), "wall_s": wall}
 
 
 def run_chunk(settings: dict, cases: Sequence[int]) -> list[dict]:
@@ -356,123 +229,66 @@ def run_chunk(settings: dict, cases: Sequence[int]) -> list[dict]:
 # results file
 # --------------------------------------------------------------------------
 
-class ResultsFile:
-    """The JSON-lines results of a study.
+def _case_key(row: dict) -> int:
+    """A results row's key: its case number (raises for a line that is not a row)."""
+    return int(row["case"])
 
-    Line 1 is the header ``{"format": FILE_FORMAT, "settings": {...}}`` (created atomically);
-    each further line is one finished case (a row of :func:`run_case`), appended with one
-    ``os.write`` of the whole line to a file opened ``O_APPEND`` and fsync'd, so a kill leaves at
-    most a torn last line, which opening the file drops (it is truncated away).  Rows are keyed by
-    ``case``: a case already present is never written again.
+
+class ResultsFile:
+    """The JSON-lines results of a study: a :class:`~aerobat_mj.optimize.journal.Journal`.
+
+    Line 1 is the header ``{"format": FILE_FORMAT, "settings": {...}}``; each further line is one
+    finished case (a row of :func:`run_case`), keyed by ``case``: a case already present is never
+    written again.  The file rules are the journal's: the header is created atomically, each row
+    is one write of the whole line and fsync'd, a torn last line (the only thing a kill can leave)
+    is cut off on opening, a damaged complete line is refused (ValueError naming the line), and a
+    file this object created is removed if the study fails before its first row.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``resume`` is False.
+        ValueError: ``path`` is not a results file, is damaged, or has other settings.
     """
+
+    WHAT = "a study results file"
 
     def __init__(self, path: str | os.PathLike, settings: dict, *, resume: bool = False) -> None:
         self.path = Path(path)
         self.settings = settings
-        self.rows: dict[int, dict] = {}
-        if self.path.exists():
-            if not resume:
-                raise FileExistsError(f"{self.path} exists; pass --resume (resume=True) to continue it, "
-                                      f"or choose another --out")
-            self._load()
-        else:
-            header = json.dumps({"format": FILE_FORMAT, "settings": settings}, allow_nan=False) + "\n"
-            create_new(self.path, header.encode())
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        self._journal = Journal(self.path, {"format": FILE_FORMAT, "settings": settings}, key=_case_key,
+                                check_header=self._check_header, resume=resume, what=self.WHAT)
+        self.rows: dict[int, dict] = self._journal.records
 
-    def _load(self) -> None:
-        data = self.path.read_bytes()
-        lines = data.split(b"\n")
-        good = len(data) if data.endswith(b"\n") else len(data) - len(lines[-1])
-        tail = lines[-1]
-        lines = lines[:-1]  # the last element is b"" (complete file) or a torn line
-        if not lines:
-            raise ValueError(f"{self.path} has no header line; it is not a study results file (choose another --out)")
-        try:
-            head = json.loads(lines[0])
-        except ValueError:
-            raise ValueError(f"{self.path}: the first line is not JSON; not a study results file") from None
-        if not isinstance(head, dict) or head.get("format") != FILE_FORMAT:
+    def _check_header(self, head: dict) -> None:
+        if head.get("format") != FILE_FORMAT:
             raise ValueError(f"{self.path} is not a study results file (format {FILE_FORMAT!r}); choose another --out")
         if head.get("settings") != self.settings:
             raise ValueError(f"{self.path} was written with other settings {json.dumps(head.get('settings'))}; "
                              f"rerun with those or choose another --out")
-        offset = len(lines[0]) + 1
-        for i, line in enumerate(lines[1:], start=2):
-            try:
-                row = json.loads(line)
-                k = int(row["case"])
-            except (ValueError, KeyError, TypeError):
-                if i == len(lines):  # a last line that does not parse: torn (e.g. by a full disk)
-                    good = offset
-                    break
-                raise ValueError(f"{self.path}: line {i} is not a result row; repair or remove it") from None
-            offset += len(line) + 1
-            self.rows.setdefault(k, row)
-        if tail or good < len(data):
-            os.truncate(self.path, good)
 
     def append(self, row: dict) -> bool:
         """Write ``row`` unless its case is already in the file; True if written."""
-        k = int(row["case"])
-        if k in self.rows:
-            return False
-        write_all(self._fd, (json.dumps(row, allow_nan=False) + "\n").encode())
-        os.fsync(self._fd)
-        self.rows[k] = row
-        return True
+        return self._journal.append(row)
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        self._journal.close()
 
     def __enter__(self) -> ResultsFile:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._journal.__exit__(exc_type, exc, tb)
 
 
 def read_results(path: str | os.PathLike) -> tuple[dict, list[dict]]:
-    """(settings, rows sorted by case) of a results file (a torn last line is ignored, not truncated)."""
-    lines = Path(path).read_bytes().split(b"\n")
-    head = json.loads(lines[0])
-    rows: dict[int, dict] = {}
-    for line in lines[1:]:
-        with contextlib.suppress(ValueError, KeyError, TypeError):
-            row = json.loads(line)
-            rows.setdefault(int(row["case"]), row)
-    return head["settings"], [rows[k] for k in sorted(rows)]
+    """(settings, rows sorted by case) of a results file, without changing it (a torn last line is
+    ignored, not cut off; a damaged line raises ValueError)."""
+    head, rows = Journal.read(path, _case_key, ResultsFile.WHAT)
+    return head.get("settings"), [rows[k] for k in sorted(rows)]
 
 
 # --------------------------------------------------------------------------
 # executors: each yields lists of rows as chunks finish
 # --------------------------------------------------------------------------
-
-_RAY_ADDRESS = re.compile(r"^(?:ray://)?(?P<host>[A-Za-z0-9.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
-
-
-def check_ray_address(address: str | None) -> str | None:
-    """``None`` (start a local Ray), ``"auto"`` (the cluster this machine belongs to) or ``HOST:PORT``.
-
-    Raises:
-        ValueError: anything else (one line naming the value).
-    """
-    if address is None or address == "auto":
-        return address
-    m = _RAY_ADDRESS.match(str(address))
-    if not m or not 0 < int(m.group("port")) < 65536:
-        raise ValueError(f"--ray-address {address!r} is not 'auto' or HOST:PORT (e.g. 127.0.0.1:6379, the "
-                         f"head's GCS port printed by `ray start --head`)")
-    return address
-
-
-def _worker_init() -> None:
-    """Local pool workers leave Ctrl-C to the parent and die at once on SIGTERM."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
 
 def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iterator[list[dict]]:
     if workers <= 1:
@@ -480,10 +296,10 @@ def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iter
             yield run_chunk(settings, ch)
         return
     import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_worker_init)
+    pool = process_pool(workers, mp.get_context("fork"))
     try:
         pending = {pool.submit(run_chunk, settings, ch) for ch in chunks}
         while pending:
@@ -495,46 +311,7 @@ def _local_stream(settings: dict, chunks: list[list[int]], workers: int) -> Iter
                     raise RuntimeError("a local worker process died (killed, or out of memory); the finished "
                                        "cases are in the results file: run again with --resume") from None
     finally:
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:  # a chunk may take seconds: do not wait for it
-            with contextlib.suppress(Exception):
-                p.kill()
-        for p in procs:
-            with contextlib.suppress(Exception):
-                p.join(1.0)
-
-
-RAY_OBJECT_STORE_BYTES = 100_000_000
-"""Object store of a Ray instance this module starts itself, bytes (rows are ~1 kB: little is needed)."""
-
-
-@contextlib.contextmanager
-def ray_session(address: str | None, num_cpus: int | None = None) -> Iterator:
-    """``ray`` initialised: a local instance (``address=None``, ``num_cpus`` CPUs) or the cluster at
-    ``address``; shut down at the end if this call started it."""
-    address = check_ray_address(address)
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("the ray executor needs Ray: pip install 'ray>=2.50'") from None
-    started = False
-    if not ray.is_initialized():
-        kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": True,
-              "logging_level": "error"}
-        if address is None:  # "local": a new instance even if this machine is part of a cluster
-            kw.update(num_cpus=num_cpus, object_store_memory=RAY_OBJECT_STORE_BYTES)
-        try:
-            ray.init(address=address or "local", **kw)
-        except ConnectionError as exc:
-            raise ConnectionError(f"cannot join the Ray cluster at {address!r} ({str(exc).splitlines()[0]}); "
-                                  f"check `ray status` on the head and the address") from None
-        started = True
-    try:
-        yield ray
-    finally:
-        if started:
-            ray.shutdown()
+        kill_pool(pool)  # a chunk may take seconds: do not wait for it
 
 
 def _ray_stream(settings: dict, chunks: list[list[int]], address: str | None, workers: int | None,
@@ -570,10 +347,6 @@ def _ray_stream(settings: dict, chunks: list[list[int]], address: str | None, wo
 # --------------------------------------------------------------------------
 # the study
 # --------------------------------------------------------------------------
-
-def _chunks(cases: list[int], size: int) -> list[list[int]]:
-    return [cases[i:i + size] for i in range(0, len(cases), size)]
-
 
 def control_study(n_cases: int, *, controller: str = "attitude", seed: int = 2024,
                   distribution: Distribution | None = None, horizon: float = 1.45, hold: float = 1.0,
@@ -715,20 +488,21 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Distribution | None = None) -> Path:
-    """Outcome against each perturbation feature (max tilt after reaching, deg; failures in red,
-    cases that never reached the flip at the top), written atomically to ``path`` (.png/.pdf/.svg)."""
-    p = check_output_path(path, (".png", ".pdf", ".svg"))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def study_figure(rows: Sequence[dict], distribution: Distribution | None = None):
+    """The outcome against each perturbation feature, a matplotlib :class:`~matplotlib.figure.Figure`:
+    per feature of ``distribution.ranges()`` that varies, the max tilt after reaching the flip (deg)
+    against the feature, successes green, failures red; cases that never reached the flip are drawn at
+    the top of each panel; the dashed line is the criterion's hold tilt."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # lazy: only the figure needs matplotlib
+    from matplotlib.figure import Figure
 
     names = [n for n, (lo, hi) in (distribution or Distribution()).ranges().items() if hi > lo]
     pert = [r for r in rows if r["case"] != 0] or list(rows)
     ncol = 4
     nrow = max(1, math.ceil(len(names) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.6 * nrow), squeeze=False)
+    fig = Figure(figsize=(3.2 * ncol, 2.6 * nrow))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrow, ncol, squeeze=False)
     tilts = [r["max_tilt_after_deg"] for r in pert if r["max_tilt_after_deg"] is not None]
     top = max([30.0] + tilts) * 1.1
     for ax, name in zip(axes.flat, names, strict=False):
@@ -737,113 +511,22 @@ def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Dist
             x = [features(r)[name] for r in sel]
             y = [r["max_tilt_after_deg"] if r["max_tilt_after_deg"] is not None else top for r in sel]
             ax.scatter(x, y, s=12, c=colour, marker=marker, label="success" if ok else "failure")
-        ax.axhline(15.0, color="0.6", lw=0.8, ls="--")
+        ax.axhline(FLIP_AND_HOLD.hold_tilt_deg, color="0.6", lw=0.8, ls="--")
         ax.set_xlabel(name)
         ax.set_ylabel("max tilt after flip, deg")
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle("perching study: outcome against each perturbation (top row: flip not reached)")
+    fig.suptitle("perching study: outcome against each perturbation (flip never reached: drawn at the top of "
+                 "each panel)")
     fig.tight_layout()
+    return fig
+
+
+def plot_study(rows: Sequence[dict], path: str | os.PathLike, distribution: Distribution | None = None) -> Path:
+    """:func:`study_figure` written atomically to ``path`` (.png/.pdf/.svg); returns the path."""
+    p = check_output_path(path, (".png", ".pdf", ".svg"))
+    fig = study_figure(rows, distribution)
     with atomic_output(p) as tmp:
         fig.savefig(tmp, format=p.suffix[1:])
-    plt.close(fig)
     return p
-
-
-# --------------------------------------------------------------------------
-# optimisation populations on Ray
-# --------------------------------------------------------------------------
-
-def _cost_chunk(problem, xs: list, inner: str) -> list[float]:
-    """Costs of one chunk: one exact :func:`simulate_batch` (``inner="batch"``) or the problem's cost per point."""
-    if inner == "batch":
-        from .optimize import BatchEvaluator
-
-        return BatchEvaluator(problem, nthread=1, constraint="exact")(xs).tolist()
-    return [float(problem.cost(np.asarray(x, dtype=float))) for x in xs]
-
-
-class RayEvaluator:
-    """Evaluate :mod:`aerobat_mj.optimize` populations (and finite-difference stencils) on Ray.
-
-    The evaluator protocol of :func:`aerobat_mj.optimize.optimize`: ``evaluator(xs) -> costs``,
-    ``imap_unordered(xs)`` yielding ``(index, cost)`` as chunks finish, ``close()``.  Each chunk of
-    ``chunk_size`` points is one Ray task (retried ``max_retries`` times if its worker or node dies):
-    with ``inner="batch"`` (the default where the native plugins are built and the problem is a gait
-    or perching problem with the exact constraint) one ``simulate_batch(..., constraint="exact")``,
-    whose costs equal :class:`~aerobat_mj.optimize.BatchEvaluator`'s (so ``describe()`` is the same and
-    a run may be resumed with either); with ``inner="exact"`` the problem's own cost per point (the
-    default process pool's costs).
-
-    Args:
-        problem: the optimisation problem (pickled once into the object store).
-        address: None (a local Ray instance with ``num_cpus``), "auto" or HOST:PORT.
-        chunk_size: points per task (default: the population split evenly over the cluster's CPUs).
-    """
-
-    def __init__(self, problem, *, address: str | None = None, num_cpus: int | None = None,
-                 chunk_size: int | None = None, max_retries: int = 3, inner: str | None = None) -> None:
-        check_ray_address(address)
-        if inner is None:
-            from . import native
-
-            ok = getattr(problem, "kind", None) in ("gait", "perch") and getattr(problem, "constraint", "exact") == "exact"
-            inner = "batch" if ok and native.available() else "exact"
-        if inner not in ("batch", "exact"):
-            raise ValueError(f"inner must be 'batch' or 'exact', got {inner!r}")
-        if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
-            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
-        self.problem = problem
-        self.inner = inner
-        self.chunk_size = chunk_size
-        self.max_retries = max_retries
-        self._session = ray_session(address, num_cpus)
-        self._ray = self._session.__enter__()
-        self._problem_ref = self._ray.put(problem)
-        self._task = self._ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_cost_chunk)
-        self._cpus = max(1, int(self._ray.cluster_resources().get("CPU", 1)))
-        if inner == "batch":
-            from .optimize import BatchEvaluator
-
-            self.describe = BatchEvaluator(problem, constraint="exact").describe
-
-    def __call__(self, xs: Sequence) -> np.ndarray:
-        costs = np.empty(len(xs))
-        for i, c in self.imap_unordered(xs):
-            costs[i] = c
-        return costs
-
-    def imap_unordered(self, xs: Sequence) -> Iterator[tuple[int, float]]:
-        """``(index, cost)`` pairs as the chunks finish."""
-        if self._ray is None:
-            raise RuntimeError("this RayEvaluator was closed; make a new one")
-        ray = self._ray
-        pts = [np.asarray(x, dtype=float) for x in xs]
-        size = self.chunk_size or max(1, math.ceil(len(pts) / self._cpus))
-        idx = list(range(len(pts)))
-        refs = {self._task.remote(self._problem_ref, [pts[i] for i in ch], self.inner): ch
-                for ch in _chunks(idx, size)}
-        try:
-            while refs:
-                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
-                for ref in ready:
-                    ch = refs.pop(ref)
-                    try:
-                        costs = ray.get(ref)
-                    except ray.exceptions.RayError as exc:
-                        raise RuntimeError(f"a Ray evaluation task failed ({type(exc).__name__}); the finished "
-                                           f"evaluations are logged: run again with --resume") from None
-                    yield from zip(ch, costs, strict=True)
-        finally:
-            for ref in refs:
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
-
-    def close(self) -> None:
-        """Shut down the Ray instance if this evaluator started it."""
-        if self._ray is not None:
-            self._ray = None
-            self._session.__exit__(None, None, None)
-
-    terminate = close
