@@ -76,7 +76,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from .trajectory import Trajectory, euler_zyx
+from .so3 import euler_zyx, quat_to_mat
+from .trajectory import Trajectory
 
 __all__ = [
     "LimitCycle",
@@ -400,9 +401,7 @@ def _window_mean(x: np.ndarray, ua: float, ub: float) -> np.ndarray:
 
 def _tilt(quat: np.ndarray) -> np.ndarray:
     """Angle (rad) between the torso's y axis R·e_y and the world's, per sample (w, x, y, z)."""
-    q = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    ey = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], axis=-1)
+    ey = quat_to_mat(quat)[:, :, 1]
     return np.arctan2(np.hypot(ey[:, 0], ey[:, 2]), ey[:, 1])
 
 

@@ -41,7 +41,8 @@ from aerobat_mj.gaitfile import load_gait, load_k1_deg
 from aerobat_mj.limit_cycle import limit_cycle, wingbeat_distances, wingbeat_samples, wrap_deg
 from aerobat_mj.params import PAPER
 from aerobat_mj.sim import simulate
-from aerobat_mj.trajectory import Trajectory, euler_zyx
+from aerobat_mj.so3 import euler_zyx
+from aerobat_mj.trajectory import Trajectory
 
 DURATION = 4.0
 """s: long enough for the paper's k1 to settle (about 2 s) and leave two settled seconds."""
