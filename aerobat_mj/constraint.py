@@ -34,6 +34,7 @@ import numpy as np
 
 from .gait import ClosedLoopTarget, plugin_fields
 from .model import AerobatIndex
+from .native import layout
 from .params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, PAPER_T0, PERCH_RAMP_T
 
 __all__ = [
@@ -294,39 +295,31 @@ class ExactConstraint:
         self.theta_ddot_c = thdd
 
 
-GAIT_STATE_SIZE = 24
-"""Numbers in the ``aerobat.gait_constraint`` plugin's per-simulation state (see :func:`gait_state`)."""
+GAIT_STATE_SIZE = layout.GAIT_SIZE
+"""Numbers in the gait part of the ``aerobat.gait_constraint`` plugin's per-simulation state (see
+:func:`gait_state`); the table of :mod:`aerobat_mj.native.layout` lays them out."""
+
+_GAIT_DEFAULTS = {"perching": False, "t0": PAPER_T0, "T": PERCH_RAMP_T, "d": np.zeros(4), "right_sign": -1.0,
+                  "closed": False, "kp": CLOSED_LOOP_KP, "kd": CLOSED_LOOP_KD, "feedforward": True, "shift": 0.0}
+"""The fields a gait's ``plugin_fields()`` may leave out: no perching offset (its t0, T unused), open
+loop (the paper's gains unused), no time shift."""
 
 
 def gait_state(target) -> np.ndarray | None:
     """The ``aerobat.gait_constraint`` plugin state that reproduces ``target``, or None.
 
     ``target`` is any gait whose :func:`~aerobat_mj.gait.plugin_fields` the plugin can express (a
-    :class:`~aerobat_mj.gait.FlappingGait`, a :class:`~aerobat_mj.gait.PerchingGait` or a
-    :class:`~aerobat_mj.gait.ClosedLoopTarget` around either); anything else (an arbitrary
-    callable) returns None: the plugin cannot express it and the Python path must run it.  Layout
-    (SI, radians): [k1 (11), frequency Hz, perching 0/1, t0 s, T s, d (4), right-wing offset sign
-    (−1 paper, +1 mirror), closed loop 0/1, kp 1/s², kd 1/s, feedforward 0/1]; the C source
-    documents the same.
+    :class:`~aerobat_mj.gait.FlappingGait`, a :class:`~aerobat_mj.gait.PhaseShiftedGait` of one, a
+    :class:`~aerobat_mj.gait.PerchingGait` on either, or a :class:`~aerobat_mj.gait.ClosedLoopTarget`
+    around any of these); anything else (an arbitrary callable) returns None: the plugin cannot
+    express it and the Python path must run it.  The fields (SI, radians; a time shift of the
+    flapping base in s) are packed by the layout table, :func:`aerobat_mj.native.layout.pack`, into
+    :data:`GAIT_STATE_SIZE` numbers.
     """
     f = plugin_fields(target)
-    if f is None or f.get("shift", 0.0) != 0.0:
+    if f is None:
         return None
-    s = np.zeros(GAIT_STATE_SIZE)
-    s[0:11] = f["k1"]
-    s[11] = f["frequency_hz"]
-    s[13], s[14] = PAPER_T0, PERCH_RAMP_T  # unused while perching is off
-    s[19] = -1.0
-    if f.get("perching"):
-        s[12] = 1.0
-        s[13], s[14] = f["t0"], f["T"]
-        s[15:19] = f["d"]
-        s[19] = f["right_sign"]
-    s[21], s[22], s[23] = CLOSED_LOOP_KP, CLOSED_LOOP_KD, 1.0
-    if f.get("closed"):
-        s[20] = 1.0
-        s[21], s[22], s[23] = f["kp"], f["kd"], float(f["feedforward"])
-    return s
+    return layout.pack(_GAIT_DEFAULTS | f)
 
 
 def inert_actuators(model: mujoco.MjModel) -> mujoco.MjModel:

@@ -400,7 +400,7 @@ class PerchingGait:
     def plugin_fields(self) -> dict | None:
         """The base's fields with the offset's (perching on, t0 s, T s, d rad, the right wing's sign)."""
         base = plugin_fields(self.base)
-        if base is None or base.get("perching") or type(self.offset) is not PerchingOffset:
+        if base is None or base.get("perching") or base.get("closed") or type(self.offset) is not PerchingOffset:
             return None
         o = self.offset
         return base | {"perching": True, "t0": o.t0, "T": o.T, "d": o.d, "right_sign": float(o.sides[4])}
@@ -452,9 +452,10 @@ class PhaseShiftedGait:
         return max_flap_rate(self.base)
 
     def plugin_fields(self) -> dict | None:
-        """The base's fields with its time shift (s) added."""
+        """The base's fields with its time shift (s) added; None for a base with a perching offset or
+        a closed loop, which the plugin's shift (of the flapping base only) would not shift."""
         base = plugin_fields(self.base)
-        if base is None:
+        if base is None or base.get("perching") or base.get("closed"):
             return None
         return base | {"shift": base.get("shift", 0.0) + float(self.shift)}
 

@@ -22,6 +22,7 @@ import numpy as np
 from . import native
 from .aero import DEFAULT_N_STRIPS
 from .gait import JOINT_ORDER
+from .native import layout
 from .params import CLOSED_LOOP_KD, CLOSED_LOOP_KP, PAPER, PAPER_K1_DEG, PAPER_K2, PAPER_T0, PERCH_RAMP_T
 
 native.register()  # MuJoCo is loaded: the native plugins must be registered before any model loads
@@ -74,7 +75,8 @@ def model_path(scene: bool = False, aero: bool = False) -> Path:
     return MODEL_DIR / f"{name}.xml"
 
 
-def _aero_config(aero_model: str, n_strips: int, wind, chord: float, span: float, density: float) -> str:
+def _aero_config(aero_model: str, n_strips: int, wind, chord: float, span: float, density: float,
+                 airspeed: float | None) -> str:
     w = " ".join(f"{float(x):g}" for x in wind)
     rows = [("model", aero_model, "quasi-steady | paper (docs/REPRODUCTION.md)"),
             ("n_strips", str(int(n_strips)), "spanwise strips per wing"),
@@ -82,22 +84,31 @@ def _aero_config(aero_model: str, n_strips: int, wind, chord: float, span: float
             ("chord", f"{chord:g}", "plate chord w_c, m (Table I)"),
             ("span", f"{span:g}", "plate span w_r, m (Table I)"),
             ("density", f"{density:g}", "air density, kg/m^3 (Table I)")]
+    if airspeed is None:
+        rows.append(("timestep_check", "off", "aerobat_mj sets and validates this variant's step itself"))
+    else:
+        rows.append(("airspeed", f"{airspeed:g}", "m/s the world's timestep must integrate stably (docs/PLUGINS.md)"))
     return "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in rows)
 
 
 def aero_model_xml(plain: str | None = None, *, aero_model: str = "quasi-steady",
                    n_strips: int = DEFAULT_N_STRIPS, wind=tuple(PAPER.wind), chord: float = PAPER.wing_chord,
-                   span: float = PAPER.wing_span,
-                   density: float = PAPER.air_density) -> str:
+                   span: float = PAPER.wing_span, density: float = PAPER.air_density,
+                   airspeed: float | None = None) -> str:
     """The MJCF text of ``aerobat_aero.xml``: ``plain`` (default: the bundled ``aerobat.xml``) with
     the ``aerobat.strip_aero`` plugin declared and attached to both wing bodies.
 
     Same bodies, joints, actuators and order as the plain file; only the extension and the two
-    ``<plugin instance="aero"/>`` lines are added.  Units: m, m/s, kg/m³.  The committed
-    ``models/aerobat_aero.xml`` is this function's output on defaults (a test keeps them in sync).
+    ``<plugin instance="aero"/>`` lines are added.  Units: m, m/s, kg/m³.
+
+    ``airspeed`` (m/s) makes a standalone file: the plugin refuses a world whose timestep and
+    integrator cannot integrate the air stably up to that airspeed (docs/PLUGINS.md).  None (the
+    default) makes aerobat_mj's own variant, whose step the package sets and validates itself
+    (``timestep_check="off"``).  The committed ``models/aerobat_aero.xml`` is this function's output
+    with ``airspeed=15`` (a test keeps them in sync).
     """
     text = model_path().read_text() if plain is None else plain
-    config = _aero_config(aero_model, n_strips, wind, chord, span, density)
+    config = _aero_config(aero_model, n_strips, wind, chord, span, density, airspeed)
     ext = ("  <!-- the wing aerodynamics: a native MuJoCo engine plugin (aerobat_mj/native/strip_aero.c),\n"
            "       registered by `import mujoco` once aerobat-mj is installed -->\n"
            "  <extension>\n"
@@ -140,11 +151,12 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.17g}" for v in values)
 
 
-GAIT_PLUGIN_STATE_SIZE = 40
-"""Numbers in the ``aerobat.gait_constraint`` plugin's per-simulation state: the gait (24, see
-:func:`aerobat_mj.constraint.gait_state`) and the servo law's gains (8 kp, 8 inertias)."""
+GAIT_PLUGIN_STATE_SIZE = layout.NSTATE
+"""Numbers in the ``aerobat.gait_constraint`` plugin's per-simulation state: the gait (see
+:func:`aerobat_mj.constraint.gait_state`) and the servo law's gains (8 kp, 8 inertias), laid out by
+the table of :mod:`aerobat_mj.native.layout`."""
 
-SERVO_STATE_OFFSET = 24
+SERVO_STATE_OFFSET = layout.OFFSET["servo_kp"]
 """Where the servo law's kp (8, N·m/rad) and feed-forward inertias (8, kg·m²) start in that state."""
 
 
@@ -161,8 +173,9 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     (default: the paper's), the perching offset (t0 s, T s, d degrees), the target ("open" or
     "closed": the default, so that a file opened at any state converges onto the gait) and the
     closed loop's kp (1/s²), kd (1/s) and feedforward; ``aero`` goes to :func:`aero_model_xml`, and
-    ``air=False`` leaves the aerodynamics out.  The committed ``models/aerobat_flight.xml`` is this on
-    defaults.  Integrator: RK4 at 0.2 ms (the converged reference of docs/REPRODUCTION.md).
+    ``air=False`` leaves the aerodynamics out.  The committed ``models/aerobat_flight.xml`` is this with
+    ``airspeed=20`` (a standalone file, see :func:`aero_model_xml`).  Integrator: RK4 at 0.2 ms (the
+    converged reference of docs/REPRODUCTION.md).
 
     ``law="servo"`` makes the same plugin drive the hinges as PD mode's position servos instead
     (the native PD of :func:`aerobat_mj.engine.run_native`): ``servo_kp`` (8, N·m/rad) and

@@ -125,6 +125,7 @@
         <config key="chord" value="0.15"/>  <!-- plate chord w_c, m (Table I) -->
         <config key="span" value="0.15"/>  <!-- plate span w_r, m (Table I) -->
         <config key="density" value="1"/>  <!-- air density, kg/m^3 (Table I) -->
+        <config key="airspeed" value="15"/>  <!-- m/s the world's timestep must integrate stably (docs/PLUGINS.md) -->
       </instance>
     </plugin>
   </extension>

@@ -17,7 +17,8 @@ export LD_PRELOAD="$asan $ubsan" ASAN_OPTIONS=detect_leaks=0:abort_on_error=1 \
 # the tests skip where the plugins are not loaded: make sure this build really loads
 "$PY" -c "import sys, aerobat_mj.native as n; s = n.status(); print(s); sys.exit(0 if s.loaded else 1)"
 echo "+ plugin tests against the sanitizer build ($out)"
-# both plugins' own tests, and the engine tests of the gait plugin's servo law (native PD)
-"$PY" -m pytest -q -p no:cacheprovider tests/test_plugin.py tests/test_gait_plugin.py \
+# both plugins' own tests, the attach tests (init's refusals, copies), and the engine tests of the gait
+# plugin's servo law (native PD)
+"$PY" -m pytest -q -p no:cacheprovider tests/test_plugin.py tests/test_gait_plugin.py tests/test_attach.py \
   "tests/test_engine.py::test_servo_law_force_is_the_pd_command" \
   "tests/test_engine.py::test_native_pd_single_run_is_a_batch_of_one_and_the_guard_covers_pd" "$@"

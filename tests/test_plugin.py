@@ -11,20 +11,24 @@ orders of magnitude of margin for operation-order effects while still catching a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import mujoco
 import mujoco.batch
 import mujoco.rollout
 import numpy as np
 import pytest
+from _states import roundoff
 
 import aerobat_mj as ab
 from aerobat_mj import aero, native, sim
+from aerobat_mj.aero import DEFAULT_N_STRIPS
 from aerobat_mj.model import (
     AERO_PLUGIN,
     AerobatIndex,
@@ -36,6 +40,7 @@ from aerobat_mj.model import (
     model_path,
 )
 from aerobat_mj.native import build as native_build
+from aerobat_mj.params import PAPER
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native plugins: {native.status()}")
 
@@ -53,7 +58,7 @@ def _random_state(rng, model):
     return q, v
 
 
-def _reference_qfrc(model, data, wind, aero_model, n_strips=16, prefixes=("",)):
+def _reference_qfrc(model, data, wind, aero_model, n_strips=16, prefixes=("",), params=PAPER):
     """Σ over wings of aero.wing_wrench applied at the elbow with mj_applyFT (the Python path)."""
     out = np.zeros(model.nv)
     for prefix, side in ((p, s) for p in prefixes for s in ("left", "right")):
@@ -62,7 +67,7 @@ def _reference_qfrc(model, data, wind, aero_model, n_strips=16, prefixes=("",)):
         o = data.xpos[b]
         w = data.cvel[b, :3]
         v = data.cvel[b, 3:] + np.cross(w, o - data.subtree_com[model.body_rootid[b]])
-        f, t = aero.wing_wrench(R, o, v, w, side, wind=wind, model=aero_model, n_strips=n_strips)
+        f, t = aero.wing_wrench(R, o, v, w, side, wind=wind, model=aero_model, n_strips=n_strips, params=params)
         mujoco.mj_applyFT(model, data, f, t, o, b, out)
     return out
 
@@ -105,6 +110,142 @@ def test_strip_count_is_honoured():
     ref16 = _reference_qfrc(plain, d0, (-2, 0, 0), "quasi-steady", n_strips=16)
     assert np.abs(got - ref4).max() <= REL_TOL * np.abs(ref4).max()
     assert np.abs(ref4 - ref16).max() > 1e3 * REL_TOL * np.abs(ref16).max()  # the count matters
+
+
+PLATE = {"chord": 0.11, "span": 0.19, "density": 1.3}
+"""A plate with chord ≠ span in air with density ≠ 1 (m, m, kg/m³): at Table I's 0.15 × 0.15 m plate in
+ρ = 1 air a chord/span swap or an ignored density would pass every test."""
+
+
+def _params(chord, span, density):
+    return dataclasses.replace(PAPER, wing_chord=chord, wing_span=span, air_density=density)
+
+
+@pytest.mark.parametrize("aero_model", ["quasi-steady", "paper"])
+def test_chord_span_and_density_act_as_in_the_reference(aero_model):
+    """The plugin configured with PLATE against aero.py with the same plate and air (the error model of
+    the module docstring), over random states; the swapped plate (chord ↔ span) misses the reference
+    by O(1), so the comparison tells the two keys apart."""
+    plain = load_model()
+    m = load_aero_model(aero_model=aero_model, **PLATE)
+    swapped = load_aero_model(aero_model=aero_model, chord=PLATE["span"], span=PLATE["chord"],
+                              density=PLATE["density"])
+    d, d0, ds = mujoco.MjData(m), mujoco.MjData(plain), mujoco.MjData(swapped)
+    rng = np.random.default_rng(23)
+    worst, gaps = 0.0, []
+    for _ in range(300):
+        q, v = _random_state(rng, m)
+        wind = rng.normal(size=3) * 3.0
+        for dd in (d, d0, ds):
+            dd.qpos[:], dd.qvel[:] = q, v
+        d.plugin_state[:] = ds.plugin_state[:] = wind  # the aero instance's state is all of it
+        for dd, mm in ((d, m), (d0, plain), (ds, swapped)):
+            mujoco.mj_forward(mm, dd)
+        ref = _reference_qfrc(plain, d0, wind, aero_model, params=_params(**PLATE))
+        scale = np.abs(ref).max()
+        worst = max(worst, np.abs(d.qfrc_passive - d0.qfrc_passive - ref).max() / scale)
+        gaps.append(np.abs(ds.qfrc_passive - d0.qfrc_passive - ref).max() / scale)
+    assert worst <= REL_TOL, f"plugin vs reference: worst relative difference {worst:.2e}"
+    assert np.median(gaps) > 1e-2, "the swapped plate must not pass for the configured one"
+
+
+def _with_wrench_sensor(**config) -> mujoco.MjModel:
+    """The aero model configured so, with the instance's sensor: each wing's [force N, torque about
+    its root N·m], world frame, left then right."""
+    xml = aero_model_xml(**config).replace(
+        "  </sensor>", '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _wrenches(m: mujoco.MjModel, qpos, qvel) -> tuple[np.ndarray, mujoco.MjData]:
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m, d)
+    s = m.sensor("wing_wrench")
+    return d.sensordata[s.adr[0]:s.adr[0] + s.dim[0]].reshape(2, 6).copy(), d
+
+
+def test_force_is_proportional_to_density_bit_for_bit():
+    """q = ρ/2·(chord·span)/N multiplies every strip force and nothing else depends on ρ.  Doubling ρ
+    doubles q exactly (scaling by a power of two is exact in binary floating point and commutes with
+    every later rounding, away from underflow), so every wrench doubles bit for bit; ρ = 0: none."""
+    rng = np.random.default_rng(29)
+    q, v = _random_state(rng, load_model())
+    w1, _ = _wrenches(_with_wrench_sensor(**PLATE), q, v)
+    w2, _ = _wrenches(_with_wrench_sensor(**(PLATE | {"density": 2 * PLATE["density"]})), q, v)
+    w0, _ = _wrenches(_with_wrench_sensor(**(PLATE | {"density": 0.0})), q, v)
+    assert np.abs(w1).max() > 1e-3
+    assert np.array_equal(w2, 2.0 * w1)
+    assert not w0.any()
+
+
+def test_in_pure_translation_the_force_is_the_areas_and_acts_at_quarter_chord_mid_span():
+    """Robot translating without rotation: every strip sees the same airfoil velocity, so the force
+    depends on the plate's area alone (chord·span: a swapped plate gives the same force bit for bit,
+    the product being commutative) and its moment about the root is (chord/4·e_c + span/2·e_r) × F
+    (Σ r_k = N·span/2), to the round-off of N strip sums: here the two keys have different levers."""
+    rng = np.random.default_rng(31)
+    plain = load_model()
+    q, _ = _random_state(rng, plain)
+    v = np.zeros(plain.nv)
+    v[0:3] = rng.normal(size=3) * 4.0  # the free joint's linear velocity only: all bodies translate
+    out = {}
+    for chord, span in ((PLATE["chord"], PLATE["span"]), (PLATE["span"], PLATE["chord"])):
+        m = _with_wrench_sensor(chord=chord, span=span, density=PLATE["density"])
+        w, d = _wrenches(m, q, v)
+        for k, side in enumerate(("left", "right")):
+            R = d.xmat[m.body(f"wing_{side}").id].reshape(3, 3)
+            force, torque = w[k, :3], w[k, 3:]
+            lever = 0.25 * chord * R[:, 0] + 0.5 * span * R[:, 2]
+            n = DEFAULT_N_STRIPS
+            assert np.abs(torque - np.cross(lever, force)).max() <= roundoff(4 * n + 20, np.abs(force).max() * span)
+        out[chord] = w
+    a, b = out[PLATE["chord"]], out[PLATE["span"]]
+    assert np.abs(a[:, :3]).max() > 1e-3
+    assert np.array_equal(a[:, :3], b[:, :3])
+    assert np.abs(a[:, 3:] - b[:, 3:]).max() > 1e-2 * np.abs(a[:, 3:]).max()
+
+
+def test_a_plate_flapping_about_its_root_in_still_air_follows_the_closed_form():
+    """Only the elbows turn (axis e_c through the root while feathering is 0), wind 0: strip k moves
+    along the normal at ω·r_k, α = 90°, so its normal force is the drag C_D(90°)·q·(ω r_k)², q =
+    ρ/2·chord·span/N, with r_k = (k + ½)/N·span (quasi-steady).  Summed (Σ(k+½)² = N(4N²−1)/12,
+    Σ(k+½)³ = N²(2N²−1)/8):
+        F·e_y = sgn(ω)·C_D(90°)·ρ/2·ω²·chord·span³·(4N²−1)/(12N²)
+        τ·e_r = (chord/4)·F·e_y,   τ·e_c = −sgn(ω)·C_D(90°)·ρ/2·ω²·chord·span⁴·(2N²−1)/(8N²)
+    (e_y = e_r × e_c; at α = 90° the lift lies along e_c, whose sign the model leaves to a ≈ 0, so the
+    components that carry it are not compared).  Linear in chord and ρ, cubic and quartic in span: no
+    swap passes.  Tolerance: the C_D interpolant's 1e-13 (init checks it) plus N-term sums' round-off."""
+    plain = load_model()
+    ix = AerobatIndex(plain)
+    rng = np.random.default_rng(37)
+    n = 12
+    cd90 = 1.92 - 1.55 * np.cos(np.deg2rad(2.04 * 90.0 - 9.82))
+    for chord, span, density in ((0.11, 0.19, 1.3), (0.19, 0.11, 0.7)):
+        m = _with_wrench_sensor(chord=chord, span=span, density=density, wind=(0, 0, 0), n_strips=n)
+        q = plain.qpos0.copy()
+        quat = rng.normal(size=4)
+        q[3:7] = quat / np.linalg.norm(quat)
+        th = rng.uniform(-1.5, 1.5, 8)
+        th[[3, 7]] = 0.0  # feathering 0: the elbow axis is the plate's chord axis e_c
+        ix.set_joints(q, th)
+        rates = np.zeros(8)
+        rates[[2, 6]] = rng.uniform(5, 40, 2) * rng.choice([-1, 1], 2)  # elbows only
+        v = np.zeros(plain.nv)
+        ix.set_joint_rates(v, rates)
+        w, d = _wrenches(m, q, v)
+        for k, side in enumerate(("left", "right")):
+            b = m.body(f"wing_{side}").id
+            R = d.xmat[b].reshape(3, 3)
+            ec, ey, er = R[:, 0], R[:, 1], R[:, 2]
+            omega = d.cvel[b, :3] @ ec
+            np.testing.assert_allclose(d.cvel[b, :3], omega * ec, rtol=0, atol=1e-12 * abs(omega))
+            f_y = np.sign(omega) * cd90 * 0.5 * density * omega**2 * chord * span**3 * (4 * n * n - 1) / (12 * n * n)
+            m_c = -np.sign(omega) * cd90 * 0.5 * density * omega**2 * chord * span**4 * (2 * n * n - 1) / (8 * n * n)
+            got = np.array([w[k, :3] @ ey, w[k, 3:] @ er, w[k, 3:] @ ec])
+            expect = np.array([f_y, 0.25 * chord * f_y, m_c])
+            tol = (1e-13 / cd90 + roundoff(4 * n + 20, 1.0)) * np.abs(expect)
+            assert np.all(np.abs(got - expect) <= tol), (got, expect)
 
 
 def test_forces_are_added_not_overwritten_and_xfrc_is_left_alone():
@@ -275,7 +416,7 @@ def test_load_aero_model_errors_are_one_line():
 
 
 def test_committed_model_files_match_their_generators():
-    assert model_path(aero=True).read_text() == aero_model_xml()
+    assert model_path(aero=True).read_text() == aero_model_xml(airspeed=native.FILE_AIRSPEED["aerobat_aero.xml"])
     assert model_path(scene=True, aero=True).read_text() == aero_scene_xml()
 
 
@@ -407,3 +548,16 @@ def test_sanitizer_run_uses_the_sanitizer_build():
     if not lib:
         pytest.skip("not a sanitizer run")
     assert native.status().library == lib and native.status().loaded
+
+
+@pytest.mark.parametrize("source, heading", [("strip_aero.c", "## `aerobat.strip_aero`"),
+                                             ("gait_constraint.c", "## `aerobat.gait_constraint`")])
+def test_the_docs_table_every_config_key_the_plugin_declares(source, heading):
+    """docs/PLUGINS.md's config table of each plugin lists exactly the keys its C source declares."""
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "aerobat_mj" / "native" / source).read_text()
+    block = text.split("kAttributes[] = {", 1)[1].split("};", 1)[0]
+    declared = re.findall(r'^\s*"(\w+)",', block, re.M)
+    section = (root / "docs" / "PLUGINS.md").read_text().split(heading, 1)[1].split("\n## ", 1)[0]
+    documented = re.findall(r"^\| `(\w+)` \|", section, re.M)
+    assert declared and documented == declared

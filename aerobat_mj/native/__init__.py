@@ -1,8 +1,11 @@
 """The native MuJoCo engine plugins of aerobat-mj, and the loader that registers them.
 
 One C file per plugin lives in this folder (``strip_aero.c``: ``aerobat.strip_aero``, the wing
-aerodynamics); ``build.py`` compiles them at install time into ``libaerobat_mj_plugins.so`` beside
-this file.  :func:`register` loads that library into MuJoCo.  It runs
+aerodynamics; ``gait_constraint.c``: ``aerobat.gait_constraint``, the exact constraint and the servo
+law), with ``config.h`` (their shared config readers) and ``layout.py`` (the one table of the gait
+plugin's state, from which the build generates the C header); ``build.py`` compiles them at install
+time into ``libaerobat_mj_plugins.so`` beside this file.  docs/PLUGINS.md documents both plugins.
+:func:`register` loads that library into MuJoCo.  It runs
 
 - when ``import mujoco`` runs, through the ``mujoco.plugins`` entry point, so that any script or
   tool that imports only ``mujoco`` (``python -m mujoco.viewer``, ``mujoco.rollout``, ...) can load
@@ -23,7 +26,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["PLUGIN_NAMES", "LIBRARY_PATH", "NativeStatus", "register", "status", "available",
+__all__ = ["PLUGIN_NAMES", "LIBRARY_PATH", "FILE_AIRSPEED", "NativeStatus", "register", "status", "available",
            "require", "notice_once", "NativeUnavailableError"]
 
 HERE = Path(__file__).resolve().parent
@@ -33,6 +36,15 @@ sanitizer build of ``scripts/sanitize.sh``); ``build_info.json`` sits beside it.
 PLUGIN_NAMES = ("aerobat.strip_aero", "aerobat.gait_constraint")
 """The MuJoCo plugins the library registers."""
 _BUILD_INFO = LIBRARY_PATH.parent / "build_info.json"
+
+FILE_AIRSPEED = {"aerobat_aero.xml": 15.0, "aerobat_flight.xml": 20.0}
+"""The ``airspeed`` config (m/s) of the committed standalone files' ``aerobat.strip_aero`` instance:
+the airspeed up to which a world's timestep and integrator must integrate the air stably, or the
+plugin refuses the world (docs/PLUGINS.md).  Each is above the largest airspeed measured in 10 s of
+its file at its own step: 10.6 m/s for ``aerobat_aero.xml`` under random ctrl (falling, feathering
+spinning), 17.2 m/s for ``aerobat_flight.xml`` flapping the paper's gait; each still admits the
+file's own options (implicitfast 0.2 ms: up to 19.3 m/s; RK4 0.2 ms: up to 26.8 m/s).  The files
+are ``model.aero_model_xml(airspeed=15)`` and ``model.flight_model_xml(airspeed=20)``."""
 
 
 class NativeUnavailableError(RuntimeError):

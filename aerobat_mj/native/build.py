@@ -10,6 +10,12 @@ The library links against the wheel's versioned ``libmujoco.so.<version>`` (MuJo
 carries the patch version, and Python loads libmujoco with RTLD_LOCAL, so the plugin must name
 that exact file).  Beside the library, ``build_info.json`` records the MuJoCo version it was
 built for; :mod:`aerobat_mj.native` refuses to load a library built for another version.
+
+Before compiling, the gait plugin's state header (``gait_state.h``) is generated from the layout
+table of ``layout.py`` (loaded by its path too) into the build's temporary folder, which is on the
+include path: the table is the only copy in the source tree, so the header can never go stale, and
+the library embeds the layout it was built with (``aerobat_gait_state_layout``, which the tests
+compare with the table).
 """
 
 from __future__ import annotations
@@ -54,6 +60,15 @@ def mujoco_dist() -> tuple[Path, Path, str]:
     return include, lib, version
 
 
+def _load_layout():
+    """``layout.py`` of this folder, loaded by its path (the build imports nothing of the package)."""
+    spec = importlib.util.spec_from_file_location("_aerobat_native_layout", HERE / "layout.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the class is created
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def build(out_dir: str | Path = HERE, *, sanitize: bool = False, cc: str | None = None,
           quiet: bool = False) -> Path:
     """Compile the plugins into ``out_dir/LIBRARY_NAME`` (written atomically); return its path.
@@ -81,12 +96,15 @@ def build(out_dir: str | Path = HERE, *, sanitize: bool = False, cc: str | None 
                   "-fno-sanitize-recover=undefined"]
     fd, tmp = tempfile.mkstemp(prefix=f".{LIBRARY_NAME}.", suffix=".tmp", dir=out_dir)
     os.close(fd)
-    cmd = [*compiler, *flags, f"-I{include}", *[str(HERE / s) for s in SOURCES], "-o", tmp,
-           f"-L{lib.parent}", f"-l:{lib.name}", "-lm"]
-    if not quiet:
-        print("+", " ".join(shlex.quote(c) for c in cmd), file=sys.stderr)
+    layout = _load_layout()
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        with tempfile.TemporaryDirectory(prefix="aerobat-native-include-") as generated:
+            (Path(generated) / layout.HEADER_NAME).write_text(layout.header_text())
+            cmd = [*compiler, *flags, f"-I{generated}", f"-I{include}", *[str(HERE / s) for s in SOURCES],
+                   "-o", tmp, f"-L{lib.parent}", f"-l:{lib.name}", "-lm"]
+            if not quiet:
+                print("+", " ".join(shlex.quote(c) for c in cmd), file=sys.stderr)
+            proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the native plugins failed:\n{proc.stderr.strip()}")
         os.replace(tmp, target)
@@ -94,7 +112,7 @@ def build(out_dir: str | Path = HERE, *, sanitize: bool = False, cc: str | None 
         if os.path.exists(tmp):
             os.unlink(tmp)
     info = {"mujoco": version, "libmujoco": lib.name, "sanitize": sanitize,
-            "compiler": compiler[0], "sources": list(SOURCES)}
+            "compiler": compiler[0], "sources": list(SOURCES), "gait_state_layout": layout.signature()}
     info_tmp = out_dir / f".{BUILD_INFO_NAME}.tmp"
     info_tmp.write_text(json.dumps(info, indent=2) + "\n")
     os.replace(info_tmp, out_dir / BUILD_INFO_NAME)

@@ -1,13 +1,17 @@
-// Config parsing shared by the aerobat-mj plugins: strict, and every failure names the plugin, the
-// key and the value through mju_warning (which MuJoCo turns into the load error), so that a bad
-// config is refused at load time with one clear line.  Header-only; each plugin includes it once.
+// Helpers shared by the aerobat-mj plugins: strict config readers and the integrator facts the
+// plugins' init checks use.  Every reader failure names the plugin, the instance, the key and the
+// value through mju_warning (which MuJoCo turns into the load error) and returns -1, init's failure
+// code, so a bad config is refused when the model compiles or an mjData is made, with one line.
+// Header-only (static functions); each plugin source includes it once.
 
 #ifndef AEROBAT_MJ_NATIVE_CONFIG_H_
 #define AEROBAT_MJ_NATIVE_CONFIG_H_
 
 #include <errno.h>
 #include <math.h>
+#include <stdio.h>
 #include <stdlib.h>
+#include <string.h>
 
 #include <mujoco/mujoco.h>
 
@@ -44,6 +48,83 @@ static int config_numbers(const char* s, mjtNum* out, int n) {
 static const char* config_value(const mjModel* m, int instance, const char* key) {
   const char* v = mj_getPluginConfig(m, instance, key);
   return (v == NULL || v[0] == '\0') ? NULL : v;
+}
+
+// what each number of a config value must satisfy
+typedef enum { CONFIG_FINITE = 0, CONFIG_NONNEGATIVE, CONFIG_POSITIVE } ConfigBound;
+
+static int config_within(mjtNum v, ConfigBound bound) {
+  return bound == CONFIG_POSITIVE ? v > 0 : (bound == CONFIG_NONNEGATIVE ? v >= 0 : 1);
+}
+
+// n numbers from key (dflt[0..n) when unset), each within bound; "expected" names the right form
+static int config_read_numbers(const mjModel* m, int instance, const char* plugin, const char* key,
+                               int n, const double* dflt, ConfigBound bound, const char* expected,
+                               mjtNum* out) {
+  const char* v = config_value(m, instance, key);
+  if (!v) {
+    for (int i = 0; i < n; i++) out[i] = dflt[i];
+    return 0;
+  }
+  int ok = config_numbers(v, out, n) == 0;
+  for (int i = 0; ok && i < n; i++) ok = config_within(out[i], bound);
+  return ok ? 0 : config_fail(plugin, instance, key, v, expected);
+}
+
+// one number from key (dflt when unset), within bound
+static int config_read_number(const mjModel* m, int instance, const char* plugin, const char* key,
+                              double dflt, ConfigBound bound, mjtNum* out) {
+  static const char* const expected[] = {"one finite number", "one finite number >= 0",
+                                         "one finite number > 0"};
+  return config_read_numbers(m, instance, plugin, key, 1, &dflt, bound, expected[bound], out);
+}
+
+// an integer in [lo, hi] from key (dflt when unset)
+static int config_read_int(const mjModel* m, int instance, const char* plugin, const char* key,
+                           int dflt, int lo, int hi, int* out) {
+  const char* v = config_value(m, instance, key);
+  if (!v) {
+    *out = dflt;
+    return 0;
+  }
+  char* end = NULL;
+  errno = 0;
+  long n = strtol(v, &end, 10);
+  if (end == v || errno == ERANGE || !config_blank(end) || n < lo || n > hi) {
+    char expected[64];
+    snprintf(expected, sizeof(expected), "an integer in [%d, %d]", lo, hi);
+    return config_fail(plugin, instance, key, v, expected);
+  }
+  *out = (int)n;
+  return 0;
+}
+
+// one of two words from key: *out = 0 for first (also when unset), 1 for second
+static int config_read_choice(const mjModel* m, int instance, const char* plugin, const char* key,
+                              const char* first, const char* second, int* out) {
+  const char* v = config_value(m, instance, key);
+  if (!v || strcmp(v, first) == 0) {
+    *out = 0;
+    return 0;
+  }
+  if (strcmp(v, second) == 0) {
+    *out = 1;
+    return 0;
+  }
+  char expected[128];
+  snprintf(expected, sizeof(expected), "\"%s\" or \"%s\"", first, second);
+  return config_fail(plugin, instance, key, v, expected);
+}
+
+// the name of an integrator, as MJCF writes it
+static const char* config_integrator_name(int integrator) {
+  switch (integrator) {
+    case mjINT_EULER: return "Euler";
+    case mjINT_RK4: return "RK4";
+    case mjINT_IMPLICIT: return "implicit";
+    case mjINT_IMPLICITFAST: return "implicitfast";
+    default: return "unknown";
+  }
 }
 
 #endif  // AEROBAT_MJ_NATIVE_CONFIG_H_

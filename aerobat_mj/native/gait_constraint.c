@@ -2,9 +2,9 @@
 // engine plugin with the actuator capability.
 //
 // The native mirror of aerobat_mj/constraint.py (ExactConstraint, ClosedLoopTarget) and
-// aerobat_mj/gait.py (FlappingGait, PerchingOffset): tests/test_gait_plugin.py holds the two to
-// round-off.  Units: SI (s, rad, rad/s, rad/s^2, N*m); the config takes angles in degrees, as the
-// paper's k1 and k2 do.
+// aerobat_mj/gait.py (FlappingGait, PerchingOffset, PhaseShiftedGait): tests/test_gait_plugin.py
+// holds the two to round-off.  Units: SI (s, rad, rad/s, rad/s^2, N*m); the config takes angles in
+// degrees, as the paper's k1 and k2 do.
 //
 // What it does.  The instance drives eight hinge actuators, declared in the paper's joint order
 // [plunge, mediolateral, elbow, feathering], left wing then right.  At every call (every integrator
@@ -14,44 +14,61 @@
 // as the actuators' forces, so that the hinges follow theta_ddot_c exactly.  tau is every other
 // generalized force: qfrc_passive (springs, dampers and passive plugins such as aerobat.strip_aero),
 // qfrc_applied and xfrc_applied; h is qfrc_bias.  Both are current when MuJoCo calls actuator plugins
-// (after the velocity stage, before qfrc_actuator is assembled).  The instance's actuators must be
-// the only actuators on the robot, and the robot must have no contacts, joint limits or equality
-// constraints: their forces are computed after actuation, so a lambda computed here could not account
-// for them.  Such a model is refused at load time with a message saying which.
+// (in mj_fwdActuation, after the velocity stage and mj_passive, before qfrc_actuator is assembled).
+// The only array it writes is actuator_force at its own actuators' entries (an actuator plugin's
+// output: MuJoCo has put gain * ctrl there, which it replaces, so these actuators ignore ctrl).  The
+// instance's actuators must be the only actuators on the robot, and the robot must have no contacts,
+// joint limits or equality constraints: their forces are computed after actuation, so a lambda
+// computed here could not account for them.  Such a model is refused at load time with a message
+// saying which.
 //
-// The commanded acceleration.  theta_r(t) is the flapping gait of eq. desired_trajectory,
-//     theta_j(t) = mean_j + A_j cos(2 pi f t + phi_j)    (phi_p = 0; right wing = left wing),
-// plus, when perching is on, the triangular offset of eq. offset_trajectory (+d on the left, and
-// -d ("paper" symmetry) or +d ("mirror") on the right, rising over [t0, t0+T), falling over
-// [t0+T, t0+2T)).  The target is either open loop, theta_ddot_c = theta_ddot_r, or the closed loop of
-// eq. optimization_2_constraints, theta_ddot_c = [theta_ddot_r] - kp (theta - theta_r)
+// The commanded acceleration.  theta_r(t) is the flapping gait of eq. desired_trajectory, shifted in
+// time by `shift` (aerobat_mj.gait.PhaseShiftedGait),
+//     theta_j(t) = mean_j + A_j cos(2 pi f (t + shift) + phi_j)   (phi_p = 0; right wing = left wing),
+// plus, when perching is on, the triangular offset of eq. offset_trajectory at the unshifted t (+d on
+// the left, and -d ("paper" symmetry) or +d ("mirror") on the right, rising over [t0, t0+T), falling
+// over [t0+T, t0+2T)).  The target is either open loop, theta_ddot_c = theta_ddot_r, or the closed
+// loop of eq. optimization_2_constraints, theta_ddot_c = [theta_ddot_r] - kp (theta - theta_r)
 // - kd (theta_dot - theta_dot_r), the bracket present with feedforward on.
 //
-// Per-simulation gaits.  All gait parameters live in the instance's plugin_state (layout below),
-// set from the config on every reset: one mujoco.batch.Batch can hold a whole population of gaits,
-// each member's state row carrying its own (aerobat_mj.constraint.gait_state writes it).
+// Per-simulation gaits.  All gait parameters live in the instance's plugin_state, laid out by the
+// table of aerobat_mj/native/layout.py (the generated header gait_state.h), and set on every reset
+// from the config that init read: one mujoco.batch.Batch or mujoco.rollout call can hold a whole
+// population of gaits, each member's state row carrying its own (aerobat_mj.constraint.gait_state
+// writes it).
 //
 // The servo law (law="servo").  The same instance can instead drive the hinges as the package's PD
 // mode does: eight position servos whose command is the gait with velocity and acceleration
 // feed-forward (servo_compute below; the gains are per-simulation state too, so perturbed members
 // carry their own).  It is an ordinary actuator: none of the exact law's structure checks apply.
+// It needs one integrator stage per step with the joint damping implicit (implicitfast, implicit,
+// or Euler with its implicit joint damping, which gives implicitfast's numbers bit for bit here);
+// init refuses RK4 (4 stages, damping explicit: the 320-Hz servos diverge within 3 steps at 0.1 ms)
+// and Euler with mjDSBL_EULERDAMP (diverges within 6 steps).
 //
-// The plugin keeps no global state: its configuration lives in plugin_data, one copy per mjData.
+// Threads and copies.  The plugin keeps no global state.  Its configuration, read and checked once
+// in init, and its work space live in plugin_data: one copy per mjData (mujoco.rollout and
+// mujoco.batch give each thread or member its own mjData), copied by memcpy when MuJoCo copies an
+// mjData.
 
-#include <errno.h>
 #include <math.h>
-#include <stdio.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include <mujoco/mujoco.h>
 
 #include "config.h"
+#include "gait_state.h"  // generated from aerobat_mj/native/layout.py: S_* offsets, NSTATE
 
 static const char kName[] = "aerobat.gait_constraint";
 
+// the layout this library was built with (tests compare it with layout.py's table)
+__attribute__((visibility("default"))) const char aerobat_gait_state_layout[] = AEROBAT_GAIT_STATE_LAYOUT;
+
 // ---------------------------------------------------------------------------------------------
-// Configuration attributes: the reset value of the state; each checked once, in init.
+// Configuration attributes: the reset value of the state and the law; each read and checked once,
+// in init.
 
 static const char* const kAttributes[] = {
   "k1",           // [mean_p mean_m mean_e mean_f A_p A_m A_e A_f phi_m phi_e phi_f], degrees;
@@ -66,6 +83,7 @@ static const char* const kAttributes[] = {
   "kp",           // closed-loop position gain, 1/s^2, >= 0; default 120
   "kd",           // closed-loop rate gain, 1/s, >= 0; default 120
   "feedforward",  // "true" (default) or "false": add theta_ddot_r in the closed loop
+  "shift",        // time shift of the flapping base, s, finite; default 0: theta_base(t + shift)
   "law",          // "exact" (default: the Lagrange multiplier) or "servo" (position servos, below)
   "servo_kp",     // servo law: eight position gains, N*m/rad, > 0 (paper order); required with it
   "servo_inertia",  // servo law: eight acceleration feed-forward inertias, kg*m^2, >= 0; default 0
@@ -73,31 +91,17 @@ static const char* const kAttributes[] = {
 #define NATTRIBUTE ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 #define NJOINT 8
 
-// plugin_state layout (NSTATE numbers per instance)
-enum {
-  S_K1 = 0,          // 11: k1 in radians
-  S_FREQ = 11,       // Hz
-  S_PERCH = 12,      // 0 or 1
-  S_T0 = 13,         // s
-  S_T = 14,          // s
-  S_D = 15,          // 4: offset amplitudes, rad
-  S_RIGHT = 19,      // sign of the offset on the right wing: -1 paper, +1 mirror
-  S_CLOSED = 20,     // 0 open loop, 1 closed loop
-  S_KP = 21,         // 1/s^2
-  S_KD = 22,         // 1/s
-  S_FF = 23,         // 0 or 1
-  S_SKP = 24,        // 8: servo law's position gains, N*m/rad
-  S_SI = 32,         // 8: servo law's feed-forward inertias, kg*m^2
-  NSTATE = 40
-};
-
 static const double kPaperK1[11] = {-75.3, -16.2, -50.7, -9.2, 45.0, 17.3, 27.2, 29.1,
                                     -91.0, -112.0, -92.5};
 static const double kPaperD[4] = {-55.7, 0.0, 0.0, -16.6};
 
 enum { LAW_EXACT = 0, LAW_SERVO = 1 };
 
+// One instance's configuration, model indices and work space: one block of nbytes (the struct, then
+// the work space and the index array its pointers address).
 typedef struct {
+  size_t nbytes;         // size of the whole block
+  mjtNum state0[NSTATE];  // the reset value of plugin_state, from the config
   int law;               // LAW_EXACT or LAW_SERVO
   int actuator[NJOINT];  // actuator ids, paper order
   int out[NJOINT];       // their actuator_force addresses
@@ -105,90 +109,53 @@ typedef struct {
   int qadr[NJOINT];      // hinge qpos addresses
   mjtNum gear[NJOINT];   // transmission gears (force = lambda / gear)
   int nother;            // dofs that are not the eight hinges (nv - 8)
-  int* other;            // their addresses (nother,)
-  mjtNum* scratch;       // (2 nv^2 + 3 nv,) work space of compute (plugin_data is per thread)
+  mjtNum* scratch;       // (2 nv^2 + 3 nv,) work space of compute: this mjData's own
+  int* other;            // (nv,) the addresses of the other dofs (nother used)
 } GaitConfig;
 
+static size_t scratch_size(int nv) { return (size_t)(2 * nv * nv + 3 * nv); }
+
+static void rebase(GaitConfig* cfg, int nv) {
+  char* p = (char*)cfg + sizeof(GaitConfig);
+  cfg->scratch = (mjtNum*)p;
+  cfg->other = (int*)(p + sizeof(mjtNum) * scratch_size(nv));
+}
+
 // ---------------------------------------------------------------------------------------------
-// Config parsing.
-
-
-static int read_vector(const mjModel* m, int instance, const char* key, int n, const double* dflt,
-                       mjtNum* out, const char* expected) {
-  const char* v = config_value(m, instance, key);
-  if (!v) {
-    for (int i = 0; i < n; i++) out[i] = dflt[i];
-    return 0;
-  }
-  return config_numbers(v, out, n) ? config_fail(kName, instance, key, v, expected) : 0;
-}
-
-static int read_scalar(const mjModel* m, int instance, const char* key, double dflt, int positive,
-                       mjtNum* out) {
-  const char* v = config_value(m, instance, key);
-  if (!v) {
-    *out = dflt;
-    return 0;
-  }
-  if (config_numbers(v, out, 1) || (positive > 0 && *out <= 0) || (positive == 0 && *out < 0)) {
-    return config_fail(kName, instance, key, v, positive > 0 ? "one finite number > 0" :
-                positive == 0 ? "one finite number >= 0" : "one finite number");
-  }
-  return 0;
-}
-
-static int read_choice(const mjModel* m, int instance, const char* key, const char* first,
-                       const char* second, int* out) {
-  const char* v = config_value(m, instance, key);
-  if (!v || strcmp(v, first) == 0) {
-    *out = 0;
-    return 0;
-  }
-  if (strcmp(v, second) == 0) {
-    *out = 1;
-    return 0;
-  }
-  char expected[128];
-  snprintf(expected, sizeof(expected), "\"%s\" or \"%s\"", first, second);
-  return config_fail(kName, instance, key, v, expected);
-}
+// Config reading.
 
 // the state's reset value from the config, and the law (LAW_EXACT or LAW_SERVO); 0 on success
 static int config_state(const mjModel* m, int instance, mjtNum* s, int* law_out) {
+  static const double kZero[NJOINT] = {0};
   const mjtNum deg = mjPI / 180.0;
   int perch, mirror, closed, noff, law;
-  if (read_vector(m, instance, "k1", 11, kPaperK1, s + S_K1, "eleven numbers (degrees)") ||
-      read_scalar(m, instance, "frequency", 10.0, 1, s + S_FREQ) ||
-      read_choice(m, instance, "perching", "off", "on", &perch) ||
-      read_scalar(m, instance, "t0", 1.0724, -1, s + S_T0) ||
-      read_scalar(m, instance, "T", 0.2, 1, s + S_T) ||
-      read_vector(m, instance, "d", 4, kPaperD, s + S_D, "four numbers (degrees)") ||
-      read_choice(m, instance, "symmetry", "paper", "mirror", &mirror) ||
-      read_choice(m, instance, "target", "open", "closed", &closed) ||
-      read_scalar(m, instance, "kp", 120.0, 0, s + S_KP) ||
-      read_scalar(m, instance, "kd", 120.0, 0, s + S_KD) ||
-      read_choice(m, instance, "feedforward", "true", "false", &noff) ||
-      read_choice(m, instance, "law", "exact", "servo", &law)) {
+  if (config_read_numbers(m, instance, kName, "k1", 11, kPaperK1, CONFIG_FINITE,
+                          "eleven numbers (degrees)", s + S_K1) ||
+      config_read_number(m, instance, kName, "frequency", 10.0, CONFIG_POSITIVE, s + S_FREQ) ||
+      config_read_choice(m, instance, kName, "perching", "off", "on", &perch) ||
+      config_read_number(m, instance, kName, "t0", 1.0724, CONFIG_FINITE, s + S_T0) ||
+      config_read_number(m, instance, kName, "T", 0.2, CONFIG_POSITIVE, s + S_T) ||
+      config_read_numbers(m, instance, kName, "d", 4, kPaperD, CONFIG_FINITE, "four numbers (degrees)",
+                          s + S_D) ||
+      config_read_choice(m, instance, kName, "symmetry", "paper", "mirror", &mirror) ||
+      config_read_choice(m, instance, kName, "target", "open", "closed", &closed) ||
+      config_read_number(m, instance, kName, "kp", 120.0, CONFIG_NONNEGATIVE, s + S_KP) ||
+      config_read_number(m, instance, kName, "kd", 120.0, CONFIG_NONNEGATIVE, s + S_KD) ||
+      config_read_choice(m, instance, kName, "feedforward", "true", "false", &noff) ||
+      config_read_number(m, instance, kName, "shift", 0.0, CONFIG_FINITE, s + S_SHIFT) ||
+      config_read_choice(m, instance, kName, "law", "exact", "servo", &law)) {
     return -1;
   }
-  static const double kZero[NJOINT] = {0};
   if (law == LAW_SERVO && !config_value(m, instance, "servo_kp")) {
     return config_fail(kName, instance, "servo_kp", "(unset)",
                        "eight position gains > 0, N*m/rad, with law=\"servo\"");
   }
-  if (read_vector(m, instance, "servo_kp", NJOINT, kZero, s + S_SKP, "eight numbers > 0 (N*m/rad)") ||
-      read_vector(m, instance, "servo_inertia", NJOINT, kZero, s + S_SI, "eight numbers >= 0 (kg*m^2)")) {
+  if (config_read_numbers(m, instance, kName, "servo_kp", NJOINT, kZero,
+                          law == LAW_SERVO ? CONFIG_POSITIVE : CONFIG_NONNEGATIVE,
+                          "eight numbers > 0 (N*m/rad)", s + S_SKP) ||
+      config_read_numbers(m, instance, kName, "servo_inertia", NJOINT, kZero, CONFIG_NONNEGATIVE,
+                          "eight numbers >= 0 (kg*m^2)", s + S_SI)) {
     return -1;
-  }
-  for (int k = 0; k < NJOINT; k++) {
-    if (law == LAW_SERVO && !(s[S_SKP + k] > 0)) {
-      return config_fail(kName, instance, "servo_kp", config_value(m, instance, "servo_kp"),
-                         "eight numbers > 0 (N*m/rad)");
-    }
-    if (!(s[S_SI + k] >= 0)) {
-      return config_fail(kName, instance, "servo_inertia", config_value(m, instance, "servo_inertia"),
-                         "eight numbers >= 0 (kg*m^2)");
-    }
   }
   for (int i = 0; i < 11; i++) s[S_K1 + i] *= deg;
   for (int i = 0; i < 4; i++) s[S_D + i] *= deg;
@@ -201,140 +168,130 @@ static int config_state(const mjModel* m, int instance, mjtNum* s, int* law_out)
 }
 
 // ---------------------------------------------------------------------------------------------
-// Structure checks: what the exact lambda needs of the model.
+// Structure checks: what the exact lambda (or the servo law) needs of the model.
 
 static int refuse(int instance, const char* why) {
   mju_warning("%s (instance %d): %s", kName, instance, why);
   return -1;
 }
 
-static void free_gait(GaitConfig* cfg) {
-  if (!cfg) return;
-  free(cfg->scratch);
-  free(cfg->other);
-  free(cfg);
-}
-
-static GaitConfig* make_config(const mjModel* m, int instance) {
-  mjtNum state[NSTATE];
-  int law;
-  if (config_state(m, instance, state, &law)) return NULL;
-
-  GaitConfig* cfg = calloc(1, sizeof(GaitConfig));
-  if (cfg) cfg->law = law;
-  const int nv1 = m->nv > 0 ? m->nv : 1;
-  if (cfg) cfg->scratch = malloc(sizeof(mjtNum) * (2 * nv1 * nv1 + 3 * nv1));
-  if (cfg) cfg->other = malloc(sizeof(int) * nv1);
-  if (!cfg || !cfg->scratch || !cfg->other) {
-    if (cfg) {
-      free(cfg->scratch);
-      free(cfg->other);
-    }
-    free(cfg);
-    refuse(instance, "out of memory");
-    return NULL;
-  }
+// the instance's eight actuators (paper order) into cfg; 0 on success
+static int find_actuators(const mjModel* m, int instance, GaitConfig* cfg) {
   int n = 0;
   for (int a = 0; a < m->nactuator; a++) {
     if (m->actuator_plugin[a] != instance) continue;
     if (n == NJOINT) {
-      refuse(instance, "drives more than 8 actuators; it needs exactly the 8 hinges in paper order");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "drives more than 8 actuators; it needs exactly the 8 hinges in paper order");
     }
     int j = m->actuator_trnid[2 * a];
     if (m->actuator_trntype[a] != mjTRN_JOINT || j < 0 || m->jnt_type[j] != mjJNT_HINGE ||
         m->actuator_outnum[a] != 1) {
-      refuse(instance, "each of its actuators must act on one hinge joint (joint transmission)");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "each of its actuators must act on one hinge joint (joint transmission)");
     }
     cfg->actuator[n] = a;
     cfg->out[n] = m->actuator_outadr[a];
     cfg->dof[n] = m->jnt_dofadr[j];
     cfg->qadr[n] = m->jnt_qposadr[j];
     cfg->gear[n] = m->actuator_gear[6 * m->actuator_outadr[a]];
-    if (cfg->gear[n] == 0) {
-      refuse(instance, "an actuator has gear 0");
-      free_gait(cfg);
-      return NULL;
-    }
+    if (cfg->gear[n] == 0) return refuse(instance, "an actuator has gear 0");
     n++;
   }
   if (n != NJOINT) {
-    refuse(instance, "needs exactly 8 actuators (the hinges in paper order: plunge, mediolateral, "
-                     "elbow, feathering, left then right)");
-    free_gait(cfg);
-    return NULL;
+    return refuse(instance, "needs exactly 8 actuators (the hinges in paper order: plunge, mediolateral, "
+                            "elbow, feathering, left then right)");
   }
+  cfg->nother = 0;
   for (int v = 0; v < m->nv; v++) {
     int hinge = 0;
     for (int k = 0; k < NJOINT; k++) hinge |= cfg->dof[k] == v;
     if (!hinge) cfg->other[cfg->nother++] = v;
   }
-  if (cfg->nother != m->nv - NJOINT) {
-    refuse(instance, "two of its actuators drive the same hinge");
-    free_gait(cfg);
-    return NULL;
-  }
-  // the servo law is an ordinary actuator: contacts, limits, equalities and other actuators are fine
-  if (cfg->law == LAW_SERVO) return cfg;
+  if (cfg->nother != m->nv - NJOINT) return refuse(instance, "two of its actuators drive the same hinge");
+  return 0;
+}
+
+// the exact law: nothing but the instance may act on the robot after actuation; 0 if so
+static int check_exact_structure(const mjModel* m, int instance, const GaitConfig* cfg) {
   // the robot: the tree holding the hinges
   int root = m->body_rootid[m->jnt_bodyid[m->actuator_trnid[2 * cfg->actuator[0]]]];
   if (m->neq > 0) {
-    refuse(instance, "the model has equality constraints, whose forces the exact lambda cannot "
-                     "include; remove them, or use the PD servos (constraint='pd')");
-    free_gait(cfg);
-    return NULL;
+    return refuse(instance, "the model has equality constraints, whose forces the exact lambda cannot "
+                            "include; remove them, or use the PD servos (constraint='pd')");
   }
   for (int j = 0; j < m->njnt; j++) {
     if (m->jnt_limited[j] && m->body_rootid[m->jnt_bodyid[j]] == root) {
-      refuse(instance, "a joint of the robot is limited; joint-limit forces would break the exact "
-                       "lambda: make the robot's joints unlimited (limited=\"false\")");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "a joint of the robot is limited; joint-limit forces would break the exact "
+                              "lambda: make the robot's joints unlimited (limited=\"false\")");
     }
   }
   for (int g = 0; g < m->ngeom; g++) {
     if (m->body_rootid[m->geom_bodyid[g]] == root && (m->geom_contype[g] || m->geom_conaffinity[g])) {
-      refuse(instance, "a geom of the robot can collide; contact forces would break the exact "
-                       "lambda: set contype=\"0\" conaffinity=\"0\" on the robot's geoms");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "a geom of the robot can collide; contact forces would break the exact "
+                              "lambda: set contype=\"0\" conaffinity=\"0\" on the robot's geoms");
     }
   }
   for (int p = 0; p < m->npair; p++) {
     int b1 = m->geom_bodyid[m->pair_geom1[p]], b2 = m->geom_bodyid[m->pair_geom2[p]];
     if (m->body_rootid[b1] == root || m->body_rootid[b2] == root) {
-      refuse(instance, "a contact pair involves the robot; contact forces would break the exact lambda");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "a contact pair involves the robot; contact forces would break the exact lambda");
     }
   }
   for (int a = 0; a < m->nactuator; a++) {
     if (m->actuator_plugin[a] == instance || m->actuator_trntype[a] != mjTRN_JOINT) continue;
     int j = m->actuator_trnid[2 * a];
     if (j >= 0 && m->body_rootid[m->jnt_bodyid[j]] == root) {
-      refuse(instance, "another actuator acts on the robot; the exact constraint must be the only "
-                       "one (remove the servos, as models/aerobat_flight.xml does)");
-      free_gait(cfg);
-      return NULL;
+      return refuse(instance, "another actuator acts on the robot; the exact constraint must be the only "
+                              "one (remove the servos, as models/aerobat_flight.xml does)");
     }
+  }
+  return 0;
+}
+
+// the servo law: one integrator stage per step with the joint damping implicit; 0 if so
+static int check_servo_integrator(const mjModel* m, int instance) {
+  int integrator = m->opt.integrator;
+  int euler_damping = integrator == mjINT_EULER && !(m->opt.disableflags & mjDSBL_EULERDAMP);
+  if (integrator == mjINT_IMPLICITFAST || integrator == mjINT_IMPLICIT || euler_damping) return 0;
+  mju_warning("%s (instance %d): the servo law (law=\"servo\") found integrator %s%s; it needs "
+              "implicitfast or implicit (one stage per step, the servos' damping implicit as joint "
+              "damping; Euler with its joint damping on is the same)", kName, instance,
+              config_integrator_name(integrator),
+              integrator == mjINT_EULER ? " with its implicit joint damping disabled (eulerdamp)" : "");
+  return -1;
+}
+
+static GaitConfig* make_config(const mjModel* m, int instance) {
+  const int nv = m->nv;
+  const size_t nbytes = sizeof(GaitConfig) + sizeof(mjtNum) * scratch_size(nv) + sizeof(int) * (nv + 1);
+  GaitConfig* cfg = calloc(1, nbytes);
+  if (!cfg) {
+    refuse(instance, "out of memory");
+    return NULL;
+  }
+  cfg->nbytes = nbytes;
+  rebase(cfg, nv);
+  if (config_state(m, instance, cfg->state0, &cfg->law) || find_actuators(m, instance, cfg) ||
+      (cfg->law == LAW_EXACT && check_exact_structure(m, instance, cfg)) ||
+      (cfg->law == LAW_SERVO && check_servo_integrator(m, instance))) {
+    free(cfg);
+    return NULL;
   }
   return cfg;
 }
 
 // ---------------------------------------------------------------------------------------------
-// theta_ddot_c (mirrors gait.FlappingGait, gait.PerchingOffset and constraint.ClosedLoopTarget).
+// theta_ddot_c (mirrors gait.FlappingGait, gait.PhaseShiftedGait, gait.PerchingOffset and
+// constraint.ClosedLoopTarget).
 
 static void reference(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT],
                       mjtNum thdd[NJOINT]) {
   const mjtNum w = 2.0 * mjPI * s[S_FREQ];
+  const mjtNum tb = t + s[S_SHIFT];  // the flapping base's time (shift 0: exactly t)
   for (int k = 0; k < NJOINT; k++) {
     int j = k % 4;
     mjtNum phase = j == 0 ? 0.0 : s[S_K1 + 8 + j - 1];
     mjtNum amp = s[S_K1 + 4 + j];
-    mjtNum arg = w * t + phase;
+    mjtNum arg = w * tb + phase;
     mjtNum c = cos(arg), sn = sin(arg);
     th[k] = amp * c + s[S_K1 + j];
     thd[k] = -(amp * w) * sn;
@@ -353,8 +310,7 @@ static void reference(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[N
   }
 }
 
-static void commanded(const mjModel* m, const mjData* d, const GaitConfig* cfg, const mjtNum* s,
-                      mjtNum thdd_c[NJOINT]) {
+static void commanded(const mjData* d, const GaitConfig* cfg, const mjtNum* s, mjtNum thdd_c[NJOINT]) {
   mjtNum th[NJOINT], thd[NJOINT], thdd[NJOINT];
   reference(s, d->time, th, thd, thdd);
   if (s[S_CLOSED] == 0) {
@@ -368,37 +324,7 @@ static void commanded(const mjModel* m, const mjData* d, const GaitConfig* cfg, 
 }
 
 // ---------------------------------------------------------------------------------------------
-// Plugin callbacks.
-
-static int gait_nstate(const mjModel* m, int instance) {
-  (void)m;
-  (void)instance;
-  return NSTATE;
-}
-
-static int gait_init(const mjModel* m, mjData* d, int instance) {
-  GaitConfig* cfg = make_config(m, instance);
-  if (!cfg) return -1;
-  d->plugin_data[instance] = (uintptr_t)cfg;
-  return 0;
-}
-
-static void gait_destroy(mjData* d, int instance) {
-  free_gait((GaitConfig*)d->plugin_data[instance]);
-  d->plugin_data[instance] = 0;
-}
-
-static void gait_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
-  (void)src;
-  free_gait((GaitConfig*)dest->plugin_data[instance]);
-  dest->plugin_data[instance] = (uintptr_t)make_config(m, instance);
-}
-
-static void gait_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
-  (void)plugin_data;
-  int law;
-  if (config_state(m, instance, plugin_state, &law)) mju_zero(plugin_state, NSTATE);
-}
+// The two laws.
 
 // The servo law: each hinge's actuator is a position servo on the gait,
 //     force = kp (u - theta),  u = theta_r + (kv/kp) theta_dot_r + (I/kp) theta_ddot_r,
@@ -417,15 +343,8 @@ static void servo_compute(const mjModel* m, mjData* d, const GaitConfig* cfg, co
   }
 }
 
-static void gait_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
-  if (!(capability_bit & mjPLUGIN_ACTUATOR)) return;
-  const GaitConfig* cfg = (const GaitConfig*)d->plugin_data[instance];
-  if (!cfg) return;
-  const mjtNum* s = d->plugin_state + m->plugin_stateadr[instance];
-  if (cfg->law == LAW_SERVO) {
-    servo_compute(m, d, cfg, s);
-    return;
-  }
+// The exact law: lambda from every other force, into the actuators' forces.
+static void exact_compute(const mjModel* m, mjData* d, const GaitConfig* cfg, const mjtNum* s) {
   const int nv = m->nv;
 
   // f = tau - h: passive (air included) + applied + J^T xfrc - bias
@@ -450,7 +369,7 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
   mjtNum* y = r + nv;                 // (no,) qacc_o
   mj_fullM(m, d, full);
   mjtNum a[NJOINT];
-  commanded(m, d, cfg, s, a);
+  commanded(d, cfg, s, a);
   const int no = cfg->nother;
   const int* o = cfg->other;
   for (int i = 0; i < no; i++) {
@@ -475,6 +394,73 @@ static void gait_compute(const mjModel* m, mjData* d, int instance, int capabili
     for (int i = 0; i < no; i++) lam += row[o[i]] * y[i];
     for (int l = 0; l < NJOINT; l++) lam += row[cfg->dof[l]] * a[l];
     d->actuator_force[cfg->out[k]] = lam / cfg->gear[k];
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Plugin callbacks.
+
+static int gait_nstate(const mjModel* m, int instance) {
+  (void)m;
+  (void)instance;
+  return NSTATE;
+}
+
+static int gait_init(const mjModel* m, mjData* d, int instance) {
+  GaitConfig* cfg = make_config(m, instance);
+  if (!cfg) return -1;
+  d->plugin_data[instance] = (uintptr_t)cfg;
+  return 0;
+}
+
+static void gait_destroy(mjData* d, int instance) {
+  free((GaitConfig*)d->plugin_data[instance]);
+  d->plugin_data[instance] = 0;
+}
+
+// MuJoCo calls copy after mj_copyData has given dest back its own plugin_data (made by its init):
+// make its configuration a copy of src's (the work space is not copied: compute overwrites it),
+// reusing dest's block when it has the same size.  Allocation failure is an error (mju_error),
+// never an instance left without its data.
+static void gait_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
+  const GaitConfig* from = (const GaitConfig*)src->plugin_data[instance];
+  GaitConfig* to = (GaitConfig*)dest->plugin_data[instance];
+  if (!from) mju_error("%s (instance %d): copying an mjData that has no plugin data", kName, instance);
+  if (to == from) return;
+  if (!to || to->nbytes != from->nbytes) {
+    free(to);
+    dest->plugin_data[instance] = 0;
+    to = malloc(from->nbytes);
+    if (!to) mju_error("%s (instance %d): out of memory copying the plugin data", kName, instance);
+  }
+  memcpy(to, from, sizeof(GaitConfig));
+  rebase(to, m->nv);
+  memcpy(to->other, from->other, sizeof(int) * m->nv);
+  dest->plugin_data[instance] = (uintptr_t)to;
+}
+
+// the state from the config stored by init (never re-parsed); reset must not fail, so a missing
+// plugin_data (which MuJoCo never passes after a successful init) zeroes the state with a warning
+static void gait_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
+  (void)m;
+  const GaitConfig* cfg = (const GaitConfig*)plugin_data;
+  if (!cfg) {
+    mju_warning("%s (instance %d): reset without plugin data; state set to 0", kName, instance);
+    mju_zero(plugin_state, NSTATE);
+    return;
+  }
+  mju_copy(plugin_state, cfg->state0, NSTATE);
+}
+
+static void gait_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
+  if (!(capability_bit & mjPLUGIN_ACTUATOR)) return;
+  const GaitConfig* cfg = (const GaitConfig*)d->plugin_data[instance];
+  if (!cfg) mju_error("%s (instance %d): compute without plugin data", kName, instance);
+  const mjtNum* s = d->plugin_state + m->plugin_stateadr[instance];
+  if (cfg->law == LAW_SERVO) {
+    servo_compute(m, d, cfg, s);
+  } else {
+    exact_compute(m, d, cfg, s);
   }
 }
 

@@ -17,22 +17,37 @@
 // plugin instance's state (plugin_state, 3 numbers, m/s, world frame), set to the `wind` config on
 // every reset, so each simulation of a mujoco.batch.Batch or mujoco.rollout may have its own.
 //
-// Forces.  At every call (every integrator stage: 4 per RK4 step) each wing's force and torque about
-// its root are added to qfrc_passive as the generalized force J^T [F; tau] (what mj_applyFT computes,
-// here from the dof motion axes cdof of the wing's chain, without forming J).  Nothing is overwritten
-// and xfrc_applied is left to the user.
+// Forces.  At every call (every integrator stage: 4 per RK4 step, 1 with Euler, implicit and
+// implicitfast) each wing's force and torque about its root are added to qfrc_passive as the
+// generalized force J^T [F; tau] (what mj_applyFT computes, here from the dof motion axes cdof of the
+// wing's chain, without forming J).  Nothing is overwritten and xfrc_applied is left to the user.
+// MuJoCo calls a passive plugin inside mj_passive, after the velocity stage (cvel, subtree_com, xmat
+// current); disabling both springs and dampers (mjDSBL_SPRING | mjDSBL_DAMPER) makes it skip passive
+// plugins, and with them the air.
 //
 // Sensor.  The instance is also a sensor plugin (<sensor><plugin instance="..."/></sensor>) whose
 // 6 * nwing values are each wing's [force (N), torque about its root (N*m)], world frame, in the
 // order of the wing bodies' ids, evaluated at the velocity stage: the wrenches of the state the
-// sensors describe, for recording.  Disabling both springs and dampers (mjDSBL_SPRING | mjDSBL_DAMPER) makes MuJoCo
-// skip passive plugins, and with them the air.
+// sensors describe, for recording.
 //
-// The plugin keeps no global state: its configuration lives in plugin_data, one copy per mjData.
+// The timestep check.  Every MuJoCo integrator applies a passive plugin's force explicitly (the
+// implicit ones see no derivative of it), and the air damps the plate's spin about its span axis
+// with c = k U, U the airspeed, k = (chord/4)^2 * rho/2 * chord*span * K, K the largest
+// dimensionless normal-force slope of the configured reading (6.92 quasi-steady, 2 C_D(90 deg)).
+// Explicit integration of that damping on the light spin (inertia I about the span axis: 2.11e-7
+// kg*m^2 for Table I's plate) is stable only while h c / I <= 2 (Euler, implicit, implicitfast) or
+// 2.785 (RK4, the real-axis limit of its stability region): a world with MuJoCo's default 2 ms step
+// diverges within seconds once the robot falls fast enough (docs/PLUGINS.md has the measurements).
+// So init refuses a model whose timestep and integrator cannot integrate the air stably up to the
+// `airspeed` config, naming what they need; aerobat_mj's own variants, whose steps the package sets
+// and validates itself, turn the check off (timestep_check="off").
+//
+// Threads and copies.  The plugin keeps no global state.  Its configuration, read and checked once
+// in init, lives in plugin_data: one copy per mjData (mujoco.rollout and mujoco.batch give each
+// thread or member its own mjData), copied by memcpy when MuJoCo copies an mjData.
 
-#include <errno.h>
 #include <math.h>
-#include <stdio.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -41,79 +56,80 @@
 #include "config.h"
 
 // ---------------------------------------------------------------------------------------------
-// Configuration attributes (MJCF <config key=... value=...>), each checked once, in init.
+// Configuration attributes (MJCF <config key=... value=...>), each read and checked once, in init.
 
 static const char* const kAttributes[] = {
-  "model",     // "quasi-steady" (default) or "paper": the two readings of the paper's equations
-  "n_strips",  // spanwise strips per wing, integer in [1, 4096]; default 16
-  "wind",      // initial air velocity, world frame, m/s: three numbers; default "-2 0 0" (paper)
-  "chord",     // plate chord w_c, m, > 0; default 0.15 (Table I)
-  "span",      // plate span w_r, m, > 0; default 0.15 (Table I)
-  "density",   // air density rho, kg/m^3, >= 0; default 1.0 (Table I)
+  "model",           // "quasi-steady" (default) or "paper": the two readings of the paper's equations
+  "n_strips",        // spanwise strips per wing, integer in [1, 4096]; default 16
+  "wind",            // initial air velocity (the reset value of plugin_state), world frame, m/s: three
+                     //   numbers; default "-2 0 0" (paper Section V)
+  "chord",           // plate chord w_c, m, > 0; default 0.15 (Table I)
+  "span",            // plate span w_r, m, > 0; default 0.15 (Table I)
+  "density",         // air density rho, kg/m^3, >= 0; default 1.0 (Table I)
+  "airspeed",        // the largest airspeed, m/s, > 0, that the timestep check requires the world's
+                     //   timestep and integrator to integrate stably; default 15
+  "timestep_check",  // "on" (default): refuse a timestep/integrator too coarse for `airspeed`;
+                     //   "off": the caller chooses and validates the step (aerobat_mj's own variants)
 };
 #define NATTRIBUTE ((int)(sizeof(kAttributes) / sizeof(kAttributes[0])))
 #define MAX_STRIPS 4096
-#define NSTATE 3  // plugin_state: the wind, m/s
+#define NSTATE 3   // plugin_state: the wind, m/s
 #define NPIECE 32  // quasi-steady fits: pieces of tau = tan(alpha/2) in [0, 1]
 #define NCHEB 8    // Chebyshev coefficients per piece (degree 7)
 
+// the stability limits of h * (damping / inertia) for an explicitly integrated damping
+static const mjtNum kLimitOneStage = 2.0;            // Euler, implicit, implicitfast: |1 - x| <= 1
+static const mjtNum kLimitRK4 = 2.785293563405282;  // RK4: |1 - x + x^2/2 - x^3/6 + x^4/24| <= 1
+
 static const char kName[] = "aerobat.strip_aero";
 
+// One instance's configuration and what init derives from it: one block of nbytes (the struct, then
+// the arrays its pointers address), so that a copy is one memcpy and a rebase of the pointers.
 typedef struct {
-  int paper;         // 1: the paper's literal reading, 0: quasi-steady
+  size_t nbytes;      // size of the whole block
+  // the config
+  int paper;          // 1: the paper's literal reading, 0: quasi-steady
   int n_strips;
-  mjtNum chord;      // m
-  mjtNum span;       // m
-  mjtNum density;    // kg/m^3
-  mjtNum c;          // chordwise lever of the force points, chord/4, m
-  mjtNum q;          // 1/2 rho * strip area, kg/m
+  mjtNum chord;       // m
+  mjtNum span;        // m
+  mjtNum density;     // kg/m^3
+  mjtNum wind[3];     // reset value of the wind, m/s
+  mjtNum airspeed;    // m/s
+  int check;          // timestep check on
+  // derived
+  mjtNum c;           // chordwise lever of the force points, chord/4, m
+  mjtNum q;           // 1/2 rho * strip area, kg/m
   mjtNum cl[NPIECE][NCHEB];  // Chebyshev coefficients of C_L(tau) on each piece (quasi-steady)
   mjtNum cd[NPIECE][NCHEB];  // the same for C_D(tau)
-  int nwing;         // bodies this instance is attached to
-  int* body;         // (nwing,) body ids
-  int* chain;        // (nwing * nv,) each wing's dofs, from the body up to its root (-1 terminated)
-  mjtNum* sign;      // (nwing,) +1 left, -1 right: e_n = -sign * y_W
-  mjtNum* r;         // (n_strips,) strip radii, m
+  mjtNum spin_inertia;  // smallest plate inertia about its span axis (through its root), kg*m^2
+  mjtNum spin_damping;  // largest air damping of that spin per unit airspeed, N*m*s/rad per m/s
+  int nwing;          // bodies this instance is attached to
+  int nsensor;        // sensors of this instance
+  // arrays in the block
+  mjtNum* sign;       // (nwing,) +1 left, -1 right: e_n = -sign * y_W
+  mjtNum* r;          // (n_strips,) strip radii, m
+  int* body;          // (nwing,) body ids
+  int* chain;         // (nwing * (nv + 1),) each wing's dofs, from the body up to its root (-1 ended)
+  int* sensor_adr;    // (nsensor,) sensordata addresses of this instance's sensors
 } AeroConfig;
 
-// ---------------------------------------------------------------------------------------------
-// Config parsing: every failure names the key and the value, through mju_warning, and fails init.
-
-
-static int read_positive(const mjModel* m, int instance, const char* key, mjtNum dflt,
-                         int allow_zero, mjtNum* out) {
-  const char* v = config_value(m, instance, key);
-  if (!v) {
-    *out = dflt;
-    return 0;
-  }
-  if (config_numbers(v, out, 1) || *out < 0 || (!allow_zero && *out == 0)) {
-    return config_fail(kName, instance, key, v, allow_zero ? "one finite number >= 0" : "one finite number > 0");
-  }
-  return 0;
+// point the arrays into the block that follows the struct (mjtNum arrays first, for alignment)
+static void rebase(AeroConfig* cfg, int nv) {
+  char* p = (char*)cfg + sizeof(AeroConfig);
+  cfg->sign = (mjtNum*)p;
+  p += sizeof(mjtNum) * cfg->nwing;
+  cfg->r = (mjtNum*)p;
+  p += sizeof(mjtNum) * cfg->n_strips;
+  cfg->body = (int*)p;
+  p += sizeof(int) * cfg->nwing;
+  cfg->chain = (int*)p;
+  p += sizeof(int) * cfg->nwing * (nv + 1);
+  cfg->sensor_adr = (int*)p;
 }
 
-static int read_wind(const mjModel* m, int instance, mjtNum wind[3]) {
-  const char* v = config_value(m, instance, "wind");
-  if (!v) {
-    wind[0] = -2;
-    wind[1] = 0;
-    wind[2] = 0;
-    return 0;
-  }
-  if (config_numbers(v, wind, 3)) {
-    return config_fail(kName, instance, "wind", v, "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"");
-  }
-  return 0;
-}
-
-static void free_config(AeroConfig* cfg) {
-  if (!cfg) return;
-  free(cfg->body);
-  free(cfg->sign);
-  free(cfg->r);
-  free(cfg->chain);
-  free(cfg);
+static size_t block_size(int nwing, int n_strips, int nsensor, int nv) {
+  return sizeof(AeroConfig) + sizeof(mjtNum) * (nwing + n_strips) +
+         sizeof(int) * (nwing + nwing * (nv + 1) + nsensor);
 }
 
 // the side of body b: the sign of its y coordinate in its root body's frame, hinges at qpos0
@@ -130,6 +146,15 @@ static int body_side(const mjModel* m, int b, mjtNum* sign) {
   return 0;
 }
 
+// body b's inertia about its span axis e_r = z_W through its origin, kg*m^2
+static mjtNum span_axis_inertia(const mjModel* m, int b) {
+  mjtNum R[9];
+  mju_quat2Mat(R, m->body_iquat + 4 * b);  // columns: principal axes in the body frame
+  const mjtNum* I = m->body_inertia + 3 * b;
+  const mjtNum* c = m->body_ipos + 3 * b;
+  return R[6] * R[6] * I[0] + R[7] * R[7] * I[1] + R[8] * R[8] * I[2] +
+         m->body_mass[b] * (c[0] * c[0] + c[1] * c[1]);
+}
 
 // ---------------------------------------------------------------------------------------------
 // The lift and drag fits (eq. drag_lift_coefficients), alpha in degrees:
@@ -205,110 +230,60 @@ static int check_fits(const AeroConfig* cfg) {
   return 0;
 }
 
-static AeroConfig* make_config(const mjModel* m, int instance) {
-  AeroConfig* cfg = calloc(1, sizeof(AeroConfig));
-  if (!cfg) {
-    mju_warning("%s: out of memory", kName);
-    return NULL;
-  }
-
-  const char* v = config_value(m, instance, "model");
-  if (!v || strcmp(v, "quasi-steady") == 0) {
-    cfg->paper = 0;
-  } else if (strcmp(v, "paper") == 0) {
-    cfg->paper = 1;
-  } else {
-    config_fail(kName, instance, "model", v, "\"quasi-steady\" or \"paper\"");
-    free_config(cfg);
-    return NULL;
-  }
-
-  v = config_value(m, instance, "n_strips");
-  cfg->n_strips = 16;
-  if (v) {
-    char* end = NULL;
-    errno = 0;
-    long n = strtol(v, &end, 10);
-    if (end == v || errno == ERANGE || !config_blank(end) || n < 1 || n > MAX_STRIPS) {
-      config_fail(kName, instance, "n_strips", v, "an integer in [1, 4096]");
-      free_config(cfg);
-      return NULL;
-    }
-    cfg->n_strips = (int)n;
-  }
-
-  mjtNum wind[3];
-  if (read_positive(m, instance, "chord", 0.15, 0, &cfg->chord) ||
-      read_positive(m, instance, "span", 0.15, 0, &cfg->span) ||
-      read_positive(m, instance, "density", 1.0, 1, &cfg->density) ||
-      read_wind(m, instance, wind)) {
-    free_config(cfg);
-    return NULL;
-  }
-
-  // the wings: every body carrying this instance
-  for (int b = 0; b < m->nbody; b++) {
-    if (m->body_plugin[b] == instance) cfg->nwing++;
-  }
-  if (cfg->nwing == 0) {
-    mju_warning("%s (instance %d): attached to no body; put <plugin instance=\"...\"/> inside each "
-                "wing's <body>", kName, instance);
-    free_config(cfg);
-    return NULL;
-  }
-  cfg->body = malloc(sizeof(int) * cfg->nwing);
-  cfg->sign = malloc(sizeof(mjtNum) * cfg->nwing);
-  cfg->r = malloc(sizeof(mjtNum) * cfg->n_strips);
-  cfg->chain = malloc(sizeof(int) * cfg->nwing * (m->nv + 1));
-  if (!cfg->body || !cfg->sign || !cfg->r || !cfg->chain) {
-    mju_warning("%s: out of memory", kName);
-    free_config(cfg);
-    return NULL;
-  }
-  int k = 0;
-  for (int b = 0; b < m->nbody; b++) {
-    if (m->body_plugin[b] != instance) continue;
-    if (body_side(m, b, cfg->sign + k)) {
-      const char* name = mj_id2name(m, mjOBJ_BODY, b);
-      mju_warning("%s (instance %d): cannot tell the side of body '%s': a wing must sit off its "
-                  "root body's x-z plane (+y: left, -y: right)", kName, instance, name ? name : "?");
-      free_config(cfg);
-      return NULL;
-    }
-    // the dofs that move this body: its own and its ancestors', nearest first
-    int* ch = cfg->chain + k * (m->nv + 1);
-    int n = 0;
-    for (int bb = b; bb > 0 && n == 0; bb = m->body_parentid[bb]) {
-      if (m->body_dofnum[bb] > 0) {
-        for (int j = m->body_dofadr[bb] + m->body_dofnum[bb] - 1; j >= 0; j = m->dof_parentid[j]) {
-          ch[n++] = j;
-        }
-      }
-    }
-    ch[n] = -1;
-    cfg->body[k++] = b;
-  }
-
-  for (int j = 0; j < cfg->n_strips; j++) {
-    cfg->r[j] = (j + 0.5) / cfg->n_strips * cfg->span;
-  }
-  cfg->c = 0.25 * cfg->chord;
-  cfg->q = 0.5 * cfg->density * (cfg->chord * cfg->span) / cfg->n_strips;
-  fit_pieces(cfg);
-  if (check_fits(cfg)) {
-    mju_warning("%s: internal error: the lift/drag interpolants miss the fits", kName);
-    free_config(cfg);
-    return NULL;
-  }
-  return cfg;
-}
-
 // ---------------------------------------------------------------------------------------------
-// The strip integral of one wing (mirrors aero._wrench_kernel term by term).
+// One strip's force (mirrors aero._wrench_kernel term by term).
 
 static mjtNum sgn(mjtNum x) { return (x > 0) - (x < 0); }
 
-// force (world, N) and torque about the wing origin (world, N*m)
+// The force on a strip with airfoil velocity components a (along e_c) and b (along e_n), m/s, and
+// q = 1/2 rho * area, kg/m: fa along e_c, fb along e_n, N.  vv is |v_w|^2 with the spanwise part
+// (the paper reading's magnitude).  Returns 0 (no force) for a strip at rest in the chord plane.
+static inline int strip_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv,
+                              mjtNum* fa, mjtNum* fb) {
+  if (cfg->paper) {
+    // eq. aerodynamic_formulation_2 literally: signed alpha, full |v_w|^2
+    mjtNum al = atan2(b, a) * kDeg;
+    mjtNum cl = lift_fit(al), cd = drag_fit(al);
+    *fa = -q * vv * cd * sgn(a);
+    *fb = q * vv * cl;
+    return 1;
+  }
+  // blade element: chord-normal plane only, alpha = atan2(|b|, |a|) in [0, 90] degrees,
+  // drag D along -v_w, lift L perpendicular to it and opposing the plate's normal motion:
+  // with u = v_w / |v_w|, f_a = L sab u_b - D u_a and f_b = -L sab u_a - D u_b, where
+  // L, D = q |v_w|^2 C_L, C_D (the reference's form; here |v_w|^2 / |v_w| is folded in)
+  mjtNum ab = a * a + b * b;
+  if (ab <= 0) return 0;
+  mjtNum sp = sqrt(ab);
+  mjtNum cl, cd;
+  fits_at(cfg, fabs(b) / (sp + fabs(a)), &cl, &cd);
+  mjtNum sab = sgn(b) * (a >= 0 ? 1.0 : -1.0);
+  mjtNum qs = q * sp;
+  *fa = qs * (sab * cl * b - cd * a);
+  *fb = -qs * (sab * cl * a + cd * b);
+  return 1;
+}
+
+// The largest normal-force slope K = -d fb / d b / (q U) over the angle of attack, at airspeed
+// U = 1 in the chord plane (dimensionless; central differences every 0.1 degree, +-90 included; the
+// grid skips b = 0, alpha = 0 and 180 degrees, where the quasi-steady lift flips its sign with b).
+static mjtNum normal_slope_max(const AeroConfig* cfg) {
+  const int n = 3600;
+  const mjtNum e = 1e-6;
+  mjtNum best = 0;
+  for (int i = 1; i < n; i++) {
+    if (2 * i == n) continue;
+    mjtNum alpha = (-180.0 + i * (360.0 / n)) * kRad;
+    mjtNum a = cos(alpha), b = sin(alpha), fa, fp, fm;
+    strip_force(cfg, 1.0, a, b + e, a * a + (b + e) * (b + e), &fa, &fp);
+    strip_force(cfg, 1.0, a, b - e, a * a + (b - e) * (b - e), &fa, &fm);
+    mjtNum k = -(fp - fm) / (2 * e);
+    if (k > best) best = k;
+  }
+  return best;
+}
+
+// force (world, N) and torque about the wing origin (world, N*m) of one wing
 static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[3],
                         const mjtNum w[3], mjtNum s, const mjtNum wind[3],
                         mjtNum force[3], mjtNum torque[3]) {
@@ -334,28 +309,8 @@ static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[
     mjtNum a = Aa + rj * Ba;  // airfoil velocity along e_c
     mjtNum b = Ab + rj * Bb;  // airfoil velocity along e_n
     mjtNum fa, fb;
-    if (cfg->paper) {
-      // eq. aerodynamic_formulation_2 literally: signed alpha, full |v_w|^2
-      mjtNum vv = AA + 2.0 * rj * AB + rj * rj * BB;
-      mjtNum al = atan2(b, a) * kDeg;
-      mjtNum cl = lift_fit(al), cd = drag_fit(al);
-      fa = -q * vv * cd * sgn(a);
-      fb = q * vv * cl;
-    } else {
-      // blade element: chord-normal plane only, alpha = atan2(|b|, |a|) in [0, 90] degrees,
-      // drag D along -v_w, lift L perpendicular to it and opposing the plate's normal motion:
-      // with u = v_w / |v_w|, f_a = L sab u_b - D u_a and f_b = -L sab u_a - D u_b, where
-      // L, D = q |v_w|^2 C_L, C_D (the reference's form; here |v_w|^2 / |v_w| is folded in)
-      mjtNum vv = a * a + b * b;
-      if (vv <= 0) continue;
-      mjtNum sp = sqrt(vv);
-      mjtNum cl, cd;
-      fits_at(cfg, fabs(b) / (sp + fabs(a)), &cl, &cd);
-      mjtNum sab = sgn(b) * (a >= 0 ? 1.0 : -1.0);
-      mjtNum qs = q * sp;
-      fa = qs * (sab * cl * b - cd * a);
-      fb = -qs * (sab * cl * a + cd * b);
-    }
+    mjtNum vv = cfg->paper ? AA + 2.0 * rj * AB + rj * rj * BB : 0;
+    if (!strip_force(cfg, q, a, b, vv, &fa, &fb)) continue;
     Fa += fa;
     Fb += fb;
     Ma += fa * rj;
@@ -366,6 +321,126 @@ static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[
     force[i] = Fa * ec[i] + Fb * en[i];
     torque[i] = -s * c * Fb * er[i] + Ma * ey[i] + s * Mb * ec[i];
   }
+}
+
+// ---------------------------------------------------------------------------------------------
+// init: the config, the wings, the sensors and the timestep check, into one block.
+
+// the config keys into cfg (the struct on the stack; init copies it into the block); 0 on success
+static int read_config(const mjModel* m, int instance, AeroConfig* cfg) {
+  static const double kWind[3] = {-2.0, 0.0, 0.0};
+  int nocheck;
+  if (config_read_choice(m, instance, kName, "model", "quasi-steady", "paper", &cfg->paper) ||
+      config_read_int(m, instance, kName, "n_strips", 16, 1, MAX_STRIPS, &cfg->n_strips) ||
+      config_read_numbers(m, instance, kName, "wind", 3, kWind, CONFIG_FINITE,
+                          "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"", cfg->wind) ||
+      config_read_number(m, instance, kName, "chord", 0.15, CONFIG_POSITIVE, &cfg->chord) ||
+      config_read_number(m, instance, kName, "span", 0.15, CONFIG_POSITIVE, &cfg->span) ||
+      config_read_number(m, instance, kName, "density", 1.0, CONFIG_NONNEGATIVE, &cfg->density) ||
+      config_read_number(m, instance, kName, "airspeed", 15.0, CONFIG_POSITIVE, &cfg->airspeed) ||
+      config_read_choice(m, instance, kName, "timestep_check", "on", "off", &nocheck)) {
+    return -1;
+  }
+  cfg->check = !nocheck;
+  return 0;
+}
+
+// x rounded down to 3 significant digits (a bound that stays a bound once printed with %.3g)
+static mjtNum floor3(mjtNum x) {
+  if (!(x > 0) || !isfinite(x)) return x;
+  mjtNum unit = pow(10.0, floor(log10(x)) - 2);
+  return floor(x / unit) * unit;
+}
+
+// refuse a timestep and integrator that cannot integrate the air stably up to cfg->airspeed
+static int check_timestep(const mjModel* m, int instance, const AeroConfig* cfg) {
+  if (!cfg->check || cfg->spin_damping <= 0) return 0;
+  const mjtNum h = m->opt.timestep;
+  const int integrator = m->opt.integrator;
+  const mjtNum limit = integrator == mjINT_RK4 ? kLimitRK4 : kLimitOneStage;
+  const mjtNum rate = cfg->spin_damping * cfg->airspeed / cfg->spin_inertia;  // 1/s at `airspeed`
+  if (h * rate <= limit) return 0;
+  mju_warning("%s (instance %d): the world's timestep %g s with integrator %s integrates the air on "
+              "the wings stably only up to %.3g m/s airspeed, below config airspeed %g m/s: the air "
+              "needs timestep <= %.3g s with Euler, implicit or implicitfast, or <= %.3g s with RK4 "
+              "(docs/PLUGINS.md)", kName, instance, h, config_integrator_name(integrator),
+              floor3(limit * cfg->spin_inertia / (cfg->spin_damping * h)), cfg->airspeed,
+              floor3(kLimitOneStage / rate), floor3(kLimitRK4 / rate));
+  return -1;
+}
+
+static AeroConfig* make_config(const mjModel* m, int instance) {
+  AeroConfig head;
+  memset(&head, 0, sizeof(head));
+  if (read_config(m, instance, &head)) return NULL;
+  for (int b = 0; b < m->nbody; b++) head.nwing += m->body_plugin[b] == instance;
+  for (int i = 0; i < m->nsensor; i++) {
+    head.nsensor += m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == instance;
+  }
+  if (head.nwing == 0) {
+    mju_warning("%s (instance %d): attached to no body; put <plugin instance=\"...\"/> inside each "
+                "wing's <body>", kName, instance);
+    return NULL;
+  }
+  head.nbytes = block_size(head.nwing, head.n_strips, head.nsensor, m->nv);
+  AeroConfig* cfg = malloc(head.nbytes);
+  if (!cfg) {
+    mju_warning("%s (instance %d): out of memory", kName, instance);
+    return NULL;
+  }
+  memcpy(cfg, &head, sizeof(head));
+  rebase(cfg, m->nv);
+
+  int k = 0;
+  cfg->spin_inertia = INFINITY;
+  for (int b = 0; b < m->nbody; b++) {
+    if (m->body_plugin[b] != instance) continue;
+    if (body_side(m, b, cfg->sign + k)) {
+      const char* name = mj_id2name(m, mjOBJ_BODY, b);
+      mju_warning("%s (instance %d): cannot tell the side of body '%s': a wing must sit off its "
+                  "root body's x-z plane (+y: left, -y: right)", kName, instance, name ? name : "?");
+      free(cfg);
+      return NULL;
+    }
+    // the dofs that move this body: its own and its ancestors', nearest first
+    int* ch = cfg->chain + k * (m->nv + 1);
+    int n = 0;
+    for (int bb = b; bb > 0 && n == 0; bb = m->body_parentid[bb]) {
+      if (m->body_dofnum[bb] > 0) {
+        for (int j = m->body_dofadr[bb] + m->body_dofnum[bb] - 1; j >= 0; j = m->dof_parentid[j]) {
+          ch[n++] = j;
+        }
+      }
+    }
+    ch[n] = -1;
+    cfg->body[k++] = b;
+    mjtNum inertia = span_axis_inertia(m, b);
+    if (inertia < cfg->spin_inertia) cfg->spin_inertia = inertia;
+  }
+  for (int i = 0, j = 0; i < m->nsensor; i++) {
+    if (m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == instance) {
+      cfg->sensor_adr[j++] = m->sensor_adr[i];
+    }
+  }
+
+  for (int j = 0; j < cfg->n_strips; j++) {
+    cfg->r[j] = (j + 0.5) / cfg->n_strips * cfg->span;
+  }
+  cfg->c = 0.25 * cfg->chord;
+  cfg->q = 0.5 * cfg->density * (cfg->chord * cfg->span) / cfg->n_strips;
+  fit_pieces(cfg);
+  if (check_fits(cfg)) {
+    mju_warning("%s: internal error: the lift/drag interpolants miss the fits", kName);
+    free(cfg);
+    return NULL;
+  }
+  // the spin's damping per unit airspeed: every strip's force point sits chord/4 off the span axis
+  cfg->spin_damping = cfg->c * cfg->c * (cfg->q * cfg->n_strips) * normal_slope_max(cfg);
+  if (check_timestep(m, instance, cfg)) {
+    free(cfg);
+    return NULL;
+  }
+  return cfg;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -392,34 +467,49 @@ static int aero_init(const mjModel* m, mjData* d, int instance) {
 }
 
 static void aero_destroy(mjData* d, int instance) {
-  free_config((AeroConfig*)d->plugin_data[instance]);
+  free((AeroConfig*)d->plugin_data[instance]);
   d->plugin_data[instance] = 0;
 }
 
+// MuJoCo calls copy after mj_copyData has given dest back its own plugin_data (made by its init):
+// make it a copy of src's, reusing dest's block when it has the same size.  Allocation failure is
+// an error (mju_error), never an instance left without its data.
 static void aero_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
-  (void)src;
-  // the configuration depends on the model only: rebuild it for the copy
-  free_config((AeroConfig*)dest->plugin_data[instance]);
-  dest->plugin_data[instance] = (uintptr_t)make_config(m, instance);
+  const AeroConfig* from = (const AeroConfig*)src->plugin_data[instance];
+  AeroConfig* to = (AeroConfig*)dest->plugin_data[instance];
+  if (!from) mju_error("%s (instance %d): copying an mjData that has no plugin data", kName, instance);
+  if (to == from) return;
+  if (!to || to->nbytes != from->nbytes) {
+    free(to);
+    dest->plugin_data[instance] = 0;
+    to = malloc(from->nbytes);
+    if (!to) mju_error("%s (instance %d): out of memory copying the plugin data", kName, instance);
+  }
+  memcpy(to, from, from->nbytes);
+  rebase(to, m->nv);
+  dest->plugin_data[instance] = (uintptr_t)to;
 }
 
+// the wind from the config stored by init (never re-parsed); reset must not fail, so a missing
+// plugin_data (which MuJoCo never passes after a successful init) zeroes the wind with a warning
 static void aero_reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
-  (void)plugin_data;
-  // the wind from the config (checked in init, so a parse failure cannot happen here)
-  if (read_wind(m, instance, plugin_state)) mju_zero3(plugin_state);
+  (void)m;
+  const AeroConfig* cfg = (const AeroConfig*)plugin_data;
+  if (!cfg) {
+    mju_warning("%s (instance %d): reset without plugin data; wind set to 0", kName, instance);
+    mju_zero3(plugin_state);
+    return;
+  }
+  mju_copy3(plugin_state, cfg->wind);
 }
 
 static void aero_compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
   const AeroConfig* cfg = (const AeroConfig*)d->plugin_data[instance];
-  if (!cfg) return;
+  if (!cfg) mju_error("%s (instance %d): compute without plugin data", kName, instance);
   mjtNum* sensor = NULL;
   if (capability_bit & mjPLUGIN_SENSOR) {
-    for (int i = 0; i < m->nsensor && !sensor; i++) {
-      if (m->sensor_type[i] == mjSENS_PLUGIN && m->sensor_plugin[i] == instance) {
-        sensor = d->sensordata + m->sensor_adr[i];
-      }
-    }
-    if (!sensor) return;
+    if (cfg->nsensor == 0) return;
+    sensor = d->sensordata + cfg->sensor_adr[0];
   } else if (!(capability_bit & mjPLUGIN_PASSIVE)) {
     return;
   }
@@ -449,6 +539,10 @@ static void aero_compute(const mjModel* m, mjData* d, int instance, int capabili
         d->qfrc_passive[*j] += mju_dot3(cd, tc) + mju_dot3(cd + 3, force);
       }
     }
+  }
+  // every further sensor of this instance holds the same wrenches
+  for (int i = 1; sensor && i < cfg->nsensor; i++) {
+    mju_copy(d->sensordata + cfg->sensor_adr[i], sensor, 6 * cfg->nwing);
   }
 }
 
