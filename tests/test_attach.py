@@ -9,9 +9,9 @@ c = k·U, U the airspeed, k = (chord/4)²·ρ/2·chord·span·K, K the largest n
 strip model (quasi-steady: 2·C_D(90°) = 6.92).  Explicit integration of that damping on the plate's
 light spin (I = 2.11e-7 kg·m², Table I) is stable only while h·k·U/I ≤ 2 (Euler, implicit,
 implicitfast: |1 − x| ≤ 1) or ≤ 2.785 (RK4: the real-axis end of its stability region).  Measured:
-the 2-ms Euler world first loses a mode with eigenvalue −1.05 of the velocity update, the feathering
-spin, at 0.51 s, when the falling robot's airspeed passes the 1.9 m/s the rule gives for 2 ms; it
-then blows up in ten steps.  aerobat_aero.xml asks for 15 m/s and aerobat_flight.xml for 20 m/s
+in the 2-ms Euler world the velocity update first has an eigenvalue below −1 (−1.05, a feathering
+hinge's mode) at 0.506 s, when the falling robot's airspeed (≈ 5 m/s) is well past the 1.9 m/s the
+rule admits at 2 ms; the state is NaN nine steps later.  aerobat_aero.xml asks for 15 m/s and aerobat_flight.xml for 20 m/s
 (``native.FILE_AIRSPEED``), so the default world is refused.
 """
 
@@ -39,6 +39,12 @@ REFUSAL = re.compile(r"aerobat\.strip_aero \(instance \d+\): the world's timeste
                      r"implicitfast, or <= (\S+) s with RK4 \(docs/PLUGINS\.md\)$")
 RK4_LIMIT = 2.785293563405282
 """The largest x with |1 − x + x²/2 − x³/6 + x⁴/24| ≤ 1: RK4's stability limit on the negative real axis."""
+
+
+@pytest.fixture(autouse=True)
+def _mujoco_log_in_tmp(tmp_path, monkeypatch):
+    """MuJoCo logs its warnings (attach conflicts, refusals, blow-ups) to ./MUJOCO_LOG.TXT."""
+    monkeypatch.chdir(tmp_path)
 
 
 def _world(robot_xml: str, *, timestep: float | None = None, integrator: str | None = None) -> mujoco.MjSpec:
@@ -147,11 +153,10 @@ def test_the_spin_damping_is_twice_the_drag_at_ninety_degrees():
     assert inertia == 2.11e-7
 
 
-def test_the_refusal_is_made_where_mujoco_runs_init(capfd, tmp_path, monkeypatch):
+def test_the_refusal_is_made_where_mujoco_runs_init(capfd):
     """A file compiled at its own options is admitted; the same model with MuJoCo's default options
     set afterwards is refused when the MjData is made (MuJoCo raises its generic error; the plugin's
     line goes to the warning output)."""
-    monkeypatch.chdir(tmp_path)  # MuJoCo logs warnings to ./MUJOCO_LOG.TXT
     m = mujoco.MjModel.from_xml_path(str(model_path(aero=True)))
     mujoco.MjData(m)
     m.opt.timestep, m.opt.integrator = 0.002, INTEGRATORS["Euler"]
@@ -179,10 +184,9 @@ def test_at_the_largest_step_the_rule_admits_the_attached_robots_are_stable(name
 
 
 @pytest.mark.parametrize("xml", [aero_model_xml, flight_model_xml], ids=["aero", "flight"])
-def test_without_the_check_the_default_world_blows_up(xml, tmp_path, monkeypatch):
+def test_without_the_check_the_default_world_blows_up(xml):
     """What the refusal prevents: aerobat_mj's own variants (timestep_check="off") attached into the
     default world diverge within a second (measured: aero 0.52 s, flight 0.45 s)."""
-    monkeypatch.chdir(tmp_path)
     m = _world(xml()).compile()
     _, warned = _run(m, 2.0)
     assert "mjWARN_BADQACC" in warned
