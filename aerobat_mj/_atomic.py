@@ -1,23 +1,32 @@
-"""Atomic file output shared by :mod:`aerobat_mj.render` and :mod:`aerobat_mj.plots`.
+"""Atomic file output shared by every writer of the package (trajectories, videos, figures, results).
 
 A file is written under a temporary name in its destination directory and
 renamed over the destination only once complete (``os.replace``), so a reader
 never sees a half-written file and a failure leaves nothing behind.
+
+Output paths are checked before any expensive work (:func:`check_output_path`,
+:func:`check_writable`, :func:`check_writable_dir`): the check creates and removes
+a temporary file in the destination directory, which is exactly what the write
+will do, so it is true on a read-only mount, in ``/proc`` and for root (for whom
+permission bits do not stop a write).  Every error names the caller's path, never
+the temporary name.  Imports only the standard library.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["check_output_path", "atomic_output", "create_new", "write_all", "json_default"]
+__all__ = ["check_output_path", "check_writable", "check_writable_dir", "atomic_output", "create_new", "write_all",
+           "json_default"]
 
 
 def check_output_path(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Path:
-    """Validate an output file path before any expensive work.
+    """Validate an output file path before any expensive work: its suffix, then :func:`check_writable`.
 
     Args:
         path: the destination file.
@@ -28,8 +37,7 @@ def check_output_path(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Pat
 
     Raises:
         ValueError: the suffix is not one of ``suffixes``.
-        FileNotFoundError: the destination directory does not exist.
-        IsADirectoryError: ``path`` is an existing directory.
+        OSError: the file cannot be written (see :func:`check_writable`).
     """
     p = Path(path)
     if p.suffix.lower() not in suffixes:
@@ -37,14 +45,80 @@ def check_output_path(path: str | os.PathLike, suffixes: tuple[str, ...]) -> Pat
             f"unsupported output file type {p.suffix or '(none)'!r} for {p}; "
             f"use one of {', '.join(suffixes)}"
         )
+    return check_writable(p, suffixes[0])
+
+
+def check_writable(path: str | os.PathLike, suffix: str = "") -> Path:
+    """Raise unless ``path`` can be created or replaced, before any work is spent on its content.
+
+    Creates and removes a temporary file in the destination directory (what
+    :func:`atomic_output` does), so a read-only mount, ``/proc`` or a directory
+    without write permission is found even when running as root.
+
+    Args:
+        path: the destination file.
+        suffix: the suffix to suggest when ``path`` is a directory.
+
+    Raises:
+        FileNotFoundError: the destination directory does not exist.
+        NotADirectoryError: a parent of ``path`` is a file.
+        IsADirectoryError: ``path`` is an existing directory.
+        PermissionError or another OSError: the directory accepts no new file;
+            the message names ``path`` and the reason.
+    """
+    p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
-        raise FileNotFoundError(
-            f"output directory {parent} does not exist; create it first (mkdir -p {parent})"
-        )
+        blocker = next((a for a in (parent, *parent.parents) if a.exists()), None)
+        if blocker is not None and not blocker.is_dir():
+            raise NotADirectoryError(f"cannot write {p}: {blocker} is a file, not a directory")
+        raise FileNotFoundError(f"output directory {parent} does not exist; create it first (mkdir -p {parent})")
     if p.is_dir():
-        raise IsADirectoryError(f"output path {p} is a directory; give a file name ending in {suffixes[0]}")
+        raise IsADirectoryError(f"output path {p} is a directory; give a file name"
+                                + (f" ending in {suffix}" if suffix else ""))
+    _probe(parent, p)
     return p
+
+
+def check_writable_dir(path: str | os.PathLike) -> Path:
+    """Raise unless files can be written in the directory ``path``, which may not exist yet (then its
+    nearest existing ancestor must accept a new directory).  The same probe as :func:`check_writable`.
+
+    Raises:
+        NotADirectoryError: ``path`` or an ancestor is a file.
+        OSError: the directory (or the ancestor it would be made in) accepts no new file.
+    """
+    p = Path(path)
+    base = next((a for a in (p, *p.parents) if a.exists()), Path("."))
+    if not base.is_dir():
+        raise NotADirectoryError(f"cannot write in {p}: {base} is a file, not a directory")
+    _probe(base, p)
+    return p
+
+
+def _probe(directory: Path, target: Path) -> None:
+    """Create and remove a temporary file in ``directory``; an OSError names ``target``."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".aerobat-probe.", suffix=".tmp", dir=directory)
+    except OSError as err:
+        raise _naming(err, target, directory) from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def _naming(err: OSError, path: Path, directory: Path | None = None) -> OSError:
+    """``err`` (same class and errno) reworded to name the user's ``path``, not a temporary file."""
+    d = directory if directory is not None else (path.parent if str(path.parent) else Path("."))
+    reason = err.strerror or type(err).__name__
+    if err.errno == errno.ENOENT:  # the directory exists (checked) but takes no files: /proc, /sys
+        reason = f"{d} does not accept new files"
+    elif err.errno in (errno.EACCES, errno.EPERM):
+        reason = f"no permission to create files in {d}"
+    elif err.errno == errno.EROFS:
+        reason = f"{d} is on a read-only file system"
+    out = type(err)(f"cannot write {path}: {reason}; choose another location")
+    out.errno = err.errno
+    return out
 
 
 @contextmanager
@@ -53,19 +127,30 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
 
     The temporary file lives in ``p``'s directory (so the rename is atomic),
     keeps ``p``'s suffix (so writers that infer the format from it work), and
-    is removed if the block raises.
+    is removed if the block raises.  An OSError about the temporary file (it
+    cannot be created, the disk fills up, the rename fails) is re-raised naming ``p``.
     """
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".tmp{p.suffix}", dir=p.parent or ".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=f".tmp{p.suffix}", dir=p.parent or ".")
+    except OSError as err:
+        raise _naming(err, p) from None
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file normal permissions
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and _mentions(err, tmp):
+            raise _naming(err, p) from None
         raise
+
+
+def _mentions(err: OSError, tmp: str) -> bool:
+    """Whether ``err`` is about the temporary file ``tmp`` (its filename, or its name in the message)."""
+    return tmp in (str(err.filename), str(err.filename2)) or os.path.basename(tmp) in str(err)
 
 
 def create_new(path: str | os.PathLike, data: bytes) -> None:
@@ -81,7 +166,10 @@ def create_new(path: str | os.PathLike, data: bytes) -> None:
         FileExistsError: ``path`` exists (nothing is written).
     """
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
+    except OSError as err:
+        raise _naming(err, p) from None
     try:
         try:
             write_all(fd, data)
@@ -97,6 +185,12 @@ def create_new(path: str | os.PathLike, data: bytes) -> None:
             if p.exists():
                 raise FileExistsError(f"{p} exists") from None
             os.replace(tmp, p)
+    except FileExistsError:
+        raise
+    except OSError as err:
+        if _mentions(err, tmp):
+            raise _naming(err, p) from None
+        raise
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -17,11 +17,16 @@ Accepted perching specifications (:func:`load_perching`):
 k1 = [θ̄p, θ̄m, θ̄e, θ̄f, Ap, Am, Ae, Af, φm, φe, φf] in degrees; k2 = t0 in s and
 d = [dp, dm, de, df] in degrees.  Every error is a :class:`ValueError` (or
 :class:`FileNotFoundError`) whose one-line message names the file and what is
-wrong with it.  Pure package code: no argparse, no MuJoCo.
+wrong with it.  A small JSON object with a key the loader does not know (a typo,
+or a setting these files cannot carry, such as a frequency) is refused, naming the
+key and the known keys, rather than run without it; results and checkpoints of
+``aerobat optimize`` are recognised by their shape and read as they are.
+Pure package code: no argparse, no MuJoCo.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 from pathlib import Path
@@ -31,7 +36,14 @@ import numpy as np
 from .gait import FlappingGait
 from .params import PAPER_K1_DEG, PAPER_K2
 
-__all__ = ["load_k1_deg", "load_gait", "load_perching", "read_json"]
+__all__ = ["load_k1_deg", "load_gait", "load_perching", "read_json", "GAIT_KEYS", "PERCH_KEYS", "K2_KEYS"]
+
+GAIT_KEYS = ("k1_deg",)
+"""The keys of a small gait file: k1 in degrees (11 angles)."""
+PERCH_KEYS = ("k2", "t0", "d_deg")
+"""The keys of a small perching file: ``k2``, or ``t0`` (s) with ``d_deg`` (4 angles)."""
+K2_KEYS = ("t0", "d_deg")
+"""The keys of a ``k2`` object: ``t0`` (s) and ``d_deg`` (4 angles, deg)."""
 
 _GAIT_FORMS = "'paper', a JSON object with 'k1_deg' (11 angles, deg), or an `aerobat optimize gait` result"
 _PERCH_FORMS = ("'paper', a JSON object with 't0' (s) and 'd_deg' (4 angles, deg) or 'k2', "
@@ -87,6 +99,17 @@ def _numbers(src: str, field: str, value: object, n: int, unit: str) -> np.ndarr
     return arr
 
 
+def _refuse_unknown_keys(src: str, where: str, data: dict, known: tuple[str, ...], what: str) -> None:
+    """A ValueError naming the keys of ``data`` not in ``known`` (with the nearest known key for a typo)."""
+    unknown = [k for k in data if k not in known]
+    if not unknown:
+        return
+    near = [m[0] for k in unknown if (m := difflib.get_close_matches(str(k), known, n=1, cutoff=0.6))]
+    hint = f"; did you mean {' and '.join(repr(m) for m in near)}?" if near else ""
+    raise ValueError(f"{src}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(repr(k) for k in unknown)}"
+                     f"{where} (the keys of {what}: {', '.join(repr(k) for k in known)}; nothing else is read){hint}")
+
+
 def _kind(data: dict) -> str | None:
     """'gait' / 'perch' for an ``aerobat optimize`` result or checkpoint, else None."""
     if isinstance(data.get("problem"), str) and "params" in data:
@@ -126,6 +149,7 @@ def load_k1_deg(spec: str | Path) -> np.ndarray:
     if kind is not None:
         raise ValueError(f"{src}: an `aerobat optimize` result of unknown problem {kind!r}, expected 'gait'")
     if "k1_deg" in data:
+        _refuse_unknown_keys(src, "", data, GAIT_KEYS, "a gait file")
         return _numbers(src, "k1_deg", data["k1_deg"], 11, "deg")
     if "k1" in data or "k1_rad" in data:
         raise ValueError(f"{src}: has no 'k1_deg'; give k1 in degrees as 'k1_deg' (11 angles)")
@@ -146,6 +170,8 @@ def _k2_object(src: str, field: str, k2: object) -> tuple[float, np.ndarray]:
     if not isinstance(k2, dict):
         raise ValueError(f"{src}: '{field}' must be an object with 't0' and 'd_deg' or a list of 5 numbers, "
                          f"got {type(k2).__name__}")
+    if field == "k2":  # a small file's k2 object (a result's params.k2 is the optimiser's record, read as it is)
+        _refuse_unknown_keys(src, " in 'k2'", k2, K2_KEYS, "a k2 object")
     missing = [k for k in ("t0", "d_deg") if k not in k2]
     if missing:
         where = "" if field == "" else f"'{field}' "
@@ -180,7 +206,9 @@ def load_perching(spec: str | Path) -> tuple[float, np.ndarray]:
     if kind is not None:
         raise ValueError(f"{src}: an `aerobat optimize` result of unknown problem {kind!r}, expected 'perch'")
     if "k2" in data:
+        _refuse_unknown_keys(src, "", data, ("k2",), "a perching file with 'k2'")
         return _k2_object(src, "k2", data["k2"])
     if "t0" in data or "d_deg" in data:
+        _refuse_unknown_keys(src, "", data, K2_KEYS, "a perching file")
         return _k2_object(src, "", data)
     raise ValueError(f"{src}: has no 'k2'; expected {_PERCH_FORMS}")

@@ -10,22 +10,23 @@ before this module.
 Units: time in s, lengths in m, forces in N, frame rates in frames per second
 of *video* time, image sizes in pixels.
 
-Cameras (``camera=``):
+Cameras (``camera=``; :func:`camera_names` lists them for a model):
 
-``"follow"`` (default)
+any camera name of the model
+    The model's own camera, as the MJCF defines it (the bundled scene's are
+    described in ``models/scene.xml``; ``track`` lives in the robot, ``aerobat.xml``).
+    A model camera takes precedence over the two names below.
+``"follow"`` (default, where the model has no camera of that name)
     A free camera looking at the robot's centre of mass (the torso subtree
     CoM, wings included) from a fixed world direction, front-left and above
     (:data:`FOLLOW_CAMERA`).  It translates with the robot but never rotates,
     so a roll or a flip is seen as such.
-any camera name of the model, e.g. ``"track"`` or ``"side"``
-    ``track`` is the MJCF's camera in the torso (mode ``track``: it follows the
-    torso's position with a fixed world orientation); as shipped it views the
-    robot side-on from 0.93 m, where the wings overlap and the robot fills
-    about a quarter of the frame, hence the ``follow`` default.
 ``"free"``
     MuJoCo's default free camera (fixed, from ``<statistic>``).
 an ``int`` camera id or a :class:`mujoco.MjvCamera`
     Used as given.
+
+Filmstrips (``.png``) label each panel with its simulated time.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import inspect  # noqa: E402
 import math  # noqa: E402
 import re  # noqa: E402
 import shutil  # noqa: E402
@@ -55,11 +57,15 @@ from .trajectory import Trajectory  # noqa: E402
 __all__ = [
     "FOLLOW_CAMERA",
     "FORCE_SCALE",
+    "PSEUDO_CAMERAS",
     "RenderUnavailableError",
+    "camera_names",
+    "check_video_size",
     "frame_indices",
     "render_frames",
     "write_video",
     "write_filmstrip",
+    "time_labels",
     "read_video",
     "render_trajectory",
 ]
@@ -70,6 +76,9 @@ convention: azimuth −150° looks from the robot's front-left), distance in m."
 
 FORCE_SCALE = 0.5
 """Default length of the force arrows per newton of aerodynamic force, m/N."""
+
+PSEUDO_CAMERAS = ("follow", "free")
+"""The camera names this module provides itself (module docstring), unless the model has a camera so named."""
 
 _ARROW_WIDTH = 0.006  # m
 _ARROW_RGBA = {"left": (0.95, 0.35, 0.1, 1.0), "right": (0.1, 0.75, 0.95, 1.0)}
@@ -114,6 +123,46 @@ def _check_resolution(model: mujoco.MjModel, width: Any, height: Any) -> tuple[i
     return out[0], out[1]
 
 
+def _check_frame_bytes(n_frames: int, width: int, height: int, duration: float, speed: float) -> None:
+    nbytes = n_frames * width * height * 3
+    if nbytes > _MAX_FRAME_BYTES:
+        raise ValueError(
+            f"duration {duration:g} s at speed {speed:g} is {n_frames} frames of {width}x{height}, which need "
+            f"{nbytes / 1024**3:.1f} GiB (at most {_MAX_FRAME_BYTES / 1024**3:g} GiB); raise speed, lower fps "
+            "or the resolution, or render a shorter time window"
+        )
+
+
+def _frame_count(duration: float, fps: float, speed: float) -> int:
+    return int(math.floor(duration * fps / speed + 1e-9)) + 1
+
+
+def check_video_size(duration: float, *, fps: float = 30.0, speed: float = 1.0, width: int = 640,
+                     height: int = 480, model: mujoco.MjModel | None = None) -> int:
+    """Check a video of ``duration`` simulated seconds before anything is simulated or rendered.
+
+    Args:
+        duration: simulated time, s.  fps: frames per second of video.  speed: simulated seconds
+            per video second.  width, height: px, within the model's offscreen buffer.
+        model: default ``load_model(scene=True)``.
+
+    Returns:
+        The number of frames.
+
+    Raises:
+        ValueError: a bad or too large size (naming ``width``/``height``), or frames that would not
+            fit in memory (naming ``duration``).
+    """
+    model = load_model(scene=True) if model is None else model
+    width, height = _check_resolution(model, width, height)
+    fps = _positive("fps", fps, "use e.g. fps=30")
+    speed = _positive("speed", speed, "use 1.0 for real time or e.g. 0.25 for 4x slow motion")
+    duration = _positive("duration", duration, "a simulated time in s")
+    n = _frame_count(duration, fps, speed)
+    _check_frame_bytes(n, width, height, duration, speed)
+    return n
+
+
 def frame_indices(times: np.ndarray, fps: float = 30.0, speed: float = 1.0) -> np.ndarray:
     """Indices of the samples nearest to each video frame's simulation time.
 
@@ -135,7 +184,7 @@ def frame_indices(times: np.ndarray, fps: float = 30.0, speed: float = 1.0) -> n
         raise ValueError("the trajectory is empty: nothing to render")
     if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
         raise ValueError("times must be finite and non-decreasing (s)")
-    n = int(math.floor((t[-1] - t[0]) * fps / speed + 1e-9)) + 1
+    n = _frame_count(t[-1] - t[0], fps, speed)
     if t.size == 1:
         return np.zeros(n, dtype=int)
     tf = t[0] + np.arange(n) * (speed / fps)
@@ -254,27 +303,34 @@ class _Offscreen:
 # frames
 # ----------------------------------------------------------------------------
 
+def camera_names(model: mujoco.MjModel) -> tuple[str, ...]:
+    """The names ``camera=`` accepts for ``model``: ``"follow"``, ``"free"`` and the model's cameras,
+    each once (a model camera named ``follow`` or ``free`` replaces the module's own)."""
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) or f"#{i}" for i in range(model.ncam)]
+    return tuple(dict.fromkeys([*PSEUDO_CAMERAS, *names]))
+
+
 def _make_camera(model: mujoco.MjModel, camera: str | int | mujoco.MjvCamera) -> tuple[mujoco.MjvCamera, bool]:
-    """(MjvCamera, follows_com) for the ``camera`` argument."""
+    """(MjvCamera, follows_com) for the ``camera`` argument (see the module docstring)."""
     if isinstance(camera, mujoco.MjvCamera):
         return camera, False
     cam = mujoco.MjvCamera()
-    if isinstance(camera, str) and camera in ("follow", "free"):
-        mujoco.mjv_defaultFreeCamera(model, cam)
-        if camera == "follow":
-            cam.azimuth = FOLLOW_CAMERA["azimuth"]
-            cam.elevation = FOLLOW_CAMERA["elevation"]
-            cam.distance = FOLLOW_CAMERA["distance"]
-        return cam, camera == "follow"
-    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
     if isinstance(camera, str):
         cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0 and camera in PSEUDO_CAMERAS:
+            mujoco.mjv_defaultFreeCamera(model, cam)
+            if camera == "follow":
+                cam.azimuth = FOLLOW_CAMERA["azimuth"]
+                cam.elevation = FOLLOW_CAMERA["elevation"]
+                cam.distance = FOLLOW_CAMERA["distance"]
+            return cam, camera == "follow"
     elif isinstance(camera, (int, np.integer)) and not isinstance(camera, bool):
         cid = int(camera) if 0 <= int(camera) < model.ncam else -1
     else:
         cid = -1
     if cid < 0:
-        raise ValueError(f"unknown camera {camera!r}; use 'follow', 'free' or one of the model's cameras {names}")
+        names = ", ".join(camera_names(model))
+        raise ValueError(f"unknown camera {camera!r}; this model's cameras are {names}")
     cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
     cam.fixedcamid = cid
     return cam, False
@@ -339,18 +395,29 @@ def render_frames(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjMode
         ValueError: bad resolution, fps, speed, camera or array shapes.
         RenderUnavailableError: (a RuntimeError) no offscreen OpenGL context.
     """
+    return _render(traj_or_qpos, model=model, times=times, fps=fps, speed=speed, width=width, height=height,
+                   camera=camera, show_forces=show_forces, aero_force=aero_force, force_scale=force_scale,
+                   fast=fast, progress=progress)[0]
+
+
+_RENDER_DEFAULTS = {k: v.default for k, v in inspect.signature(render_frames).parameters.items()
+                    if v.default is not inspect.Parameter.empty}
+"""render_frames' keyword defaults: render_trajectory passes them on with its own ``kw``."""
+
+
+def _render(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjModel | None, times: np.ndarray | None,
+            fps: float, speed: float, width: int, height: int, camera: str | int | mujoco.MjvCamera,
+            show_forces: bool, aero_force: np.ndarray | None, force_scale: float, fast: bool,
+            progress: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`render_frames`, and the simulated time (s) each frame shows."""
     if model is None:
         model = load_model(scene=True)
     width, height = _check_resolution(model, width, height)
     qpos, t = _as_qpos(traj_or_qpos, model, times)
     idx = frame_indices(t, fps, speed)
     force_scale = _positive("force_scale", force_scale, "arrow length per newton, e.g. 0.5 m/N")
-    nbytes = idx.size * width * height * 3
-    if nbytes > _MAX_FRAME_BYTES:
-        raise ValueError(
-            f"{idx.size} frames of {width}x{height} need {nbytes / 1024**3:.1f} GiB; "
-            "raise speed, lower fps or the resolution, or render a shorter time window"
-        )
+    _check_frame_bytes(idx.size, width, height, float(t[-1] - t[0]), float(speed))
+    cam, follow = _make_camera(model, camera)  # a bad name is refused before the GL context is made
     forces = None
     wing_ids: list[int] = []
     if show_forces:
@@ -367,7 +434,6 @@ def render_frames(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjMode
         wing_ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("wing_left", "wing_right")]
         if min(wing_ids) < 0:
             raise ValueError("show_forces needs bodies 'wing_left' and 'wing_right' in the model")
-    cam, follow = _make_camera(model, camera)
     root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso")
     root = max(root, 0)
     # quarter-chord, mid-span point of the plate in the wing frame (aero.strip_points' line)
@@ -390,7 +456,7 @@ def render_frames(traj_or_qpos: Trajectory | np.ndarray, *, model: mujoco.MjMode
                     if np.linalg.norm(f) * force_scale > 1e-4:
                         gl.add_arrow(start, start + force_scale * f, _ARROW_RGBA[("left", "right")[side]])
             frames[k] = gl.render()
-    return frames
+    return frames, t[idx]
 
 
 # ----------------------------------------------------------------------------
@@ -480,14 +546,22 @@ def read_video(path: str | os.PathLike) -> np.ndarray:
     return np.frombuffer(proc.stdout, dtype=np.uint8, count=n * w * h * 3).reshape(n, h, w, 3).copy()
 
 
-def write_filmstrip(frames: np.ndarray, path: str | os.PathLike, n: int = 8) -> Path:
-    """Write a PNG of ``n`` evenly spaced frames side by side (first and last included).
+def write_filmstrip(frames: np.ndarray, path: str | os.PathLike, n: int = 8,
+                    times: np.ndarray | None = None) -> Path:
+    """Write a PNG of ``n`` evenly spaced frames side by side (first and last included), atomically.
 
     The strip is ``min(n, F)·W`` px wide and H px high.
 
+    Args:
+        frames: (F, H, W, 3) uint8 RGB.
+        path: a ``.png`` whose directory exists.
+        n: panels.
+        times: (F,) the simulated time of each frame, s: each panel is labelled "t = … s" in its
+            top-left corner, with as many decimals as tell the panels apart.  None: no labels.
+
     Raises:
         FileNotFoundError: the output directory does not exist.
-        ValueError: bad suffix (must be ``.png``), ``n`` or frames.
+        ValueError: bad suffix (must be ``.png``), ``n``, frames or times.
     """
     p = check_output_path(path, (".png",))
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -495,7 +569,13 @@ def write_filmstrip(frames: np.ndarray, path: str | os.PathLike, n: int = 8) -> 
     f = _check_frames(frames)
     k = min(int(n), f.shape[0])
     pick = np.round(np.linspace(0, f.shape[0] - 1, k)).astype(int)
-    strip = np.concatenate(list(f[pick]), axis=1)
+    panels = list(f[pick])
+    if times is not None:
+        t = np.asarray(times, dtype=float).reshape(-1)
+        if t.shape != (f.shape[0],) or not np.all(np.isfinite(t)):
+            raise ValueError(f"times must be {f.shape[0]} finite numbers (s), one per frame, got shape {t.shape}")
+        panels = [_label(panel, text) for panel, text in zip(panels, time_labels(t[pick]), strict=True)]
+    strip = np.concatenate(panels, axis=1)
     import mediapy  # lazy: loads matplotlib.pyplot (see _ensure_ffmpeg)
 
     with atomic_output(p) as tmp:
@@ -503,18 +583,53 @@ def write_filmstrip(frames: np.ndarray, path: str | os.PathLike, n: int = 8) -> 
     return p
 
 
+def time_labels(times: np.ndarray) -> list[str]:
+    """"t = 0.143 s" for each of ``times`` (s), with the fewest decimals (at least 2) that keep
+    neighbouring labels apart."""
+    t = np.asarray(times, dtype=float)
+    gaps = np.diff(t)
+    gaps = gaps[gaps > 0]
+    decimals = 2 if gaps.size == 0 else int(np.clip(math.ceil(-math.log10(gaps.min())) + 1, 2, 6))
+    return [f"t = {v + 0.0:.{decimals}f} s" for v in t]
+
+
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` with ``text`` in white on a dark box in its top-left corner (Pillow, which matplotlib
+    brings; the font scales with the image height)."""
+    from PIL import Image, ImageDraw, ImageFont  # lazy: only filmstrips draw text
+
+    h = image.shape[0]
+    size = max(10, h // 18)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: the fixed bitmap font
+        font = ImageFont.load_default()
+    img = Image.fromarray(image)
+    draw = ImageDraw.Draw(img)
+    pad = max(2, size // 4)
+    x0, y0, x1, y1 = draw.textbbox((pad, pad), text, font=font)
+    draw.rectangle((x0 - pad, y0 - pad, x1 + pad, y1 + pad), fill=(0, 0, 0))
+    draw.text((pad, pad), text, fill=(255, 255, 255), font=font)
+    return np.asarray(img)
+
+
 def render_trajectory(traj: Trajectory | np.ndarray, path: str | os.PathLike, *,
                       filmstrip_frames: int = 8, **kw: Any) -> Path:
-    """Render ``traj`` and write it by ``path``'s suffix: ``.mp4``/``.gif`` video or ``.png`` filmstrip.
+    """Render ``traj`` and write it by ``path``'s suffix: ``.mp4``/``.gif`` video or ``.png`` filmstrip
+    (its panels labelled with their simulated time).
 
-    The output path is checked before rendering.  ``kw`` goes to
+    The output path is checked (suffix, writable) before rendering.  ``kw`` goes to
     :func:`render_frames` (``fps`` also sets the video's playback rate).
 
     Returns:
         The written path.
     """
     p = check_output_path(path, _VIDEO_SUFFIXES + (".png",))
-    frames = render_frames(traj, **kw)
+    unknown = sorted(set(kw) - set(_RENDER_DEFAULTS))
+    if unknown:
+        raise TypeError(f"render_trajectory() got unexpected keyword arguments {unknown}")
+    opts = {**_RENDER_DEFAULTS, **kw}
+    frames, times = _render(traj, **opts)
     if p.suffix.lower() == ".png":
-        return write_filmstrip(frames, p, n=filmstrip_frames)
-    return write_video(frames, p, fps=kw.get("fps", 30))
+        return write_filmstrip(frames, p, n=filmstrip_frames, times=times)
+    return write_video(frames, p, fps=opts["fps"])

@@ -5,6 +5,12 @@ No physics lives here.  Exit status: 0 success, 1 a check failed (``validate``),
 3 an internal error (one line asking for a report; the traceback with
 ``--debug`` or ``AEROBAT_DEBUG=1``), 130 interrupted.
 
+Who is at fault decides between 2 and 3: :data:`USER_ERRORS` are what a user's input
+causes (a package ``ValueError``, a file that cannot be read or written, ...); any
+other exception is the package's own fault.  Code that runs something the user
+named (a ``module:callable``) wraps that call in :func:`.args.user_input`, so that
+whatever it raises is a :class:`.args.UserInputError` (exit 2) naming the option.
+
 One module per group of subcommands, each with a ``register(sub)``:
 :mod:`.info` (``info``), :mod:`.commands` (``simulate``, ``demo``),
 :mod:`.render` (``render``, ``plot``), :mod:`.validate`, :mod:`.optimize`,
@@ -40,6 +46,7 @@ SUBCOMMAND_MODULES = (info, commands, render, validate, optimize, control, study
 USER_ERRORS: tuple[type[BaseException], ...] = (CLIError, ValueError, OSError, RuntimeError, MemoryError,
                                                  argparse.ArgumentTypeError, argparse.ArgumentError)
 """Exceptions a user can cause (bad values, files, a diverging run, no EGL): one line, exit 2.
+CLIError covers UserInputError (anything raised inside :func:`.args.user_input`);
 OSError covers FileNotFoundError, PermissionError, IsADirectoryError, a full disk;
 json.JSONDecodeError is a ValueError."""
 

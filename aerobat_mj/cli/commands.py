@@ -13,14 +13,19 @@ from tqdm import tqdm
 from ..gaitfile import load_gait
 from .args import (
     DefaultsHelpFormatter,
+    UserInputError,
     add_wind_arg,
     alternatives,
+    int_range,
+    named_options,
+    output_dir,
     output_file,
     positive_float,
     positive_int,
+    without_negative_zeros,
 )
 
-__all__ = ["register", "summary", "REFERENCE_STEP"]
+__all__ = ["register", "summary", "REFERENCE_STEP", "MAX_STRIPS", "PEAK_BYTES_PER_STEP"]
 
 REFERENCE_STEP = 2e-4
 """The step (s) the printed gait cost is normalised to: the paper's 0.2 ms."""
@@ -65,19 +70,61 @@ class _Progress:
             self.bar.close()
 
 
-def _check_timestep(args: argparse.Namespace) -> bool:
-    """Whether ``--timestep`` (s, with its ``--constraint`` and ``--integrator``) is within
-    :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP`; a step beyond it raises ValueError naming
-    ``--allow-unvalidated-timestep`` unless that flag was given.  Runs before anything slow."""
+MAX_STRIPS = 4096
+"""The largest ``--strips``: :data:`aerobat_mj.aero.MAX_N_STRIPS`, repeated here because the parser may
+not import the engine side (``tests/test_cli_reliability.py`` checks that the two agree)."""
+
+PEAK_BYTES_PER_STEP = 2000
+"""Peak memory of a run per recorded step, bytes: measured 1.87 kB (the growth of the peak RSS over a
+4-s exact run, 20 001 samples; the Trajectory itself holds 712 B a sample, the engine's state and
+sensor records the rest).  :func:`_check_memory` refuses a ``--duration`` whose record would not fit."""
+
+_SIM_OPTIONS = {"duration": "--duration", "timestep": "--timestep", "integrator": "--integrator",
+                "n_strips": "--strips", "wind": "--wind", "constraint": "--constraint", "aero": "--aero"}
+"""simulate()'s arguments by the option that sets them: a package ValueError names the option."""
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``), or None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _check_memory(duration: float, timestep: float) -> None:
+    """Refuse a ``--duration`` (s) whose recorded run (:data:`PEAK_BYTES_PER_STEP` a step of ``timestep`` s)
+    needs more memory than is available, before the run starts."""
+    avail = _available_memory()
+    n_steps = duration / timestep
+    need = n_steps * PEAK_BYTES_PER_STEP
+    if avail is None or need <= avail:
+        return
+    fits = avail / PEAK_BYTES_PER_STEP * timestep
+    raise UserInputError(f"--duration {duration:g} s is {n_steps:.3g} steps of {timestep * 1e3:g} ms; recording "
+                         f"them needs about {need / 1e9:.3g} GB of memory and {avail / 1e9:.3g} GB are available; "
+                         f"simulate at most {fits:.3g} s at a time")
+
+
+def _check_settings(args: argparse.Namespace) -> bool:
+    """Check the run's settings before anything slow (one-line errors naming the options), including
+    its memory (:func:`_check_memory`); returns whether ``--timestep`` (s, with its ``--constraint`` and
+    ``--integrator``) is within :data:`aerobat_mj.sim.MAX_VALIDATED_TIMESTEP`.  A step beyond it raises
+    naming ``--allow-unvalidated-timestep`` unless that flag was given."""
     from ..constraint import DEFAULT_BANDWIDTH_HZ  # lazy: the engine imports MuJoCo (see aerobat_mj.cli)
     from ..sim import MAX_VALIDATED_TIMESTEP, SimConfig, max_validated_timestep
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), named_options(**_SIM_OPTIONS):
         warnings.simplefilter("ignore", UserWarning)  # the step is judged below, with the CLI's words
         cfg = SimConfig.make(duration=args.duration, constraint=args.constraint, aero=args.aero,
                              wind=tuple(args.wind), timestep=args.timestep, integrator=args.integrator,
                              n_strips=args.strips, aero_update="stage", bandwidth_hz=DEFAULT_BANDWIDTH_HZ,
                              allow_unvalidated_timestep=True)
+    _check_memory(cfg.duration, cfg.timestep)
     if cfg.timestep_validated or getattr(args, "allow_unvalidated_timestep", False):
         return cfg.timestep_validated
     limit = max_validated_timestep(cfg.constraint, cfg.integrator)
@@ -95,8 +142,8 @@ def _check_timestep(args: argparse.Namespace) -> bool:
 def _run_sim(args: argparse.Namespace):
     from ..sim import simulate  # lazy: imports MuJoCo (see aerobat_mj.cli)
 
-    validated = _check_timestep(args)
     gait = load_gait(args.gait)
+    validated = _check_settings(args)
     progress = _Progress(args.duration, not args.quiet)
     try:
         with warnings.catch_warnings():
@@ -119,39 +166,44 @@ def _run_sim(args: argparse.Namespace):
 def _cmd_simulate(args: argparse.Namespace) -> int:
     traj = _run_sim(args)
     saved = traj.save(args.out) if args.out else None  # before printing: a closed stdout must not lose it
-    print(summary(traj))
+    print(without_negative_zeros(summary(traj)))
     if saved is not None:
         print(f"saved {saved}")
     return 0
 
 
-def _check_pixels(width: int, height: int) -> None:
-    """The demo video's size against the scene's offscreen buffer, before the simulation starts."""
-    from ..model import load_model  # lazy: imports MuJoCo (see aerobat_mj.cli)
+DEMO_FPS = 30.0
+"""The demo video's frame rate, frames per second of video."""
 
-    g = load_model(scene=True).vis.global_
-    if width > g.offwidth or height > g.offheight:
-        raise ValueError(f"--width {width} --height {height} exceed the scene's offscreen buffer "
-                         f"{g.offwidth}x{g.offheight} px; use at most that")
+
+def _check_video(args: argparse.Namespace) -> None:
+    """The demo video's size (against the scene's offscreen buffer) and its frames' memory, before the
+    simulation starts."""
+    from ..render import check_video_size  # lazy: imports MuJoCo (see aerobat_mj.cli)
+
+    with named_options(width="--width", height="--height", speed="--speed", duration="--duration"):
+        check_video_size(args.duration, fps=DEMO_FPS, speed=args.speed, width=args.width, height=args.height)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file; give a folder for demo.npz and demo.mp4")
-    _check_pixels(args.width, args.height)
-    out.mkdir(parents=True, exist_ok=True)
+    for name in ("demo.npz", "demo.mp4"):
+        if (out / name).is_dir():
+            raise UserInputError(f"--out {out}: {out / name} is a directory; remove it or give another --out")
+    _check_video(args)
     args.gait, args.constraint, args.aero, args.wind = "paper", "exact", "quasi-steady", (-2.0, 0.0, 0.0)
     args.timestep = args.integrator = args.strips = None
     args.initial = "momentum"
     args.allow_unvalidated_timestep = False  # demo runs the default, validated step
+    _check_settings(args)
+    out.mkdir(parents=True, exist_ok=True)
     traj = _run_sim(args)
     p = traj.save(out / "demo.npz")
-    print(summary(traj))
+    print(without_negative_zeros(summary(traj)))
     print(f"saved {p}")
     from .. import render  # lazy: EGL and mediapy/matplotlib load only when a video is made
 
-    video = render.render_trajectory(traj, out / "demo.mp4", fps=30, speed=args.speed,
+    video = render.render_trajectory(traj, out / "demo.mp4", fps=DEMO_FPS, speed=args.speed,
                                      width=args.width, height=args.height, progress=not args.quiet)
     print(f"rendered {video}")
     return 0
@@ -182,14 +234,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "in its metadata (timestep_validated: false)")
     s.add_argument("--initial", choices=["momentum", "rest"], default="momentum",
                    help="initial state: zero Π with the gait's rates, or at rest")
-    s.add_argument("--strips", type=positive_int, default=None, help="aero strips per wing (None: 16)")
+    s.add_argument("--strips", type=int_range(1, MAX_STRIPS, "strips per wing"), default=None,
+                   help=f"aero strips per wing, 1–{MAX_STRIPS} (None: 16)")
     s.add_argument("--out", type=output_file((".npz",), "a trajectory"), default=None,
                    help="write the trajectory here (.npz)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("demo", help="the main job: a short simulation + render on defaults", formatter_class=DefaultsHelpFormatter)
     _add_sim_args(s, 0.5)
-    s.add_argument("--out", default="out", help="output folder (demo.npz, demo.mp4)")
+    s.add_argument("--out", type=output_dir, default="out",
+                   help="output folder (demo.npz, demo.mp4); made if missing, and checked for writing before the run")
     s.add_argument("--speed", type=positive_float, default=0.25, help="playback speed (0.25 = 4× slow motion)")
     s.add_argument("--width", type=positive_int, default=480, help="video width, px")
     s.add_argument("--height", type=positive_int, default=360, help="video height, px")

@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 
 from .. import __version__
-from .args import one_line
+from .args import fmt, one_line
 
 __all__ = ["register", "model_card"]
 
@@ -33,29 +33,30 @@ def model_card(path: str | None = None) -> str:
         f"{m.nsensor} sensors, {m.nkey} keyframes",
         f"options    timestep {m.opt.timestep * 1e3:g} ms, integrator "
         f"{mujoco.mjtIntegrator(m.opt.integrator).name.removeprefix('mjINT_')}, "
-        f"gravity [{', '.join(f'{g:g}' for g in m.opt.gravity)}] m/s²",
+        f"gravity [{', '.join(fmt(g) for g in m.opt.gravity)}] m/s²",
         f"mass       {m.body_subtreemass[ix.body['torso']] * 1e3:.3f} g total",
         "bodies     (mass g; principal inertia kg·m²)",
     ]
     for b in range(1, m.nbody):
-        inertia = ", ".join(f"{v:.3e}" for v in m.body_inertia[b])
+        inertia = ", ".join(fmt(v, ".3e") for v in m.body_inertia[b])
         lines.append(f"  {name(mujoco.mjtObj.mjOBJ_BODY, b):20s} {m.body_mass[b] * 1e3:9.3f}   [{inertia}]")
     lines.append("joints     (type, axis in the parent body, range deg)")
     for j in range(m.njnt):
         t = jtype.get(int(m.jnt_type[j]), str(m.jnt_type[j]))
         desc = f"  {name(mujoco.mjtObj.mjOBJ_JOINT, j):20s} {t:6s}"
         if t == "hinge":
-            ax = ", ".join(f"{v:+.0f}" if float(v).is_integer() else f"{v:+.3f}" for v in m.jnt_axis[j])
-            rng = (f"[{np.rad2deg(m.jnt_range[j, 0]):+.1f}, {np.rad2deg(m.jnt_range[j, 1]):+.1f}]"
+            ax = ", ".join(fmt(v, "+.0f" if float(v).is_integer() else "+.3f") for v in m.jnt_axis[j])
+            rng = (f"[{fmt(np.rad2deg(m.jnt_range[j, 0]), '+.1f')}, {fmt(np.rad2deg(m.jnt_range[j, 1]), '+.1f')}]"
                    if m.jnt_limited[j] else "unlimited")
             desc += f" axis [{ax}]  {rng}"
         lines.append(desc)
     lines.append("actuators  (position servos: kp N·m/rad, kv N·m·s/rad, ctrlrange rad)")
     for a in range(m.nu):
         kp, kv = m.actuator_gainprm[a, 0], -m.actuator_biasprm[a, 2]
-        cr = (f"[{m.actuator_ctrlrange[a, 0]:+.4f}, {m.actuator_ctrlrange[a, 1]:+.4f}]"
+        cr = (f"[{fmt(m.actuator_ctrlrange[a, 0], '+.4f')}, {fmt(m.actuator_ctrlrange[a, 1], '+.4f')}]"
               if m.actuator_ctrllimited[a] else "unlimited")
-        lines.append(f"  {name(mujoco.mjtObj.mjOBJ_ACTUATOR, a):20s} kp {kp:9.5g}  kv {kv:10.5g}  ctrl {cr}")
+        lines.append(f"  {name(mujoco.mjtObj.mjOBJ_ACTUATOR, a):20s} kp {fmt(kp, '9.5g')}  kv {fmt(kv, '10.5g')}  "
+                     f"ctrl {cr}")
     lines.append("sensors")
     for s in range(m.nsensor):
         st = mujoco.mjtSensor(m.sensor_type[s]).name.removeprefix("mjSENS_").lower()

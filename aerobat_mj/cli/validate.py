@@ -1,15 +1,24 @@
-"""``aerobat validate``: MuJoCo vs the SO(3) reference (argument parsing and printing only)."""
+"""``aerobat validate``: MuJoCo vs the SO(3) reference (argument parsing and printing only).
+
+The report goes to stdout.  On stderr: a one-line estimate of the wall time first (unless
+``--quiet``), then a line at each phase's start and end when stderr is a terminal or with
+``--progress``.  A check longer than :data:`aerobat_mj.validate.MAX_REFERENCE_SIM_S` of the
+reference model is refused before anything runs unless ``--allow-long``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from .._atomic import atomic_output, json_default
 from ..gaitfile import load_gait
 from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
+    fmt,
+    named_options,
     nonnegative_float,
     output_file,
     positive_float,
@@ -19,19 +28,33 @@ from .args import (
 __all__ = ["register"]
 
 
+class _Progress:
+    """validate()'s progress lines on stderr: the first (the estimate) always, the others if ``all_lines``."""
+
+    def __init__(self, all_lines: bool) -> None:
+        self.all_lines, self.n = all_lines, 0
+
+    def __call__(self, line: str) -> None:
+        if self.all_lines or self.n == 0:
+            print(line, file=sys.stderr, flush=True)
+        self.n += 1
+
+
 def _cmd(args: argparse.Namespace) -> int:
-    from ..validate import TOLERANCES, validate  # lazy: the engine and the reference import MuJoCo
+    from ..validate import check_length, validate  # lazy: the engine and the reference import MuJoCo
 
     gait = load_gait(args.gait)
+    with named_options(duration="--duration", cost_duration="--cost-duration"):
+        check_length(args.duration, args.cost_duration, args.allow_long,
+                     names=("--duration", "--cost-duration", "--allow-long"))
+    progress = None if args.quiet else _Progress(args.progress or sys.stderr.isatty())
     rep = validate(gait, duration=args.duration, aero=None if args.aero == "none" else args.aero,
                    wind=tuple(args.wind), n_states=args.states, cost_duration=args.cost_duration,
-                   verbose=not args.quiet)
+                   progress=progress, allow_long=True)
     scale = args.tolerance_scale
-    limits = {k: tol * scale for k, tol in TOLERANCES.items()}
-    failures = [k for k, tol in limits.items() if not (getattr(rep, k) <= tol)]
-    print(rep)
-    if scale != 1.0:
-        print(f"--tolerance-scale {scale:g}: the verdict below uses the limits above × {scale:g}")
+    limits = rep.limits(scale)
+    failures = rep.failures_at(scale)
+    print(rep.format(scale))
     if args.json:
         doc = rep.to_json()
         doc["tolerances"], doc["failures"], doc["tolerance_scale"] = limits, failures, scale
@@ -39,9 +62,11 @@ def _cmd(args: argparse.Namespace) -> int:
             tmp.write_text(json.dumps(doc, indent=1, default=json_default) + "\n")
         print(f"wrote {args.json}")
     if failures:
-        print(f"validation FAILED: {', '.join(f'{k} {getattr(rep, k):.3e} > {limits[k]:.1e}' for k in failures)}")
+        print("validation FAILED: " + ", ".join(f"{k} {fmt(abs(getattr(rep, k)), '.3e')} > {limits[k]:.2g}"
+                                                  for k in failures)
+              + (f" (limits × {scale:g})" if scale != 1.0 else ""))
         return 1
-    print("validation passed")
+    print("validation passed" + (f" (limits × {scale:g})" if scale != 1.0 else ""))
     return 0
 
 
@@ -53,7 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="'paper', a JSON with k1_deg, or an `aerobat optimize gait` result/checkpoint")
     s.add_argument("--duration", type=positive_float, default=0.3, help="trajectory comparison horizon, s")
     s.add_argument("--cost-duration", type=positive_float, default=None,
-                   help="also compare the gait cost over this horizon, s (2 = the paper's; ~1 min)")
+                   help="also compare the gait cost over this horizon, s (2 = the paper's; about 30 s of wall "
+                        "time idle, as the reference model runs 2 × 2 s)")
+    s.add_argument("--allow-long", action="store_true",
+                   help="run a check whose reference model would simulate more than 20 s "
+                        "(validate.MAX_REFERENCE_SIM_S: --duration or --cost-duration, plus --cost-duration again; "
+                        "about 7 s of wall time per simulated second idle), instead of refusing it")
     s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
                    help="wing aerodynamics reading")
     add_wind_arg(s)
@@ -61,5 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tolerance-scale", type=nonnegative_float, default=1.0,
                    help="multiply every pass/fail limit by this (0.1 demands 10x closer agreement)")
     s.add_argument("--json", type=output_file((".json",), "the report"), default=None, help="write the report here")
-    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.add_argument("--progress", action="store_true",
+                   help="a line at each phase's start and end on stderr even when it is not a terminal")
+    s.add_argument("--quiet", action="store_true", help="nothing on stderr (no estimate, no progress lines)")
     s.set_defaults(func=_cmd)
