@@ -37,7 +37,7 @@ from .params import PAPER
 from .sim import simulate
 from .trajectory import quat_to_mat
 
-__all__ = ["TOLERANCES", "COST_REL_TOLERANCE", "REFERENCE_S_PER_SIM_S", "MAX_REFERENCE_SIM_S", "cost_tolerance",
+__all__ = ["TOLERANCES", "COST_REL_TOLERANCE", "REFERENCE_S_PER_SIM_S", "MAX_REFERENCE_SIM_S", "MAX_STATES", "cost_tolerance",
            "reference_sim_seconds", "check_length", "ValidationReport", "validate", "paper_order_permutation", "to_reference_state"]
 
 TOLERANCES = {
@@ -73,6 +73,11 @@ MAX_REFERENCE_SIM_S = 20.0
 cost, 2 s more for the sensitivity run), about 2.5 min at :data:`REFERENCE_S_PER_SIM_S`.  Beyond it a
 call takes many minutes, and the short-horizon limits (:data:`TOLERANCES`) are stated for ≤ 0.3 s, so
 a longer ``duration`` is most likely a slip (100 for 1.00)."""
+
+
+MAX_STATES = 10_000
+"""The most random states (``n_states``) a :func:`validate` call may compare without ``allow_long=True``:
+about 4 ms each (M, h and the aero force in both models), so 40 s; the default is 100."""
 
 
 def reference_sim_seconds(duration: float, cost_duration: float | None = None) -> float:
@@ -248,22 +253,28 @@ def _positive(name: str, value, *, allow_none: bool = False) -> float | None:
     return float(value)
 
 
-def check_length(duration: float, cost_duration: float | None, allow_long: bool = False, *,
-                 names: tuple[str, str, str] = ("duration", "cost_duration", "allow_long=True")) -> None:
+def check_length(duration: float, cost_duration: float | None, allow_long: bool = False, *, n_states: int = 0,
+                 names: tuple[str, str, str, str] = ("duration", "cost_duration", "n_states", "allow_long=True")) -> None:
     """Refuse (ValueError) a call that asks more than :data:`MAX_REFERENCE_SIM_S` of the reference
-    model, naming the longer of ``duration`` and ``cost_duration`` (s), the expected wall time at
-    :data:`REFERENCE_S_PER_SIM_S` and the fix; ``names`` are the words for the two arguments and the
+    model, or more than :data:`MAX_STATES` random states, naming the argument, the expected wall time
+    and the fix; ``names`` are the words for ``duration``, ``cost_duration``, ``n_states`` and the
     override (the CLI passes its options)."""
-    sim_s = reference_sim_seconds(duration, cost_duration)
-    if allow_long or sim_s <= MAX_REFERENCE_SIM_S:
+    if allow_long:
         return
-    longer = 0 if duration >= (cost_duration or 0.0) else 1
-    value = (duration, cost_duration)[longer]
-    minutes = sim_s * REFERENCE_S_PER_SIM_S / 60
-    raise ValueError(f"{names[longer]} {value:g} s makes the reference model simulate {sim_s:g} s, about "
-                     f"{minutes:.0f} min of wall time at {REFERENCE_S_PER_SIM_S:g} s per simulated second, beyond "
-                     f"the {MAX_REFERENCE_SIM_S:g} s a check may take (validate.MAX_REFERENCE_SIM_S); use a shorter "
-                     f"one (the paper's check: {names[0]} 0.3, {names[1]} 2), or {names[2]} to run it anyway")
+    sim_s = reference_sim_seconds(duration, cost_duration)
+    if sim_s > MAX_REFERENCE_SIM_S:
+        longer = 0 if duration >= (cost_duration or 0.0) else 1
+        value = (duration, cost_duration)[longer]
+        minutes = sim_s * REFERENCE_S_PER_SIM_S / 60
+        raise ValueError(f"{names[longer]} {value:g} s makes the reference model simulate {sim_s:g} s, about "
+                         f"{minutes:.0f} min of wall time at {REFERENCE_S_PER_SIM_S:g} s per simulated second, beyond "
+                         f"the {MAX_REFERENCE_SIM_S:g} s a check may take (validate.MAX_REFERENCE_SIM_S); use a "
+                         f"shorter one (the paper's check: {names[0]} 0.3, {names[1]} 2), or {names[3]} to run it "
+                         f"anyway")
+    if n_states > MAX_STATES:
+        raise ValueError(f"{names[2]} {n_states} is beyond the {MAX_STATES} random states a check may take "
+                         f"(validate.MAX_STATES; about {MAX_STATES * 4e-3:.0f} s); use fewer, or {names[3]} to "
+                         f"run it anyway")
 
 
 class _Phases:
@@ -310,7 +321,7 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
             (from the reference model's speed, measured on a few steps), then each phase's start
             and end (with its expected and measured wall time); e.g. ``print``.
         allow_long: run even if the reference model would simulate more than
-            :data:`MAX_REFERENCE_SIM_S`.
+            :data:`MAX_REFERENCE_SIM_S`, or ``n_states`` exceeds :data:`MAX_STATES`.
 
     Raises:
         ValueError: a bad argument (the message names it), or a call beyond
@@ -321,7 +332,7 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
     cost_duration = _positive("cost_duration", cost_duration, allow_none=True)
     if isinstance(n_states, bool) or not isinstance(n_states, (int, np.integer)) or n_states < 1:
         raise ValueError(f"n_states must be a positive integer, got {n_states!r}")
-    check_length(duration, cost_duration, allow_long)
+    check_length(duration, cost_duration, allow_long, n_states=int(n_states))
     gait = FlappingGait.paper() if gait is None else gait
     model = load_model()
     index = AerobatIndex(model)

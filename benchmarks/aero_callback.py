@@ -14,6 +14,7 @@ import statistics
 import time
 
 import mujoco
+from _common import Rows, add_jsonl_arg
 
 from aerobat_mj import aero
 from aerobat_mj.constraint import inert_actuators
@@ -36,7 +37,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--quick", action="store_true", help="200 steps, one repeat (a smoke test, not figures)")
+    add_jsonl_arg(ap)
     args = ap.parse_args()
+    if args.quick:
+        args.repeats, args.steps = 1, 200
     m = inert_actuators(load_model())
     m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     m.opt.timestep = 2e-4
@@ -56,8 +61,13 @@ def main() -> None:
     steps_per_s = 1.0 / m.opt.timestep
     print(f"MuJoCo {mujoco.__version__}, RK4 at {m.opt.timestep * 1e3:.1f} ms, median of {args.repeats}")
     print(f"{'path':32s} {'µs/step':>9s} {'s per sim-s':>12s} {'ratio':>7s}")
-    for label, dt in rows:
+    out = Rows("aero_callback", args.jsonl)
+    for i, (label, dt) in enumerate(rows):
         print(f"{label:32s} {dt * 1e6:9.1f} {dt * steps_per_s:12.3f} {dt / base:7.2f}")
+        if i == 0:
+            out.add(f"{label}, plain model, RK4 0.2 ms", None, dt * 1e6, unit="µs")
+        else:
+            out.add(f"{label}, plain model, RK4 0.2 ms", "bare RK4 step", dt * 1e6, base * 1e6, unit="µs")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ import tracemalloc
 import mujoco
 import mujoco.batch
 import numpy as np
+from _common import Rows, add_jsonl_arg
 
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.engine import SimConfig, native_initial_states, native_variant
@@ -123,6 +124,7 @@ def main() -> None:
     ap.add_argument("--optim", action="store_true", help="also time 500 2-s evaluations (minutes)")
     ap.add_argument("--n-eval", type=int, default=500)
     ap.add_argument("--pop", type=int, default=50)
+    add_jsonl_arg(ap)
     ap.add_argument("--memory-probe", nargs=5, metavar=("NSIM", "DURATION", "NTHREAD", "RETURNS", "KERNEL"),
                     help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -130,6 +132,7 @@ def main() -> None:
         n, dur, nth, returns, kernel = args.memory_probe
         _memory_probe(int(n), float(dur), int(nth), returns, kernel)
         return
+    out = Rows("batch", args.jsonl)
     nthread = args.nthread if args.nthread is not None else (os.cpu_count() or 1)
     repeats = args.repeats or (3 if args.quick else 5)
     duration = 0.1 if args.quick else 0.4
@@ -164,6 +167,9 @@ def main() -> None:
         for n in sizes:
             us, ratio = table[n][k] * 1e6, table[n][k] / table[n][base]
             cells.append(f"{us:8.2f} ({ratio:4.2f}×)")
+            if k != base:
+                out.add(f"{k}, nsim {n}, per member-step", base, us, table[n][base] * 1e6, unit="µs", ratio=ratio,
+                        target_max=1.5)
         print(f"{k:42s}" + "".join(f"{c:>18s}" for c in cells))
 
     print("\nthroughput, simulated s per wall s (all members, set-up included; costs mode)")
@@ -174,11 +180,14 @@ def main() -> None:
         walls.append(time.perf_counter() - t)
     single = duration / statistics.median(walls)
     print(f"  simulate(constraint='pd'), one run: {single:8.2f}")
+    out.add("simulate(constraint='pd'), one run, throughput", None, single, unit="sim-s/s")
     for n in (1, 16, 128):
         for kernel in ("pd", "exact"):
             walls = [_batched(n, duration, nthread, kernel)[1] for _ in range(repeats)]
             thr = n * duration / statistics.median(walls)
             print(f"  simulate_batch nsim={n:<4d} {kernel:6s}: {thr:8.2f}  ({thr / single:5.1f}× simulate pd)")
+            out.add(f"simulate_batch {kernel} nsim {n}, throughput", "simulate(constraint='pd'), one run", thr,
+                    single, unit="sim-s/s")
 
     mem_dur = 0.5 if args.quick else 2.0
     print(f"\npeak memory of one {mem_dur:g}-s call, each in a fresh process (tracemalloc peak of Python/numpy;"
@@ -190,6 +199,8 @@ def main() -> None:
             r = _memory(n, mem_dur, nthread, returns, kernel)
             print(f"  {kernel:6s} nsim={n:<4d} returns={returns!r:15s}: {r['traced_mb']:8.1f} MB traced, "
                   f"peak RSS {r['rss_mb']:7.1f} MB (+{r['rss_mb'] - r['rss0_mb']:7.1f} MB)")
+            out.add(f"simulate_batch {kernel} nsim {n} returns={returns}, {mem_dur:g} s: peak traced memory", None,
+                    r["traced_mb"], unit="MB", rss_growth_mb=r["rss_mb"] - r["rss0_mb"])
 
     if args.optim:
         print(f"\ngait-optimisation proxy: {args.n_eval} evaluations of 2 s, batches of {args.pop}")
@@ -198,6 +209,8 @@ def main() -> None:
         serial = (time.perf_counter() - t) * 10 * args.n_eval
         for kernel in ("pd", "exact"):
             wall, best = _optim_proxy(args.n_eval, args.pop, nthread, kernel)
+            out.add(f"gait-optimisation proxy, {args.n_eval} × 2 s, simulate_batch {kernel}",
+                    "serial simulate() estimate", wall, serial, unit="s")
             print(f"  simulate_batch ({kernel}): {wall:7.1f} s  ({args.n_eval / wall:5.2f} evaluations/s,"
                   f" best cost {best:.4f}); serial simulate() estimate {serial:7.1f} s "
                   f"({serial / wall:4.1f}×)")

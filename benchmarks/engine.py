@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/engine.py            # about 2 minutes
     .venv/bin/python benchmarks/engine.py --repeats 5
+    .venv/bin/python benchmarks/engine.py --quick    # shorter runs, one repeat: a smoke test, not figures
 
 Every figure is a ratio of medians measured in this run, interleaved (these 2-core machines are
 noisy: read them as ±20 %).
@@ -25,7 +26,7 @@ from functools import partial
 
 import mujoco
 import mujoco.batch
-from _common import ratio
+from _common import Rows, add_jsonl_arg, ratio
 
 from aerobat_mj.batch import simulate_batch
 from aerobat_mj.constraint import DEFAULT_BANDWIDTH_HZ
@@ -68,40 +69,52 @@ def _timed(f) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3, help="interleaved repeats per figure (median)")
+    p.add_argument("--quick", action="store_true", help="0.2-s runs instead of 2 s, one repeat (not for figures)")
+    add_jsonl_arg(p)
     args = p.parse_args(argv)
+    repeats = 1 if args.quick else args.repeats
     rows = []
     flight = native_exact_model("quasi-steady", 16)
     simulate(G, 0.01)  # warm caches (model compile) outside the timings
-    n2 = 10000
-    rows.append(("simulate exact 2 s, native", "bare mj_step loop, same model",
-                 *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, flight, n2), args.repeats)))
-    plain = reference_variant(None, SimConfig.make(2.0, "exact", None, (0, 0, 0), None, None, None, "stage",
+    T = 0.2 if args.quick else 2.0
+    n2 = int(round(T / 2e-4))
+    rows.append((f"simulate exact {T:g} s, native", "bare mj_step loop, same model",
+                 *ratio(partial(_timed, partial(simulate, G, T)), partial(_bare_loop, flight, n2), repeats)))
+    plain = reference_variant(None, SimConfig.make(T, "exact", None, (0, 0, 0), None, None, None, "stage",
                                                DEFAULT_BANDWIDTH_HZ))[0]
-    rows.append(("simulate exact 2 s, native", "bare mj_step loop, plain model",
-                 *ratio(partial(_timed, partial(simulate, G, 2.0)), partial(_bare_loop, plain, n2), args.repeats)))
-    rows.append(("simulate exact 2 s, backend=python", "bare mj_step loop, same model",
-                 *ratio(partial(_timed, partial(simulate, G, 2.0, backend="python")),
+    rows.append((f"simulate exact {T:g} s, native", "bare mj_step loop, plain model",
+                 *ratio(partial(_timed, partial(simulate, G, T)), partial(_bare_loop, plain, n2), repeats)))
+    rows.append((f"simulate exact {T:g} s, backend=python", "bare mj_step loop, same model",
+                 *ratio(partial(_timed, partial(simulate, G, T, backend="python")),
                          partial(_bare_loop, flight, n2), 1)))
-    nsim, dur = 16, 0.5
+    nsim, dur = 16, (0.1 if args.quick else 0.5)
     for nth in (2, 1):
-        rows.append((f"simulate_batch exact 16 × 0.5 s, nthread {nth}", "bare Batch.step, same model",
+        rows.append((f"simulate_batch exact 16 × {dur:g} s, nthread {nth}", "bare Batch.step, same model",
                      *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="exact",
                                                      nthread=nth, returns="costs")),
-                             partial(_bare_batch, flight, nsim, int(dur / 2e-4), nth), args.repeats)))
+                             partial(_bare_batch, flight, nsim, int(dur / 2e-4), nth), repeats)))
     scale = rows[-1][2] / rows[-2][2]
     pd_cfg = SimConfig.make(dur, "pd", "quasi-steady", (-2, 0, 0), None, None, None, "step", DEFAULT_BANDWIDTH_HZ)
     servo = native_variant(pd_cfg)  # the flight model with the gait plugin's servo law, implicitfast 0.1 ms
-    rows.append(("simulate_batch pd 16 × 0.5 s, nthread 2", "bare Batch.step, same model",
+    rows.append((f"simulate_batch pd 16 × {dur:g} s, nthread 2", "bare Batch.step, same model",
                  *ratio(partial(_timed, partial(simulate_batch, [G] * nsim, dur, constraint="pd", nthread=2,
                                                 returns="costs")),
-                         partial(_bare_batch, servo, nsim, int(dur / 1e-4), 2), args.repeats)))
+                         partial(_bare_batch, servo, nsim, int(dur / 1e-4), 2), repeats)))
     pd_model = reference_variant(aero_base_model("quasi-steady", 16), pd_cfg)[0]
-    rows.append(("simulate pd 0.5 s, backend=python", "bare mj_step loop, PD model with air",
+    rows.append((f"simulate pd {dur:g} s, backend=python", "bare mj_step loop, PD model with air",
                  *ratio(partial(_timed, partial(simulate, G, dur, constraint="pd", backend="python")),
                          partial(_bare_loop, pd_model, int(dur / 1e-4)), 1)))
+    out = Rows("engine", args.jsonl)
     print(f"{'what':<44} {'baseline':<32} {'s':>7} {'base s':>7} {'ratio':>6}")
     for what, base, ta, tb, r in rows:
         print(f"{what:<44} {base:<32} {ta:>7.3f} {tb:>7.3f} {r:>5.2f}×")
+        target = {"simulate exact": 1.5, "simulate_batch exact": 1.5, "simulate_batch pd": 1.2}
+        tmax = next((v for k, v in target.items() if what.startswith(k) and "python" not in what
+                     and base.endswith("same model")), None)
+        out.add(what, base, ta, tb, ratio=r, target_max=tmax)
+    out.add("bare mj_step, plain model (no air, no constraint), RK4 0.2 ms", None, rows[1][3] / n2 * 1e6, unit="µs")
+    out.add("exact batch thread scaling: simulate_batch nthread 1", "nthread 2", rows[4][2], rows[3][2],
+            ratio=scale, target_min=1.7)
     print(f"exact batch thread scaling (nthread 1 / nthread 2 wall time): {scale:.2f}×")
     print("targets: simulate exact ≤ 1.5×; simulate_batch exact ≤ 1.5×, pd ≤ 1.2×; scaling ≥ 1.7×")
     return 0

@@ -18,6 +18,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from _common import Rows, add_jsonl_arg
 
 import aerobat_mj.envs  # noqa: F401
 from aerobat_mj.envs import ENV_ID, PerchEnv
@@ -64,7 +65,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 128])
     ap.add_argument("--nthread", type=int, default=None, help="batch threads (default min(N, CPUs))")
+    ap.add_argument("--quick", action="store_true", help="5 steps at N = 1 and 16 (a smoke test, not figures)")
+    add_jsonl_arg(ap)
     args = ap.parse_args()
+    if args.quick:
+        args.steps, args.sizes = 5, [1, 16]
+    out = Rows("env", args.jsonl)
     if args.steps < 1 or any(n < 1 for n in args.sizes):
         raise SystemExit("--steps and --sizes must be positive")
     print(f"{'N':>5} {'vector steps/s':>15} {'singles steps/s':>16} {'ratio':>7} {'rollout share':>14}")
@@ -72,6 +78,8 @@ def main() -> None:
         v, share = bench_vector(n, args.steps, args.nthread)
         s = bench_singles(n, args.steps)
         print(f"{n:5d} {v:15.0f} {s:16.0f} {v / s:7.2f} {share:14.0%}", flush=True)
+        out.add(f"vector env, N = {n}", f"{n} single envs, one after the other", v, s, unit="env steps/s",
+                target_min=10.0 if n >= 128 else None, rollout_share=share)
 
 
 if __name__ == "__main__":

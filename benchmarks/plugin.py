@@ -22,7 +22,7 @@ from functools import partial
 
 import mujoco
 import mujoco.batch
-from _common import ratio
+from _common import Rows, add_jsonl_arg, ratio
 
 from aerobat_mj import aero
 from aerobat_mj.model import load_aero_model, load_model
@@ -76,26 +76,33 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5, help="interleaved repeats per figure (median)")
     p.add_argument("--nthread", type=int, default=2, help="batch threads")
+    p.add_argument("--quick", action="store_true", help="fewer steps, one repeat (a smoke test, not figures)")
+    add_jsonl_arg(p)
     args = p.parse_args(argv)
+    if args.quick:
+        args.repeats = 1
     rows = []
     for integ in ("RK4", "file"):
         plain = _variant(load_model(), integ)
         withair = _variant(load_aero_model(), integ)
         name = "RK4 0.2 ms, servos off" if integ == "RK4" else \
-            f"{mujoco.mjtIntegrator(plain.opt.integrator).name[7:].lower()} {plain.opt.timestep * 1e3:g} ms, servos on"
-        n1 = 4000
+            f"{mujoco.mjtIntegrator(plain.opt.integrator).name.removeprefix('mjINT_').lower()} {plain.opt.timestep * 1e3:g} ms, servos on"
+        n1 = 400 if args.quick else 4000
         ta, tb, r = ratio(partial(_single, withair, n1), partial(_single, plain, n1), args.repeats)
         rows.append((name, "single MjData, native plugin", ta, tb, r))
         ta, tb, r = ratio(partial(_callback, plain, n1), partial(_single, plain, n1), args.repeats)
         rows.append((name, "single MjData, Python callback", ta, tb, r))
         for nsim in (16, 128):
-            nb = max(20, 8000 // nsim)
+            nb = max(20, (800 if args.quick else 8000) // nsim)
             ta, tb, r = ratio(partial(_batch, withair, nsim, nb, args.nthread),
                                partial(_batch, plain, nsim, nb, args.nthread), args.repeats)
             rows.append((name, f"mujoco.batch {nsim} members, native plugin", ta, tb, r))
+    out = Rows("plugin", args.jsonl)
     print(f"{'integrator':<28} {'what':<42} {'with air µs':>11} {'plain µs':>9} {'ratio':>6}")
     for name, what, ta, tb, r in rows:
         print(f"{name:<28} {what:<42} {ta * 1e6:>11.2f} {tb * 1e6:>9.2f} {r:>5.2f}×")
+        out.add(f"{name}: {what}", "the plain model's step, same integrator", ta * 1e6, tb * 1e6, unit="µs", ratio=r,
+                target_max=1.2 if "native plugin" in what else None)
     print("target: native plugin at most 1.2× the plain step; the Python callback is shown for comparison "
           "(the batch cannot run a Python callback at all)")
     return 0

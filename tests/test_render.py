@@ -211,3 +211,78 @@ def test_cli_render(traj, tmp_path, capsys):
         pytest.skip(f"no offscreen OpenGL (EGL) context: {err}")
     assert "wrote" in capsys.readouterr().out
     assert render.read_video(out).shape[0] == 2  # 0.1 s at 2x speed, 20 fps: t = 0, 0.1 s
+
+
+# ----------------------------------------------------------------------------
+# filmstrip time labels, cameras from the model, the video size checked up front
+# ----------------------------------------------------------------------------
+
+def test_time_labels_tell_neighbouring_panels_apart():
+    labels = render.time_labels(np.array([0.0, 0.5 / 7, 1.0 / 7, 0.5]))
+    assert labels[0] == "t = 0.000 s" and len(set(labels)) == 4  # spacing 0.071 s: three decimals
+    assert render.time_labels(np.array([0.0, 0.25, 0.5])) == ["t = 0.00 s", "t = 0.25 s", "t = 0.50 s"]
+    assert render.time_labels(np.array([-0.0])) == ["t = 0.00 s"]  # no negative zero
+
+
+def test_filmstrip_panels_carry_their_time(frames, tmp_path):
+    """Each panel differs from the unlabelled strip only inside a box at its top-left corner (the label),
+    and every panel's box differs: the labels are there, where they belong, and not all alike."""
+    times = np.arange(frames.shape[0]) * 0.025
+    plain = mediapy.read_image(render.write_filmstrip(frames, tmp_path / "plain.png", n=4))
+    labelled = mediapy.read_image(render.write_filmstrip(frames, tmp_path / "t.png", n=4, times=times))
+    assert labelled.shape == plain.shape
+    diff = np.any(labelled != plain, axis=2)
+    boxes = []
+    for k in range(4):
+        panel = diff[:, k * W:(k + 1) * W]
+        rows, cols = np.nonzero(panel)
+        assert rows.size, f"panel {k} has no label"
+        assert rows.max() < H // 3 and cols.max() < W * 3 // 4, f"panel {k}: label outside the top-left corner"
+        boxes.append(labelled[:H // 3, k * W:k * W + W * 3 // 4])
+    assert all(not np.array_equal(boxes[0], b) for b in boxes[1:])  # t = 0.000 s is not t = 0.050 s ...
+    with pytest.raises(ValueError, match="times"):
+        render.write_filmstrip(frames, tmp_path / "bad.png", times=times[:-1])
+
+
+def test_render_trajectory_labels_a_png_with_the_frames_times(traj, scene, tmp_path):
+    """render_trajectory passes each frame's simulated time on (same frames as render_frames + labels)."""
+    kw = dict(model=scene, fps=40, width=W, height=H, fast=True, progress=False)
+    try:
+        p = render.render_trajectory(traj, tmp_path / "strip.png", filmstrip_frames=5, **kw)
+    except render.RenderUnavailableError as err:
+        pytest.skip(f"no offscreen OpenGL (EGL) context: {err}")
+    frames = render.render_frames(traj, **kw)  # 0, 25, ..., 100 ms
+    expect = render.write_filmstrip(frames, tmp_path / "expect.png", n=5, times=np.arange(5) * 0.025)
+    np.testing.assert_array_equal(mediapy.read_image(p), mediapy.read_image(expect))
+    with pytest.raises(TypeError, match="unexpected"):
+        render.render_trajectory(traj, tmp_path / "x.png", colour="red")
+
+
+def test_camera_names_come_from_the_model_and_a_model_camera_wins(scene):
+    import mujoco
+
+    names = render.camera_names(scene)
+    model_cams = [mujoco.mj_id2name(scene, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(scene.ncam)]
+    assert names[:2] == ("follow", "free")
+    assert set(names) == {"follow", "free", *model_cams} and len(names) == len(set(names))
+    cam, follows = render._make_camera(scene, "follow")
+    if "follow" not in model_cams:
+        assert follows and cam.type == mujoco.mjtCamera.mjCAMERA_FREE
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_camera(name="follow", pos=[1, 0, 0])
+    spec.worldbody.add_camera(name="free", pos=[0, 1, 0])
+    m = spec.compile()
+    assert render.camera_names(m) == ("follow", "free")
+    for i, name in enumerate(("follow", "free")):
+        cam, follows = render._make_camera(m, name)
+        assert cam.type == mujoco.mjtCamera.mjCAMERA_FIXED and cam.fixedcamid == i and not follows
+    with pytest.raises(ValueError, match="follow, free"):
+        render._make_camera(m, "side")
+
+
+def test_video_size_is_checked_before_rendering(scene):
+    assert render.check_video_size(0.5, fps=30, speed=0.25, width=480, height=360, model=scene) == 61
+    with pytest.raises(ValueError, match=r"^width 5000 px"):
+        render.check_video_size(0.5, width=5000, model=scene)
+    with pytest.raises(ValueError, match=r"^duration 1000 s at speed 0.25 is 120001 frames"):
+        render.check_video_size(1000, fps=30, speed=0.25, width=1280, height=720, model=scene)

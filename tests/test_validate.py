@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import aerobat_mj.validate as v
 from aerobat_mj.cli import main
 from aerobat_mj.gait import FlappingGait
@@ -72,3 +74,59 @@ def test_short_cost_comparison_passes_and_a_wrong_wind_fails_it():
     finally:
         v.ref.simulate_reference = orig
     assert "cost_rel" in rep.failures, str(rep)
+
+
+# ----------------------------------------------------------------------------
+# the report as printed, long checks refused, progress
+# ----------------------------------------------------------------------------
+
+def _report(**kw) -> ValidationReport:
+    base = dict(settings={"duration": 0.3, "aero": "quasi-steady", "wind": [-2.0, 0.0, 0.0], "timestep": 2e-4,
+                          "n_strips": 16, "n_states": 100, "cost_duration": 2.0},
+                **{k: 0.3 * tol for k, tol in TOLERANCES.items()})
+    base.update(kw)
+    return ValidationReport(**base)
+
+
+def test_report_lines_are_readable_and_show_the_scaled_limits():
+    sens = {"mujoco": {"perturbation_rad_s": 1e-9, "position_separation_at_end_m": 4.7e-10, "growth_factor": 7.9e6,
+                       "cost_change_rel": 1.2e-12},
+            "reference": {"perturbation_rad_s": 1e-9, "position_separation_at_end_m": 4.8e-10,
+                          "growth_factor": 7.9e6, "cost_change_rel": 1.0e-12},
+            "mujoco_vs_reference_position_at_end_m": 3.0e-11}
+    rep = _report(cost_mujoco=1.0, cost_reference=1.0, cost_rel=4e-12, cost_tolerance=1e-3, sensitivity=sens)
+    text = rep.format(0.1)
+    assert "{" not in text and "}" not in text, text  # no Python dicts
+    assert "(limit 1e-11 = 1e-10 × 0.1)" in text and "(limit 0.0001 = 1e-03 × 0.1)" in text
+    assert "MuJoCo:     position 4.70e-10 m apart" in text and "reference:  position 4.80e-10 m" in text
+    assert "unperturbed: 3.00e-11 m apart" in text
+    # every difference is 0.3 × its limit: it passes at scale 1 and fails at 0.1, and the printed verdict agrees
+    assert rep.failures_at(1.0) == [] and set(rep.failures_at(0.1)) == set(TOLERANCES)
+    assert text.count("FAIL") == len(TOLERANCES) and rep.format(1.0).count("FAIL") == 0
+    assert rep.limits(0.1)["cost_rel"] == 1e-4
+
+
+def test_long_checks_are_refused_before_anything_runs():
+    with pytest.raises(ValueError, match=r"^duration 100 s makes the reference model simulate 100 s.*allow_long=True"):
+        validate(duration=100)
+    with pytest.raises(ValueError, match=r"^cost_duration 15 s .* 30 s"):
+        validate(cost_duration=15)
+    with pytest.raises(ValueError, match=r"^n_states 100000 "):
+        validate(n_states=100_000)
+    with pytest.raises(ValueError, match="duration must be a positive"):
+        validate(duration=float("nan"))
+    assert v.reference_sim_seconds(0.3, 2.0) == 4.0 and v.reference_sim_seconds(0.3) == 0.3
+    # the bound is the paper's check (4 simulated seconds of the reference model) five times
+    assert v.MAX_REFERENCE_SIM_S == 5 * v.reference_sim_seconds(0.3, 2.0)
+
+
+def test_progress_reports_the_estimate_then_every_phase():
+    lines: list[str] = []
+    rep = validate(duration=0.01, n_states=2, cost_duration=0.01, progress=lines.append)
+    assert rep.ok, str(rep)
+    assert lines[0].startswith("validate: about ") and "per simulated second" in lines[0]
+    starts = [ln for ln in lines if ln.endswith(" ...")]
+    assert [s.split(":")[0] for s in starts] == ["static checks", "MuJoCo", "reference model", "MuJoCo again, initial torso rate pushed by 1e-09 rad/s", "reference model again, pushed"]
+    assert sum(ln.strip().startswith("done in") for ln in lines) == len(starts)
+    assert set(rep.phase_wall_s) == {"static", "mujoco", "reference", "mujoco_perturbed", "reference_perturbed"}
+    assert sum(rep.phase_wall_s.values()) <= rep.wall_time_s

@@ -18,7 +18,7 @@ from .args import (
     DefaultsHelpFormatter,
     add_wind_arg,
     fmt,
-    named_options,
+    lazy_help,
     nonnegative_float,
     output_file,
     positive_float,
@@ -44,9 +44,8 @@ def _cmd(args: argparse.Namespace) -> int:
     from ..validate import check_length, validate  # lazy: the engine and the reference import MuJoCo
 
     gait = load_gait(args.gait)
-    with named_options(duration="--duration", cost_duration="--cost-duration"):
-        check_length(args.duration, args.cost_duration, args.allow_long,
-                     names=("--duration", "--cost-duration", "--allow-long"))
+    check_length(args.duration, args.cost_duration, args.allow_long, n_states=args.states,
+                 names=("--duration", "--cost-duration", "--states", "--allow-long"))
     progress = None if args.quiet else _Progress(args.progress or sys.stderr.isatty())
     rep = validate(gait, duration=args.duration, aero=None if args.aero == "none" else args.aero,
                    wind=tuple(args.wind), n_states=args.states, cost_duration=args.cost_duration,
@@ -70,6 +69,16 @@ def _cmd(args: argparse.Namespace) -> int:
     return 0
 
 
+def _allow_long_help() -> str:
+    """The ``--allow-long`` help, with the limits read from aerobat_mj.validate (only when shown)."""
+    from ..validate import MAX_REFERENCE_SIM_S, MAX_STATES, REFERENCE_S_PER_SIM_S  # lazy: imports MuJoCo
+
+    return (f"run a check whose reference model would simulate more than {MAX_REFERENCE_SIM_S:g} s "
+            f"(validate.MAX_REFERENCE_SIM_S: the longer of --duration and --cost-duration, plus --cost-duration "
+            f"again; about {REFERENCE_S_PER_SIM_S:g} s of wall time per simulated second idle) or compare more than "
+            f"{MAX_STATES} --states (validate.MAX_STATES), instead of refusing it")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("validate", help="cross-validate MuJoCo against the independent SO(3) reference model "
                                         "(exit status 1 if a difference exceeds its limit)",
@@ -80,10 +89,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--cost-duration", type=positive_float, default=None,
                    help="also compare the gait cost over this horizon, s (2 = the paper's; about 30 s of wall "
                         "time idle, as the reference model runs 2 × 2 s)")
-    s.add_argument("--allow-long", action="store_true",
-                   help="run a check whose reference model would simulate more than 20 s "
-                        "(validate.MAX_REFERENCE_SIM_S: --duration or --cost-duration, plus --cost-duration again; "
-                        "about 7 s of wall time per simulated second idle), instead of refusing it")
+    lazy_help(s.add_argument("--allow-long", action="store_true", help="run a long check instead of refusing it"),
+              _allow_long_help)
     s.add_argument("--aero", choices=["quasi-steady", "paper", "none"], default="quasi-steady",
                    help="wing aerodynamics reading")
     add_wind_arg(s)
