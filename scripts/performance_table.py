@@ -424,6 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="shortened benchmarks and commands: a smoke test")
     ap.add_argument("--allow-load", action="store_true", help="measure even on a loaded machine (marked)")
     ap.add_argument("--max-load", type=float, default=0.5, help="load per core above which a run is loaded")
+    ap.add_argument("--wait", type=float, default=0.0,
+                    help="wait up to this many seconds for the 1-minute load to fall to --max-load before refusing")
     ap.add_argument("--only", default=None,
                     help="comma-separated subset of: " + ", ".join([*BENCHMARKS, "optimize", "demo", "validate",
                                                                    "studies"]))
@@ -447,6 +449,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(str(err))
     info = machine()
     start = uptime()
+    deadline = time.monotonic() + max(0.0, args.wait)
+    while start[1] / info["cores"] > args.max_load and not args.allow_load and time.monotonic() < deadline:
+        time.sleep(min(15.0, max(0.0, deadline - time.monotonic())))
+        start = uptime()
     if start[1] / info["cores"] > args.max_load and not args.allow_load:
         print(f"performance_table: refused: the 1-minute load average is {start[1]:.2f} on {info['cores']} cores "
               f"({start[1] / info['cores']:.2f} per core > --max-load {args.max_load:g}); figures taken now would "
