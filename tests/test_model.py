@@ -406,3 +406,158 @@ def test_index_paper_order(model, index):
     for k, name in enumerate(JOINT_ORDER):
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
         assert qpos[model.jnt_qposadr[jid]] == theta[k]
+
+
+# ----------------------------------------------------------------------------
+# the scenes: cameras and scenery (models/scene*.xml)
+# ----------------------------------------------------------------------------
+
+SCENES = ("scene.xml", "scene_aero.xml", "scene_flight.xml")
+SCENE_SPAN_S = 10.0  # the scenery must hold every scene's robot this long (models/scene.xml's header)
+SCENE_SAMPLE_S = 0.1
+
+
+def _cam(m: mujoco.MjModel, name: str) -> int:
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name)
+
+
+@pytest.fixture(scope="module")
+def scene_runs():
+    """Each scene opened as a viewer opens it (MjData at qpos0, the file's own options) and stepped
+    10 s: (model, times, qpos every 0.1 s)."""
+    runs = {}
+    for name in SCENES:
+        m = mujoco.MjModel.from_xml_path(str(MODEL_DIR / name))
+        d = mujoco.MjData(m)
+        every = int(round(SCENE_SAMPLE_S / m.opt.timestep))
+        ts, qs = [0.0], [d.qpos.copy()]
+        for _ in range(int(round(SCENE_SPAN_S / SCENE_SAMPLE_S))):
+            mujoco.mj_step(m, d, nstep=every)
+            ts.append(d.time)
+            qs.append(d.qpos.copy())
+        assert np.all(np.isfinite(qs[-1])), name
+        runs[name] = (m, np.array(ts), np.array(qs))
+    return runs
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_every_scene_opens_on_the_camera_that_follows_the_robot(name):
+    """<global cameraid> is an index: it must name `follow`, the scene's cameras compiling before the
+    robot's `track` (the world body's come first).  An index past the cameras compiles silently, so
+    only this check catches a camera added or moved in the file."""
+    m = mujoco.MjModel.from_xml_path(str(MODEL_DIR / name))
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
+    assert names == ["follow", "side", "fall", "track"]
+    assert names[m.vis.global_.cameraid] == "follow"
+    for cam in ("follow", "side"):  # they move with the centre of mass of the world's subtree: the robot
+        c = _cam(m, cam)
+        assert m.cam_bodyid[c] == 0 and m.cam_mode[c] == mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM
+
+
+def test_follow_camera_is_the_render_follow_view(scene_runs):
+    """The scene's default camera is `aerobat render`'s default view (render.FOLLOW_CAMERA about the
+    robot's CoM), at every sampled state of a flight.
+
+    Error model: the file writes the camera's offset and axes to 5 decimals (≤ 5e-6 each) from the
+    CoM at qpos0, also to 5 decimals: position ≤ √3·1e-5 m, axes ≤ 1e-5 after MuJoCo orthonormalises
+    them; the bound 2e-5 holds with margin.
+    """
+    from aerobat_mj.render import FOLLOW_CAMERA
+
+    m, _, qs = scene_runs["scene_flight.xml"]
+    d = mujoco.MjData(m)
+    c = _cam(m, "follow")
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
+    az, el = np.deg2rad(FOLLOW_CAMERA["azimuth"]), np.deg2rad(FOLLOW_CAMERA["elevation"])
+    forward = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    for q in qs[::10]:
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        np.testing.assert_allclose(d.subtree_com[0], d.subtree_com[torso], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d.cam_xpos[c], d.subtree_com[0] - FOLLOW_CAMERA["distance"] * forward,
+                                   rtol=0, atol=2e-5)
+        R = d.cam_xmat[c].reshape(3, 3)
+        np.testing.assert_allclose(R, np.column_stack([right, up, -forward]), rtol=0, atol=2e-5)
+
+
+def _plane_hit(d: mujoco.MjData, m: mujoco.MjModel, g: int, origin: np.ndarray, ray: np.ndarray):
+    """(distance, local xy) where ``ray`` from ``origin`` meets plane geom ``g``, or None."""
+    n = d.geom_xmat[g].reshape(3, 3)[:, 2]
+    den = float(ray @ n)
+    if abs(den) < 1e-12:
+        return None
+    s = float((d.geom_xpos[g] - origin) @ n) / den
+    if s <= 0:
+        return None
+    local = d.geom_xmat[g].reshape(3, 3).T @ (origin + s * ray - d.geom_xpos[g])
+    return s, local[:2]
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_scenery_holds_the_robot_for_the_first_10_s(scene_runs, name):
+    """For 10 s, as a viewer runs it: the robot stays ≥ 1 m in front of both backdrops and above the
+    ground, and behind it `follow` and `side` see a backdrop over their whole vertical field of view
+    (the centre ray meets one inside its rectangle shrunk by the half-height of the view there).
+
+    It can fail: the former scene lost the plain robot below its ground at 3.2 s and the aero and
+    flight robots behind its back backdrop at 2.6 s and 6.3 s."""
+    m, ts, qs = scene_runs[name]
+    d = mujoco.MjData(m)
+    geoms = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("ground", "backdrop_side", "backdrop_far")}
+    assert min(geoms.values()) >= 0
+    for t, q in zip(ts, qs, strict=True):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        com = d.subtree_com[0]
+        for g in geoms.values():
+            n = d.geom_xmat[g].reshape(3, 3)[:, 2]
+            assert (com - d.geom_xpos[g]) @ n > 1.0, f"{name}: at {t:.1f} s the robot is past {m.geom(g).name}"
+        for cam in ("follow", "side"):
+            c = _cam(m, cam)
+            ray = -d.cam_xmat[c].reshape(3, 3)[:, 2]
+            half = np.tan(np.deg2rad(m.cam_fovy[c]) / 2)
+            hits = []
+            for gname in ("backdrop_side", "backdrop_far"):
+                g = geoms[gname]
+                hit = _plane_hit(d, m, g, d.cam_xpos[c], ray)
+                if hit is not None:
+                    s, xy = hit
+                    margin = s * half  # the view's half-height at the backdrop, m (the planes are upright)
+                    if abs(xy[0]) <= m.geom_size[g][0] and abs(xy[1]) <= m.geom_size[g][1] - margin:
+                        hits.append(gname)
+            assert hits, f"{name}: at {t:.1f} s `{cam}` sees past the scenery"
+
+
+def test_the_measured_10_s_excursions_are_the_documented_ones(scene_runs):
+    """models/scene.xml's header and docs/VIEWING.md: in 10 s the plain robot falls 490 m, the aero
+    robot 98 m down and 51 m downwind, the flight robot 25 m down and 10 m downwind (torso, from
+    z = 1 m).  The plain fall is 4.9·t² to the integrator's O(g·h·t) = 0.02 m; the others are
+    rounded to the metre: |error| ≤ 0.6 m."""
+    expect = {"scene.xml": (0.0, 490.0), "scene_aero.xml": (51.0, 98.0), "scene_flight.xml": (10.0, 25.0)}
+    for name, (drift, fall) in expect.items():
+        _, _, qs = scene_runs[name]
+        assert abs(-qs[-1, 0] - drift) <= 0.6 and abs(1.0 - qs[-1, 2] - fall) <= 0.6, (name, qs[-1, :3])
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_default_camera_shows_the_robot_at_0_3_and_8_s(scene_runs, name):
+    """Offscreen, through the scene's default camera, as the viewer opens it: the robot covers ≥ 1 % of
+    the image (MuJoCo's segmentation rendering: pixels of geoms on the robot's bodies) at 0, 3, 8 s."""
+    m, ts, qs = scene_runs[name]
+    d = mujoco.MjData(m)
+    with mujoco.Renderer(m, 120, 160) as r:
+        r.enable_segmentation_rendering()
+        for t in (0.0, 3.0, 8.0):
+            d.qpos[:] = qs[int(np.argmin(np.abs(ts - t)))]
+            mujoco.mj_forward(m, d)
+            r.update_scene(d, camera=int(m.vis.global_.cameraid))
+            seg = r.render()
+            robot = (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (m.geom_bodyid[np.maximum(seg[..., 0], 0)] > 0)
+            assert robot.mean() >= 0.01, f"{name}: robot covers {robot.mean():.2%} of the frame at {t} s"
