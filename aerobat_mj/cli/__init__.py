@@ -7,7 +7,7 @@ No physics lives here.  Exit status: 0 success, 1 a check failed (``validate``),
 
 One module per group of subcommands, each with a ``register(sub)``:
 :mod:`.info` (``info``), :mod:`.commands` (``simulate``, ``demo``),
-:mod:`.render` (``render``, ``plot``), :mod:`.validate`, :mod:`.optimize`,
+:mod:`.render` (``render``, ``plot``), :mod:`.view` (``view``), :mod:`.validate`, :mod:`.optimize`,
 :mod:`.control`; :mod:`.args` holds what they share (parser, exit codes,
 argument types).  Gait and perching files are read by the one loader,
 :mod:`aerobat_mj.gaitfile`.
@@ -28,13 +28,13 @@ import os
 import sys
 import traceback
 
-from . import commands, control, info, optimize, render, study, validate
+from . import commands, control, info, optimize, render, study, validate, view
 from .args import EXIT_INTERNAL_ERROR, EXIT_USER_ERROR, CLIError, Parser, one_line
 from .info import model_card
 
 __all__ = ["main", "build_parser", "model_card", "CLIError", "Parser", "USER_ERRORS"]
 
-SUBCOMMAND_MODULES = (info, commands, render, validate, optimize, control, study)
+SUBCOMMAND_MODULES = (info, commands, render, view, validate, optimize, control, study)
 """The modules whose ``register(sub)`` adds the subcommands, in ``aerobat --help`` order."""
 
 USER_ERRORS: tuple[type[BaseException], ...] = (CLIError, ValueError, OSError, RuntimeError, MemoryError,
