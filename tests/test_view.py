@@ -346,55 +346,51 @@ class DevTools:
         elif method == "Log.entryAdded" and p.get("entry", {}).get("level") == "error":
             self.errors.append(f"log: {p['entry'].get('text', '')}")
 
-    def shots(self, url: str, *, first_within: float, then_after: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """Open ``url``; screenshot until the robot is drawn (at most ``first_within`` s), then once
-        more ``then_after`` s later (wall clock between the two captures).  Returns both RGB images
-        and the seconds between them."""
+    def shots(self, url: str, *, within: float, apart: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Open ``url`` and watch its frames (the DevTools screencast: every frame the page draws, with
+        its time) for at most ``within`` s: a frame that shows the robot, and the first frame drawn at
+        least ``apart`` s after it; while the two do not differ (the flight waits, paused, for the
+        viewer's first frame) the later one takes the first one's place.  Returns the pair and the
+        seconds between them (the last pair seen if none differed; the caller's asserts say so)."""
         import mediapy
         import websockets
 
+        def differ(a: np.ndarray, b: np.ndarray) -> bool:
+            return float(np.abs(_view_region(a).astype(float) - _view_region(b).astype(float)).mean()) > 2.0
+
         async def run():
             async with websockets.connect(self.ws_url, max_size=2**28) as ws:
-                pending: dict[int, asyncio.Future] = {}
                 counter = [0]
 
-                async def reader():
-                    async for raw in ws:
-                        msg = json.loads(raw)
-                        if msg.get("id") in pending:
-                            pending.pop(msg["id"]).set_result(msg)
-                        else:
-                            self._note(msg)
-
-                task = asyncio.create_task(reader())
-
-                async def call(method, **params):
+                async def send(method, **params):
                     counter[0] += 1
-                    fut = asyncio.get_running_loop().create_future()
-                    pending[counter[0]] = fut
                     await ws.send(json.dumps({"id": counter[0], "method": method, "params": params}))
-                    return await asyncio.wait_for(fut, 60)
-
-                async def shot():
-                    r = await call("Page.captureScreenshot", format="png")
-                    return mediapy.decompress_image(base64.b64decode(r["result"]["data"]))
 
                 for domain in ("Runtime", "Log", "Page"):
-                    await call(f"{domain}.enable")
-                await call("Page.navigate", url=url)
-                t_end = time.monotonic() + first_within
-                a = None
-                while time.monotonic() < t_end:
-                    await asyncio.sleep(1.0)
-                    a = await shot()
-                    if robot_pixels(_view_region(a)).sum() > 200:
-                        break
-                t_a = time.monotonic()
-                await asyncio.sleep(then_after)
-                b = await shot()
-                t_b = time.monotonic()
-                task.cancel()
-                return a, b, t_b - t_a
+                    await send(f"{domain}.enable")
+                await send("Page.navigate", url=url)
+                await send("Page.startScreencast", format="png")
+                first = t_first = img = None
+                deadline = time.monotonic() + within
+                while time.monotonic() < deadline:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=within))
+                    if msg.get("method") != "Page.screencastFrame":
+                        self._note(msg)
+                        continue
+                    p = msg["params"]
+                    await send("Page.screencastFrameAck", sessionId=p["sessionId"])
+                    t = float(p["metadata"]["timestamp"])
+                    if first is not None and t - t_first < apart:
+                        continue
+                    img = mediapy.decompress_image(base64.b64decode(p["data"]))
+                    if first is None:
+                        if robot_pixels(_view_region(img)).sum() > 200:
+                            first, t_first = img, t
+                    elif differ(first, img):
+                        return first, img, t - t_first
+                    else:
+                        first, t_first = img, t
+                return (first if first is not None else img), img, 0.0
 
         return asyncio.run(run())
 
@@ -443,7 +439,7 @@ def test_web_viewer_draws_the_flying_robot_in_a_browser(scene):
         port = int(url.rsplit(":", 1)[1].strip("/"))
         assert _listening_addresses(port) in ({"127.0.0.1"}, set())  # set(): not Linux
         browser = DevTools(_chromium())
-        a, b, dt = browser.shots(url, first_within=40.0, then_after=2.0)
+        a, b, dt = browser.shots(url, within=60.0, apart=2.0)
         assert not browser.errors, browser.errors
         assert any("Model loaded" in c for c in browser.console), browser.console[-5:]
         va, vb = _view_region(a).astype(float), _view_region(b).astype(float)
