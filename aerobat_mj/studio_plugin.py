@@ -158,10 +158,8 @@ class StartOnFirstFrame(plugin.ViewerPlugin):
 
 
 def check_port(host: str, port: int) -> None:
-    """Raise a one-line ``OSError`` if ``host:port`` cannot be listened on (``port`` 0: Studio picks the
-    first free one from 8080)."""
-    if port == 0:
-        return
+    """Raise a one-line ``OSError`` if ``host:port`` cannot be listened on (``port`` 0: only the host is
+    checked; Studio picks the first free port from 8080)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
         if os.name == "posix":
@@ -169,8 +167,9 @@ def check_port(host: str, port: int) -> None:
         try:
             s.bind((host, port))
         except OSError as err:
-            raise OSError(f"cannot listen on {host}:{port} ({err.strerror or err}); pick another --port, "
-                          "or 0 for the first free one from 8080") from None
+            fix = ("pick another --port, or 0 for the first free one from 8080" if port else
+                   "give --host an address of this machine, such as 127.0.0.1")
+            raise OSError(f"cannot listen on {host}:{port} ({err.strerror or err}); {fix}") from None
 
 
 def view_web(show: Show, *, host: str = DEFAULT_HOST, port: int = 0,

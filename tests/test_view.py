@@ -241,6 +241,24 @@ def test_view_refuses_bad_input_in_one_line(argv, fragment, capsys):
     assert rc == 2 and fragment in err and len(err.splitlines()) == 1, err
 
 
+def test_view_refuses_a_busy_port_a_bad_host_and_a_model_that_is_not_the_robot(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(OSError, match=f"cannot listen on 127.0.0.1:{port}.*pick another --port"):
+            studio_plugin.check_port("127.0.0.1", port)
+    with pytest.raises(OSError, match="give --host an address of this machine"):
+        studio_plugin.check_port("no-such-host.invalid", 0)
+    other = tmp_path / "ball.xml"
+    other.write_text("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body></worldbody></mujoco>")
+    assert _exit_status(["view", str(other), "--web"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not an Aerobat model" in err and len(err.splitlines()) == 1, err
+
+
 def test_view_refuses_a_run_with_a_gait_and_no_display(tmp_path, paper_run, capsys, monkeypatch):
     run = paper_run.save(tmp_path / "run.npz")
     assert main(["view", str(run), "--gait", "paper"]) == 2
