@@ -70,12 +70,11 @@ about the centre of mass and the CoM velocity.  The continuous attitude (φ, θ,
 from __future__ import annotations
 
 import math
-import sys
-import types
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from ._namesake import make_callable
 from .so3 import euler_zyx, quat_to_mat
 from .trajectory import Trajectory
 
@@ -632,14 +631,4 @@ def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | No
     )
 
 
-class _CallableModule(types.ModuleType):
-    """``aerobat_mj.limit_cycle`` names both this module and its function: importing the submodule
-    rebinds the package attribute to the module, so the module forwards a call to the function and
-    ``aerobat_mj.limit_cycle(traj)`` works whichever the attribute is at the time."""
-
-    def __call__(self, traj: Trajectory, start: float | None = None, *, end: float | None = None,
-                 period: float | None = None) -> LimitCycle:
-        return limit_cycle(traj, start, end=end, period=period)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+make_callable(__name__, limit_cycle)  # aerobat_mj.limit_cycle(traj) works whether it is the module or the function

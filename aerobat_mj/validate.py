@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 
 from . import reference as ref
+from ._namesake import make_callable
 from .aero import AeroForce
 from .gait import FlappingGait
 from .model import AerobatIndex, load_model
@@ -408,3 +409,6 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
     report.phase_wall_s = dict(ph.wall)
     report.wall_time_s = time.perf_counter() - t_wall
     return report
+
+
+make_callable(__name__, validate)  # aerobat_mj.validate(...) works whether it is the module or the function

@@ -561,3 +561,16 @@ def test_the_docs_table_every_config_key_the_plugin_declares(source, heading):
     section = (root / "docs" / "PLUGINS.md").read_text().split(heading, 1)[1].split("\n## ", 1)[0]
     documented = re.findall(r"^\| `(\w+)` \|", section, re.M)
     assert declared and documented == declared
+
+
+def test_the_plugin_has_the_python_readings_and_no_other():
+    """aerobat_mj.aero.READINGS and strip_aero.c's table of readings name the same readings: each
+    Python name compiles in the plugin, and an unknown one is refused naming every known reading."""
+    from aerobat_mj.model import aero_model_xml
+
+    for name in aero.READINGS:
+        mujoco.MjModel.from_xml_string(aero_model_xml(aero_model=name))
+    with pytest.raises(ValueError) as err:
+        mujoco.MjModel.from_xml_string(aero_model_xml(aero_model="viscous"))
+    line = [ln for ln in str(err.value).splitlines() if "aerobat.strip_aero" in ln][-1]
+    assert all(f'"{name}"' in line for name in aero.READINGS) and 'model="viscous"' in line

@@ -116,6 +116,31 @@ static int config_read_choice(const mjModel* m, int instance, const char* plugin
   return config_fail(plugin, instance, key, v, expected);
 }
 
+// A name among n (names[0] the default for a key left unset) into *out (its index); 0 on success,
+// else -1 after a one-line message listing the names.
+static int config_read_name(const mjModel* m, int instance, const char* plugin, const char* key,
+                            const char* const* names, int n, int* out) {
+  const char* v = config_value(m, instance, key);
+  if (!v) {
+    *out = 0;
+    return 0;
+  }
+  for (int i = 0; i < n; i++) {
+    if (strcmp(v, names[i]) == 0) {
+      *out = i;
+      return 0;
+    }
+  }
+  char expected[256];
+  size_t len = 0;
+  expected[0] = '\0';
+  for (int i = 0; i < n && len < sizeof(expected); i++) {
+    len += (size_t)snprintf(expected + len, sizeof(expected) - len, "%s\"%s\"", i == 0 ? "" : (i + 1 == n ? " or " : ", "),
+                            names[i]);
+  }
+  return config_fail(plugin, instance, key, v, expected);
+}
+
 // the name of an integrator, as MJCF writes it
 static const char* config_integrator_name(int integrator) {
   switch (integrator) {

@@ -59,7 +59,8 @@
 // Configuration attributes (MJCF <config key=... value=...>), each read and checked once, in init.
 
 static const char* const kAttributes[] = {
-  "model",           // "quasi-steady" (default) or "paper": the two readings of the paper's equations
+  "model",           // the reading of the paper's equations, a name of kReadings below: "quasi-steady"
+                     //   (default) or "paper" (aerobat_mj.aero.READINGS holds the same names)
   "n_strips",        // spanwise strips per wing, integer in [1, 4096]; default 16
   "wind",            // initial air velocity (the reset value of plugin_state), world frame, m/s: three
                      //   numbers; default "-2 0 0" (paper Section V)
@@ -88,7 +89,7 @@ static const char kName[] = "aerobat.strip_aero";
 typedef struct {
   size_t nbytes;      // size of the whole block
   // the config
-  int paper;          // 1: the paper's literal reading, 0: quasi-steady
+  int reading;        // the reading: an index of kReadings
   int n_strips;
   mjtNum chord;       // m
   mjtNum span;        // m
@@ -235,23 +236,21 @@ static int check_fits(const AeroConfig* cfg) {
 
 static mjtNum sgn(mjtNum x) { return (x > 0) - (x < 0); }
 
-// The force on a strip with airfoil velocity components a (along e_c) and b (along e_n), m/s, and
-// q = 1/2 rho * area, kg/m: fa along e_c, fb along e_n, N.  vv is |v_w|^2 with the spanwise part
-// (the paper reading's magnitude).  Returns 0 (no force) for a strip at rest in the chord plane.
-static inline int strip_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv,
-                              mjtNum* fa, mjtNum* fb) {
-  if (cfg->paper) {
-    // eq. aerodynamic_formulation_2 literally: signed alpha, full |v_w|^2
-    mjtNum al = atan2(b, a) * kDeg;
-    mjtNum cl = lift_fit(al), cd = drag_fit(al);
-    *fa = -q * vv * cd * sgn(a);
-    *fb = q * vv * cl;
-    return 1;
-  }
-  // blade element: chord-normal plane only, alpha = atan2(|b|, |a|) in [0, 90] degrees,
-  // drag D along -v_w, lift L perpendicular to it and opposing the plate's normal motion:
-  // with u = v_w / |v_w|, f_a = L sab u_b - D u_a and f_b = -L sab u_a - D u_b, where
-  // L, D = q |v_w|^2 C_L, C_D (the reference's form; here |v_w|^2 / |v_w| is folded in)
+// The readings of the paper's aerodynamics, each the force on one strip with airfoil velocity
+// components a (along e_c) and b (along e_n), m/s, and q = 1/2 rho * area, kg/m: fa along e_c, fb
+// along e_n, N; vv is |v_w|^2 with the spanwise part, computed only for a reading that asks for it
+// (full_speed).  A reading returns 0 (no force) for a strip it leaves unloaded.  Each mirrors its
+// function of aerobat_mj.aero.READINGS term by term; a new reading is one function here and one
+// row of kReadings (its name is the "model" config value).
+typedef int (*StripForce)(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv, mjtNum* fa,
+                          mjtNum* fb);
+
+// blade element: chord-normal plane only, alpha = atan2(|b|, |a|) in [0, 90] degrees, drag D along
+// -v_w, lift L perpendicular to it and opposing the plate's normal motion: with u = v_w / |v_w|,
+// f_a = L sab u_b - D u_a and f_b = -L sab u_a - D u_b, where L, D = q |v_w|^2 C_L, C_D (the
+// reference's form; here |v_w|^2 / |v_w| is folded in)
+static int quasi_steady_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv, mjtNum* fa,
+                              mjtNum* fb) {
   mjtNum ab = a * a + b * b;
   if (ab <= 0) return 0;
   mjtNum sp = sqrt(ab);
@@ -262,6 +261,33 @@ static inline int strip_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum 
   *fa = qs * (sab * cl * b - cd * a);
   *fb = -qs * (sab * cl * a + cd * b);
   return 1;
+}
+
+// eq. aerodynamic_formulation_2 literally: signed alpha, full |v_w|^2
+static int paper_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv, mjtNum* fa,
+                       mjtNum* fb) {
+  mjtNum al = atan2(b, a) * kDeg;
+  mjtNum cl = lift_fit(al), cd = drag_fit(al);
+  *fa = -q * vv * cd * sgn(a);
+  *fb = q * vv * cl;
+  return 1;
+}
+
+typedef struct {
+  const char* name;    // the "model" config value (and the key of aerobat_mj.aero.READINGS)
+  StripForce force;    // the strip force
+  int full_speed;      // it needs vv, |v_w|^2 with the spanwise part
+} Reading;
+
+static const Reading kReadings[] = {
+  {"quasi-steady", quasi_steady_force, 0},
+  {"paper", paper_force, 1},
+};
+#define NREADING ((int)(sizeof(kReadings) / sizeof(kReadings[0])))
+
+static inline int strip_force(const AeroConfig* cfg, mjtNum q, mjtNum a, mjtNum b, mjtNum vv,
+                              mjtNum* fa, mjtNum* fb) {
+  return kReadings[cfg->reading].force(cfg, q, a, b, vv, fa, fb);
 }
 
 // The largest normal-force slope K = -d fb / d b / (q U) over the angle of attack, at airspeed
@@ -309,7 +335,7 @@ static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[
     mjtNum a = Aa + rj * Ba;  // airfoil velocity along e_c
     mjtNum b = Ab + rj * Bb;  // airfoil velocity along e_n
     mjtNum fa, fb;
-    mjtNum vv = cfg->paper ? AA + 2.0 * rj * AB + rj * rj * BB : 0;
+    mjtNum vv = kReadings[cfg->reading].full_speed ? AA + 2.0 * rj * AB + rj * rj * BB : 0;
     if (!strip_force(cfg, q, a, b, vv, &fa, &fb)) continue;
     Fa += fa;
     Fb += fb;
@@ -330,7 +356,9 @@ static void wing_wrench(const AeroConfig* cfg, const mjtNum* R, const mjtNum v0[
 static int read_config(const mjModel* m, int instance, AeroConfig* cfg) {
   static const double kWind[3] = {-2.0, 0.0, 0.0};
   int nocheck;
-  if (config_read_choice(m, instance, kName, "model", "quasi-steady", "paper", &cfg->paper) ||
+  const char* names[NREADING];
+  for (int i = 0; i < NREADING; i++) names[i] = kReadings[i].name;
+  if (config_read_name(m, instance, kName, "model", names, NREADING, &cfg->reading) ||
       config_read_int(m, instance, kName, "n_strips", 16, 1, MAX_STRIPS, &cfg->n_strips) ||
       config_read_numbers(m, instance, kName, "wind", 3, kWind, CONFIG_FINITE,
                           "three finite numbers (m/s, world frame), e.g. \"-2 0 0\"", cfg->wind) ||
