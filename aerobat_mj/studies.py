@@ -59,6 +59,8 @@ __all__ = [
     "wilson_interval",
     "plot_study",
     "study_figure",
+    "probe_controller",
+    "CONTROLLER_PROTOCOL",
 ]
 
 FILE_FORMAT = "aerobat-study-1"
@@ -136,6 +138,25 @@ def resolve_controller(spec: str) -> Callable:
     if not callable(obj):
         raise ValueError(f"controller {spec!r}: {attr} is not callable (it must be factory(case, model))")
     return obj
+
+
+CONTROLLER_PROTOCOL = ("kp", "kd", "reference", "reset", "command", "advance")
+"""What a controller factory's object must have (see :func:`aerobat_mj.control.simulate_controlled`)."""
+
+
+def probe_controller(spec: StudySpec) -> None:
+    """Build ``spec``'s controller for case 0 on the nominal model and check it is a controller
+    (:data:`CONTROLLER_PROTOCOL`), before any work: a one-line ValueError naming the spec otherwise."""
+    factory = resolve_controller(spec.controller)
+    try:
+        ctrl = factory(spec.distribution.draw(0), _models()[0])
+    except Exception as exc:  # the user's factory: any failure is its own
+        raise ValueError(f"controller {spec.controller!r}: factory(case, model) failed on case 0 "
+                         f"({type(exc).__name__}: {exc})") from None
+    missing = [a for a in CONTROLLER_PROTOCOL if not hasattr(ctrl, a)]
+    if missing:
+        raise ValueError(f"controller {spec.controller!r}: factory(case, model) returned a {type(ctrl).__name__}, "
+                         f"which lacks {', '.join(missing)} (a controller has {', '.join(CONTROLLER_PROTOCOL)})")
 
 
 def _attitude(case: dict, model):
@@ -384,8 +405,8 @@ def control_study(n_cases: int, *, controller: str = "attitude", seed: int = 202
                     ("max_retries", max_retries + 1)):
         if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    resolve_controller(controller)  # fails here, before any work, if it does not import
     spec = StudySpec(controller, distribution or Distribution(seed=seed), horizon, hold)
+    probe_controller(spec)  # fails here, before any work, if it does not import or make a controller
     settings = spec.settings()
     out = check_output_path(out, (".jsonl",))
     with ResultsFile(out, settings, resume=resume) as results:

@@ -411,3 +411,18 @@ def test_performance_page_marks_loaded_and_quick_figures():
     clean = pt.page(results[:1], info, ("load average: 0.1", 0.1), False, 0.5, "x")
     assert "PLACEHOLDER" not in clean
     assert "PLACEHOLDER" in pt.page(results[:1], info, ("load average: 0.1", 0.1), True, 0.5, "x")
+
+
+def test_a_users_controller_that_is_no_controller_is_a_usage_error(tmp_path):
+    """`--controller os:getcwd` imports but makes no controller: exit 2 before any work, nothing left."""
+    out = tmp_path / "s.jsonl"
+    r = run("study", "control", "--cases", "2", "--controller", "os:getcwd", "--out", out)
+    assert_user_error(r, "--controller os:getcwd", "factory(case, model) failed on case 0")
+    assert not out.exists()
+    r = run("study", "control", "--cases", "2", "--controller", "aerobat_mj.gait:FlappingGait", "--out", out)
+    assert_user_error(r, "--controller", "factory(case, model)")
+    assert not out.exists()
+
+
+def test_control_seed_is_checked_with_its_option_name():
+    assert_user_error(run("control", "attitude", "--seed", "-1"), "--seed", "≥ 0", "'-1'")

@@ -15,6 +15,7 @@ from .args import (
     add_wind_arg,
     finite_float,
     nonnegative_float,
+    nonnegative_int,
     output_file,
     positive_float,
 )
@@ -148,7 +149,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="attitude: sensor noise σ, deg per axis")
     s.add_argument("--noise-rate", type=nonnegative_float, default=0.0,
                    help="attitude: rate sensor noise σ, rad/s per axis")
-    s.add_argument("--seed", type=int, default=0, help="attitude: noise seed")
+    s.add_argument("--seed", type=nonnegative_int, default=0, help="attitude: noise seed (≥ 0)")
     s.add_argument("--phase", type=finite_float, default=0.0, help="start the gait this many wingbeats ahead")
     add_wind_arg(s)
     s.add_argument("--aero", choices=RegistryChoices("aerobat_mj.aero", "AERO_MODELS", ("none",)),

@@ -19,6 +19,7 @@ from .args import (
     output_file,
     positive_float,
     positive_int,
+    user_input,
 )
 from .control import CONTROLLERS
 
@@ -51,9 +52,11 @@ def _cmd(args: argparse.Namespace) -> int:
     studies.check_ray_address(args.ray_address)
     if args.executor == "local" and args.ray_address is not None:
         raise ValueError("--ray-address needs --executor ray")
-    studies.resolve_controller(args.controller)  # a spec that does not import: one line, exit 2
     # one option per field of the distribution, each with the field's name as its dest
     dist = studies.Distribution(**{f.name: getattr(args, f.name) for f in dataclasses.fields(studies.Distribution)})
+    with user_input("--controller", args.controller, "attitude, pid, or a module:factory(case, model) returning "
+                    "a controller"):
+        studies.probe_controller(studies.StudySpec(args.controller, dist, args.horizon, args.hold))
     out = args.out
     if out == DEFAULT_OUT and not out.parent.is_dir():
         out.parent.mkdir(parents=True)
