@@ -516,41 +516,11 @@ def wingbeat_distances(traj: Trajectory, start: float | None = None, *, end: flo
     return sec.times[1:], sec.relative(np.diff(sec.samples, axis=0))
 
 
-def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | None = None,
-                period: float | None = None) -> LimitCycle:
-    """Whether ``traj`` has settled into a limit cycle, and the cycle's means over whole wingbeats.
-
-    Args:
-        traj: a run (``simulate()``'s, or loaded), uniformly sampled.
-        start: the window's start, s; the window is the whole wingbeats from there to ``end``
-            (default: the last whole second up to ``end``, :data:`DEFAULT_WINDOW_S`, in
-            wingbeats counted from the run's start).
-        end: the latest time the window may reach, s (default: the end of the run); the
-            analysis ignores the run after it.
-        period: the wingbeat period T, s (default: 1/f of the gait in ``traj.meta["gait"]``;
-            required for a gait with no frequency: a perching manoeuvre, a plain callable).
-
-    Returns:
-        A :class:`LimitCycle`; the error model of its tolerance is in the module docstring.
-
-    Raises:
-        ValueError: no period known and none given; a non-uniform time axis; a run under 2 whole
-            wingbeats; a ``start`` or ``end`` outside the run, or a window of fewer than 2 whole
-            wingbeats.
-    """
-    sec = _Section.of(traj, start, end, period)
-    T, h, start_s, n_beats = sec.T, sec.h, sec.start_s, sec.n_beats
-    times, samples, first, win_k = sec.times, sec.samples, sec.first, sec.win_k
-    ua, ub, ia, ib, win = sec.ua, sec.ub, sec.ia, sec.ib, sec.win
-    groups, scale, relative = sec.groups, sec.scale, sec.relative
-    x, t = sec.x, np.asarray(traj.time, dtype=float)
-    steps = T / h
-
-    spreads = np.ptp(samples[win_k], axis=0)
-    by_group = {name: float(spreads[g].max() / s)
-                for (name, *_), g, s in zip(STATE_GROUPS, groups, scale, strict=True)}
-    spread = max(by_group.values())
-
+def _error_terms(traj: Trajectory, sec, x: np.ndarray, t: np.ndarray, samples: np.ndarray, steps: float):
+    """The tolerance's terms (relative to each group's scale): (truncation, sampling grid, round-off,
+    the measured contraction per wingbeat or None, the error memory in wingbeats); the module
+    docstring gives the error model."""
+    h, first, win_k, ia, ib, win, relative = sec.h, sec.first, sec.win_k, sec.ia, sec.ib, sec.win, sec.relative
     # the sampling grid: max|Δ⁴x|/24 around each interpolated sample of the window
     grid = 0.0
     off = first[win_k][first[win_k] >= 0]
@@ -581,6 +551,60 @@ def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | No
     trunc = memory * float(beat_sums.max())
     roundoff = memory * round_step + round_time
 
+    return trunc, grid, roundoff, rho, memory
+
+
+def _window_means(traj: Trajectory, sec):
+    """The window's means and ranges: (continuous ZYX Euler means deg (3,), the principal-branch
+    pitch mean rad, Π mean (3,), CoM velocity mean (3,) m/s, the window's pitch deg, the largest
+    tilt out of the sagittal plane deg, its round-off bound deg)."""
+    ua, ub, ia, ib, win = sec.ua, sec.ub, sec.ia, sec.ib, sec.win
+    euler_mean = np.rad2deg(_window_mean(np.asarray(traj.euler, dtype=float), ua, ub))
+    principal = _window_mean(euler_zyx(traj.rotation)[:, 1:2], ua, ub)[0]
+    pi_mean = _window_mean(np.asarray(traj.angular_momentum, dtype=float), ua, ub)
+    v_mean = _window_mean(np.asarray(traj.com_vel, dtype=float), ua, ub)
+    pitch_win = np.rad2deg(win[:, 1])
+    tilt = float(np.rad2deg(_tilt(np.asarray(traj.qpos, dtype=float)[ia:ib + 1, 3:7]).max()))
+    tilt_tol = float(np.rad2deg(PLANARITY_ROUNDOFF_FACTOR * float(ib) ** 2 * EPS))
+
+    return euler_mean, principal, pi_mean, v_mean, pitch_win, tilt, tilt_tol
+
+
+def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | None = None,
+                period: float | None = None) -> LimitCycle:
+    """Whether ``traj`` has settled into a limit cycle, and the cycle's means over whole wingbeats.
+
+    Args:
+        traj: a run (``simulate()``'s, or loaded), uniformly sampled.
+        start: the window's start, s; the window is the whole wingbeats from there to ``end``
+            (default: the last whole second up to ``end``, :data:`DEFAULT_WINDOW_S`, in
+            wingbeats counted from the run's start).
+        end: the latest time the window may reach, s (default: the end of the run); the
+            analysis ignores the run after it.
+        period: the wingbeat period T, s (default: 1/f of the gait in ``traj.meta["gait"]``;
+            required for a gait with no frequency: a perching manoeuvre, a plain callable).
+
+    Returns:
+        A :class:`LimitCycle`; the error model of its tolerance is in the module docstring.
+
+    Raises:
+        ValueError: no period known and none given; a non-uniform time axis; a run under 2 whole
+            wingbeats; a ``start`` or ``end`` outside the run, or a window of fewer than 2 whole
+            wingbeats.
+    """
+    sec = _Section.of(traj, start, end, period)
+    T, h, start_s, n_beats = sec.T, sec.h, sec.start_s, sec.n_beats
+    times, samples, first, win_k = sec.times, sec.samples, sec.first, sec.win_k
+    groups, scale, relative = sec.groups, sec.scale, sec.relative
+    x, t = sec.x, np.asarray(traj.time, dtype=float)
+    steps = T / h
+
+    spreads = np.ptp(samples[win_k], axis=0)
+    by_group = {name: float(spreads[g].max() / s)
+                for (name, *_), g, s in zip(STATE_GROUPS, groups, scale, strict=True)}
+    spread = max(by_group.values())
+
+    trunc, grid, roundoff, rho, memory = _error_terms(traj, sec, x, t, samples, steps)
     tol = 2.0 * (trunc + grid + roundoff)
     settled = spread <= tol
     settling = None
@@ -591,14 +615,7 @@ def limit_cycle(traj: Trajectory, start: float | None = None, *, end: float | No
             k -= 1
         settling = float(times[k])
 
-    euler_mean = np.rad2deg(_window_mean(np.asarray(traj.euler, dtype=float), ua, ub))
-    principal = _window_mean(euler_zyx(traj.rotation)[:, 1:2], ua, ub)[0]
-    pi_mean = _window_mean(np.asarray(traj.angular_momentum, dtype=float), ua, ub)
-    v_mean = _window_mean(np.asarray(traj.com_vel, dtype=float), ua, ub)
-    pitch_win = np.rad2deg(win[:, 1])
-    tilt = float(np.rad2deg(_tilt(np.asarray(traj.qpos, dtype=float)[ia:ib + 1, 3:7]).max()))
-    tilt_tol = float(np.rad2deg(PLANARITY_ROUNDOFF_FACTOR * float(ib) ** 2 * EPS))
-
+    euler_mean, principal, pi_mean, v_mean, pitch_win, tilt, tilt_tol = _window_means(traj, sec)
     return LimitCycle(
         settled=bool(settled),
         spread=float(spread),

@@ -302,6 +302,40 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
+def _cost_and_sensitivity(report, ph, gait, mj, rf, init, model, n: int, rate: float, *, aero, wind, timestep,
+                          n_strips, cost_duration: float, perturbation: float) -> None:
+    """The gait cost of both simulators over ``cost_duration`` (s), and each one's growth of a
+    ``perturbation`` (rad/s) of the initial torso rate, into ``report``."""
+    w = wind
+    report.cost_mujoco = mj.gait_cost()
+    report.cost_reference = rf.gait_cost()
+    report.cost_rel = report.cost_reference / report.cost_mujoco - 1.0
+    report.cost_tolerance = cost_tolerance(timestep)
+    push = np.r_[0, 0, 0, perturbation, perturbation, perturbation, np.zeros(model.nv - 6)]
+    mj2 = ph.run("mujoco_perturbed", f"MuJoCo again, initial torso rate pushed by {perturbation:g} rad/s: "
+                                     f"{cost_duration:g} s",
+                 lambda: simulate(gait, cost_duration, aero=aero, wind=tuple(w), timestep=timestep,
+                                  n_strips=n_strips, initial={"qpos": mj.qpos[0], "qvel": mj.qvel[0] + push}))
+    rf2 = ph.run("reference_perturbed", f"reference model again, pushed: {cost_duration:g} s",
+                 lambda: ref.simulate_reference(gait, cost_duration, timestep=timestep, aero=aero, wind=tuple(w),
+                                                n_strips=n_strips, initial=_perturbed(init, perturbation)),
+                 expect_s=rate * cost_duration)
+    runs = {"mujoco": (mj.body_pos, mj2.body_pos, mj.gait_cost(), mj2.gait_cost()),
+            "reference": (rf.p, rf2.p, rf.gait_cost(), rf2.gait_cost())}
+    for name, (pa, pb, ca, cb) in runs.items():
+        m_ = min(len(pa), len(pb))
+        sep = np.abs(pa[:m_] - pb[:m_]).max(axis=1)
+        report.sensitivity[name] = {
+            "perturbation_rad_s": perturbation,
+            "position_separation_at_end_m": float(sep[-1]),
+            # how much the separation grew from the first step to the end
+            "growth_factor": float(sep[-1] / max(sep[1], 1e-300)),
+            "cost_change_rel": float(cb / ca - 1.0),
+        }
+    sep_mr = np.abs(mj.body_pos[:n] - rf.p[:n]).max(axis=1)
+    report.sensitivity["mujoco_vs_reference_position_at_end_m"] = float(sep_mr[-1])
+
+
 def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-steady", wind=tuple(PAPER.wind),
              timestep: float = 2e-4, n_strips: int = 16, n_states: int = 100, seed: int = 0,
              cost_duration: float | None = None, perturbation: float = 1e-9,
@@ -379,33 +413,8 @@ def validate(gait=None, *, duration: float = 0.3, aero: str | None = "quasi-stea
     ph.say(f"  trajectories over {duration:g} s: attitude {report.attitude_rad:.2e} rad, "
            f"position {report.position_m:.2e} m")
     if cost_duration:
-        report.cost_mujoco = mj.gait_cost()
-        report.cost_reference = rf.gait_cost()
-        report.cost_rel = report.cost_reference / report.cost_mujoco - 1.0
-        report.cost_tolerance = cost_tolerance(timestep)
-        push = np.r_[0, 0, 0, perturbation, perturbation, perturbation, np.zeros(model.nv - 6)]
-        mj2 = ph.run("mujoco_perturbed", f"MuJoCo again, initial torso rate pushed by {perturbation:g} rad/s: "
-                                         f"{cost_duration:g} s",
-                     lambda: simulate(gait, cost_duration, aero=aero, wind=tuple(w), timestep=timestep,
-                                      n_strips=n_strips, initial={"qpos": mj.qpos[0], "qvel": mj.qvel[0] + push}))
-        rf2 = ph.run("reference_perturbed", f"reference model again, pushed: {cost_duration:g} s",
-                     lambda: ref.simulate_reference(gait, cost_duration, timestep=timestep, aero=aero, wind=tuple(w),
-                                                    n_strips=n_strips, initial=_perturbed(init, perturbation)),
-                     expect_s=rate * cost_duration)
-        runs = {"mujoco": (mj.body_pos, mj2.body_pos, mj.gait_cost(), mj2.gait_cost()),
-                "reference": (rf.p, rf2.p, rf.gait_cost(), rf2.gait_cost())}
-        for name, (pa, pb, ca, cb) in runs.items():
-            m_ = min(len(pa), len(pb))
-            sep = np.abs(pa[:m_] - pb[:m_]).max(axis=1)
-            report.sensitivity[name] = {
-                "perturbation_rad_s": perturbation,
-                "position_separation_at_end_m": float(sep[-1]),
-                # how much the separation grew from the first step to the end
-                "growth_factor": float(sep[-1] / max(sep[1], 1e-300)),
-                "cost_change_rel": float(cb / ca - 1.0),
-            }
-        sep_mr = np.abs(mj.body_pos[:n] - rf.p[:n]).max(axis=1)
-        report.sensitivity["mujoco_vs_reference_position_at_end_m"] = float(sep_mr[-1])
+        _cost_and_sensitivity(report, ph, gait, mj, rf, init, model, n, rate, aero=aero, wind=w, timestep=timestep,
+                              n_strips=n_strips, cost_duration=cost_duration, perturbation=perturbation)
     report.phase_wall_s = dict(ph.wall)
     report.wall_time_s = time.perf_counter() - t_wall
     return report
