@@ -39,7 +39,7 @@ import mujoco
 import numpy as np
 
 from .coefficients import drag_coefficient, lift_coefficient
-from .params import PAPER, AerobatParams
+from .params import DEFAULT_N_STRIPS, MAX_N_STRIPS, PAPER, AerobatParams
 
 __all__ = [
     "AERO_MODELS",
@@ -58,10 +58,6 @@ __all__ = [
     "ensure_callback_free",
 ]
 
-DEFAULT_N_STRIPS = 16
-"""Default strip count, from the convergence study in docs/REPRODUCTION.md."""
-MAX_N_STRIPS = 4096
-"""The largest strip count, per wing (the native plugin's bound, ``aerobat.strip_aero``)."""
 
 _DEG = 180.0 / np.pi
 

@@ -67,7 +67,7 @@ AERO_PLUGIN = "aerobat.strip_aero"
 def model_path(scene: bool = False, aero: bool = False) -> Path:
     """Path of a bundled model file.
 
-    ``aerobat.xml`` (plain MJCF), ``scene.xml`` (``scene=True``: floor, light, cameras), or their
+    ``aerobat.xml`` (plain MJCF), ``scene.xml`` (``scene=True``: sky, light, scenery, cameras), or their
     variants with the native aerodynamics plugin attached to both wings (``aero=True``:
     ``aerobat_aero.xml``, ``scene_aero.xml``).
     """
@@ -331,7 +331,7 @@ def load_model(path: str | Path | None = None, *, scene: bool = False) -> mujoco
 
     Args:
         path: an MJCF file; defaults to the bundled model (or scene).
-        scene: with ``path=None``, load ``scene.xml`` (floor, light, cameras).
+        scene: with ``path=None``, load ``scene.xml`` (sky, light, scenery, cameras).
 
     Raises:
         FileNotFoundError: the file does not exist (the message names it).

@@ -34,6 +34,8 @@ __all__ = [
     "CLOSED_LOOP_KD",
     "COST_WEIGHTS",
     "PID_PAPER_GAINS",
+    "DEFAULT_N_STRIPS",
+    "MAX_N_STRIPS",
     "MIRROR",
 ]
 
@@ -145,3 +147,8 @@ COST_WEIGHTS = (5.0, 5.0, 5.0, 1e-5)
 
 PID_PAPER_GAINS = {"kp": 0.0012, "kd": 0.0012, "ki": 0.006}
 """Section V's joint PID: kp = kd = 0.0012 (N·m/rad, N·m·s/rad), ki = 0.006 (N·m/(rad·s))."""
+
+DEFAULT_N_STRIPS = 16
+"""Spanwise strips per wing of the aerodynamics, by default (the convergence study of docs/REPRODUCTION.md)."""
+MAX_N_STRIPS = 4096
+"""The largest strip count per wing (the native plugin ``aerobat.strip_aero``'s bound)."""

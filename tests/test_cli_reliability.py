@@ -112,7 +112,6 @@ def unwritable_dir(tmp_path) -> Path:
 def test_strips_range_is_in_the_parser_and_help():
     """--strips is refused while parsing, naming the option, the value and the range, once; --help shows
     the range, which is the engine's."""
-    assert cli_commands.MAX_STRIPS == aero.MAX_N_STRIPS
     err = assert_user_error(run("simulate", "--strips", "100000"), "--strips", "'100000'", f"1–{aero.MAX_N_STRIPS}")
     assert err.count(str(aero.MAX_N_STRIPS)) == 1 and "n_strips" not in err
     assert_user_error(run("simulate", "--strips", "0"), "--strips", "'0'")

@@ -574,3 +574,16 @@ def test_the_plugin_has_the_python_readings_and_no_other():
         mujoco.MjModel.from_xml_string(aero_model_xml(aero_model="viscous"))
     line = [ln for ln in str(err.value).splitlines() if "aerobat.strip_aero" in ln][-1]
     assert all(f'"{name}"' in line for name in aero.READINGS) and 'model="viscous"' in line
+
+
+def test_the_strip_bound_is_the_plugins():
+    """aerobat_mj.params.MAX_N_STRIPS (the Python check and the CLI's --strips range) is the plugin's bound."""
+    from aerobat_mj.model import aero_model_xml
+    from aerobat_mj.params import MAX_N_STRIPS
+
+    assert aero.MAX_N_STRIPS == MAX_N_STRIPS
+    mujoco.MjModel.from_xml_string(aero_model_xml(n_strips=MAX_N_STRIPS))
+    with pytest.raises(ValueError, match="n_strips"):
+        mujoco.MjModel.from_xml_string(aero_model_xml(n_strips=MAX_N_STRIPS + 1))
+    with pytest.raises(ValueError, match=rf"\[1, {MAX_N_STRIPS}\]"):
+        aero.check_strips(MAX_N_STRIPS + 1)

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from ..gaitfile import load_gait
 from ..limit_cycle import limit_cycle
+from ..params import DEFAULT_N_STRIPS, MAX_N_STRIPS
 from .args import (
     DefaultsHelpFormatter,
     UserInputError,
@@ -26,7 +27,7 @@ from .args import (
     without_negative_zeros,
 )
 
-__all__ = ["register", "summary", "REFERENCE_STEP", "LIMIT_CYCLE_MIN_DURATION", "MAX_STRIPS", "PEAK_BYTES_PER_STEP"]
+__all__ = ["register", "summary", "REFERENCE_STEP", "LIMIT_CYCLE_MIN_DURATION", "PEAK_BYTES_PER_STEP"]
 
 REFERENCE_STEP = 2e-4
 """The step (s) the printed gait cost is normalised to: the paper's 0.2 ms."""
@@ -103,10 +104,6 @@ class _Progress:
         if self.bar is not None:
             self.bar.close()
 
-
-MAX_STRIPS = 4096
-"""The largest ``--strips``: :data:`aerobat_mj.aero.MAX_N_STRIPS`, repeated here because the parser may
-not import the engine side (``tests/test_cli_reliability.py`` checks that the two agree)."""
 
 PEAK_BYTES_PER_STEP = 2000
 """Peak memory of a run per recorded step, bytes: measured 1.87 kB (the growth of the peak RSS over a
@@ -268,8 +265,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "in its metadata (timestep_validated: false)")
     s.add_argument("--initial", choices=["momentum", "rest"], default="momentum",
                    help="initial state: zero Π with the gait's rates, or at rest")
-    s.add_argument("--strips", type=int_range(1, MAX_STRIPS, "strips per wing"), default=None,
-                   help=f"aero strips per wing, 1–{MAX_STRIPS} (None: 16)")
+    s.add_argument("--strips", type=int_range(1, MAX_N_STRIPS, "strips per wing"), default=None,
+                   help=f"aero strips per wing, 1–{MAX_N_STRIPS} (None: {DEFAULT_N_STRIPS})")
     s.add_argument("--out", type=output_file((".npz",), "a trajectory"), default=None,
                    help="write the trajectory here (.npz)")
     s.set_defaults(func=_cmd_simulate)
