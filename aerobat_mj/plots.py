@@ -32,7 +32,7 @@ from .gait import JOINT_ORDER, FlappingGait, Gait, RollTarget
 from .trajectory import Trajectory
 
 __all__ = ["plot_gait", "plot_perching", "plot_control", "gait_figure", "perching_figure", "control_figure",
-           "joint_offsets", "roll_target_of"]
+           "joint_offsets", "roll_target_of", "has_perching", "NO_PERCHING"]
 
 _XYZ = ("x", "y", "z")
 _EULER = ("roll φ", "pitch θ", "yaw ψ")
@@ -47,15 +47,37 @@ def _check_traj(traj: Trajectory) -> None:
         raise ValueError(f"the trajectory has {len(traj)} sample(s); a plot needs at least 2")
 
 
-def roll_target_of(traj: Trajectory, roll_target: RollTarget | None = None) -> RollTarget:
+NO_PERCHING = "this run has no perching manoeuvre: no roll target to track"
+"""The note a perching or control figure carries for a run whose gait has no perching offset."""
+
+
+def has_perching(traj: Trajectory) -> bool | None:
+    """Whether the run's gait (``traj.meta["gait"]``, :func:`aerobat_mj.gait.describe_gait`) carries a
+    perching offset anywhere in it; None when the trajectory does not say (no gait in its meta)."""
+    gait = traj.meta.get("gait") if isinstance(traj.meta, dict) else None
+    if not isinstance(gait, dict):
+        return None
+
+    def walk(d) -> bool:
+        if isinstance(d, dict):
+            return d.get("type") == "PerchingGait" or any(walk(v) for v in d.values())
+        return False
+
+    return walk(gait)
+
+
+def roll_target_of(traj: Trajectory, roll_target: RollTarget | None = None) -> RollTarget | None:
     """The roll target to plot: ``roll_target`` if given, else ``traj.meta['roll_target']``
-    (a dict of :class:`~aerobat_mj.gait.RollTarget` fields) if present, else ``RollTarget()``
-    (the paper's t0 and T = 0.2 s)."""
+    (a dict of :class:`~aerobat_mj.gait.RollTarget` fields) if present, else None for a run whose
+    gait has no perching offset (:func:`has_perching`), else ``RollTarget()`` (the paper's t0 and
+    T = 0.2 s)."""
     if roll_target is not None:
         return roll_target
     spec = traj.meta.get("roll_target") if isinstance(traj.meta, dict) else None
     if isinstance(spec, dict):
         return RollTarget(**{k: spec[k] for k in ("t0", "T", "literal", "sign") if k in spec})
+    if has_perching(traj) is False:
+        return None
     return RollTarget()
 
 
@@ -106,9 +128,14 @@ def _panel_joints(ax, t: np.ndarray, theta: np.ndarray, ylabel: str) -> None:
     ax.legend(loc="best", fontsize="x-small", ncol=3, framealpha=0.8)
 
 
-def _panel_roll_rate(ax, traj: Trajectory, target: RollTarget) -> None:
+def _panel_roll_rate(ax, traj: Trajectory, target: RollTarget | None) -> None:
     t = np.asarray(traj.time, dtype=float)
     ax.plot(t, np.rad2deg(traj.omega_body[:, 0]), color="tab:blue", label="ω_B,x (simulated)")
+    if target is None:
+        ax.set_title(NO_PERCHING, fontsize="small")
+        ax.set_ylabel("roll rate [deg/s]")
+        ax.legend(loc="best", fontsize="small")
+        return
     ax.plot(t, np.rad2deg(target.rate(t)), color="k", ls="--", label="φ̇_r (target)")
     win = target.window(t)
     if np.any(win):
@@ -117,8 +144,11 @@ def _panel_roll_rate(ax, traj: Trajectory, target: RollTarget) -> None:
     ax.legend(loc="best", fontsize="small")
 
 
-def _plot_roll_reference(ax, traj: Trajectory, target: RollTarget) -> None:
-    """φ_r, shifted to start at the run's initial roll (φ_r itself spans −90°..+90°)."""
+def _plot_roll_reference(ax, traj: Trajectory, target: RollTarget | None) -> None:
+    """φ_r, shifted to start at the run's initial roll (φ_r itself spans −90°..+90°); nothing without a target."""
+    if target is None:
+        ax.legend(loc="best", fontsize="small", ncol=2)
+        return
     t = np.asarray(traj.time, dtype=float)
     ref = target.angle(t) - target.angle(t[0]) + np.unwrap(np.asarray(traj.euler, dtype=float)[:, 0])[0]
     ax.plot(t, np.rad2deg(ref), color="k", ls=":", label="φ_r target (from initial roll)")

@@ -425,3 +425,9 @@ def test_a_users_controller_that_is_no_controller_is_a_usage_error(tmp_path):
 
 def test_control_seed_is_checked_with_its_option_name():
     assert_user_error(run("control", "attitude", "--seed", "-1"), "--seed", "≥ 0", "'-1'")
+
+
+def test_an_interrupted_study_says_what_it_saved(tmp_path):
+    from aerobat_mj.cli import study as cli_study
+
+    assert cli_study._saved(tmp_path / "none.jsonl", 5) == "no case had finished, so nothing was saved"

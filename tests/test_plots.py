@@ -205,3 +205,18 @@ def test_cli_plot(traj, tmp_path, capsys):
     assert args.func(args) == 0
     assert "wrote" in capsys.readouterr().out
     _assert_png(tmp_path / "run_perching.png")
+
+
+def test_a_run_without_perching_gets_no_roll_target_and_says_so(tmp_path):
+    """`plot --kind perching` of a plain gait run: no φ̇_r/φ_r lines (the run never had them), a note."""
+    from aerobat_mj.sim import simulate
+
+    tr = simulate(None, 0.01)
+    assert plots.has_perching(tr) is False and plots.roll_target_of(tr) is None
+    fig = plots.perching_figure(tr)
+    ax = fig.axes[0]
+    labels = [ln.get_label() for ln in ax.get_lines()]
+    assert labels == ["ω_B,x (simulated)"] and ax.get_title() == plots.NO_PERCHING
+    assert all("φ_r" not in ln.get_label() for ln in fig.axes[1].get_lines())
+    perch = simulate(PerchingGait(FlappingGait.paper(), PerchingOffset.paper()), 0.01)
+    assert plots.has_perching(perch) is True and plots.roll_target_of(perch) == RollTarget()

@@ -475,10 +475,12 @@ def test_ctrl_c_leaves_a_valid_file(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C reaches the whole process group
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["aerobat study: interrupted"]
     assert out.read_bytes().endswith(b"\n")
     cases = _raw_cases(out)
     assert len(cases) == len(set(cases)) < 40
+    # one line: how many cases were saved where, and how to continue
+    assert err.strip().splitlines() == [f"aerobat study: interrupted; {len(cases)} of 40 cases saved in {out}; "
+                                        "run the same command with --resume to continue"]
 
 
 @pytest.mark.parametrize(("args", "needle"), [

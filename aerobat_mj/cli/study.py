@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import signal
+import sys
 from pathlib import Path
 
 from ..params import PAPER_T0
@@ -46,6 +47,18 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, old)
 
 
+def _saved(out: Path, n_cases: int) -> str:
+    """What an interrupted study left: the cases saved in ``out`` and how to continue."""
+    from .. import studies  # lazy: the study imports MuJoCo (see aerobat_mj.cli)
+
+    try:
+        _, rows = studies.read_results(out)
+    except (OSError, ValueError):
+        return "no case had finished, so nothing was saved"
+    k = len([r for r in rows if r["case"] < n_cases])
+    return f"{k} of {n_cases} cases saved in {out}; run the same command with --resume to continue"
+
+
 def _cmd(args: argparse.Namespace) -> int:
     from .. import studies  # lazy: the study imports MuJoCo (see aerobat_mj.cli)
 
@@ -60,12 +73,16 @@ def _cmd(args: argparse.Namespace) -> int:
     out = args.out
     if out == DEFAULT_OUT and not out.parent.is_dir():
         out.parent.mkdir(parents=True)
-    with _sigterm_as_interrupt():
-        summary = studies.control_study(
-            args.cases, controller=args.controller, distribution=dist, horizon=args.horizon, hold=args.hold,
-            executor=args.executor, workers=args.workers, ray_address=args.ray_address,
-            chunk_size=args.chunk_size, max_retries=args.max_retries, out=out, resume=args.resume,
-            progress=not args.no_progress)
+    try:
+        with _sigterm_as_interrupt():
+            summary = studies.control_study(
+                args.cases, controller=args.controller, distribution=dist, horizon=args.horizon, hold=args.hold,
+                executor=args.executor, workers=args.workers, ray_address=args.ray_address,
+                chunk_size=args.chunk_size, max_retries=args.max_retries, out=out, resume=args.resume,
+                progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"aerobat study: interrupted; {_saved(out, args.cases)}", file=sys.stderr, flush=True)
+        return 130
     print(studies.format_summary(summary))
     print(f"results in {out}")
     if args.json:
