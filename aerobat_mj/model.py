@@ -160,6 +160,63 @@ SERVO_STATE_OFFSET = layout.OFFSET["servo_kp"]
 """Where the servo law's kp (8, N·m/rad) and feed-forward inertias (8, kg·m²) start in that state."""
 
 
+def _servo_gains(servo_kp, servo_kv, servo_inertia) -> dict[str, np.ndarray]:
+    """The servo law's gains checked: servo_kp (8, N·m/rad, > 0), servo_kv (8, N·m·s/rad, > 0),
+    servo_inertia (8, kg·m², ≥ 0, default 0), paper order."""
+    gains = {}
+    for name, v, positive in (("servo_kp", servo_kp, True), ("servo_kv", servo_kv, True),
+                              ("servo_inertia", np.zeros(8) if servo_inertia is None else servo_inertia, False)):
+        if v is None:
+            raise ValueError(f"law='servo' needs {name}: eight numbers, paper order (see constraint.pd_gains)")
+        a = np.asarray(v, dtype=float)
+        if a.shape != (8,) or not np.all(np.isfinite(a)) or np.any(a < 0) or (positive and np.any(a <= 0)):
+            raise ValueError(f"{name} must be eight finite numbers {'> 0' if positive else '>= 0'}, got {v!r}")
+        gains[name] = a
+    return gains
+
+
+def _gait_actuators(text: str) -> str:
+    """``text`` with its position servos replaced by the gait plugin's eight hinge actuators."""
+    start, end = text.index("  <actuator>"), text.index("  </actuator>") + len("  </actuator>")
+    rows = "\n".join(f'    <plugin name="{j}_{s}" joint="{j}_{s}" instance="gait"/>'
+                      for s in ("left", "right") for j in _JOINTS)
+    actuators = ("  <actuator>\n"
+                 "    <!-- the exact constraint drives the eight hinges, paper order; its forces are λ, N·m.\n"
+                 "         These actuators take no control input (ctrl is ignored). -->\n"
+                 f"{rows}\n"
+                 "  </actuator>")
+    return text[:start] + actuators + text[end:]
+
+
+def _gait_extension(text: str, config: list[tuple[str, str, str]]) -> str:
+    """``text`` with the gait plugin's instance declared, its ``config`` rows (key, value, comment)."""
+    rows = "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in config)
+    ext = ("    <!-- the paper's joint-acceleration constraint: exact λ at every integrator stage\n"
+           "         (aerobat_mj/native/gait_constraint.c); its config is the reset value of the\n"
+           "         per-simulation gait state (plugin_state) -->\n"
+           f'    <plugin plugin="{GAIT_PLUGIN}">\n'
+           '      <instance name="gait">\n'
+           f"{rows}\n"
+           "      </instance>\n"
+           "    </plugin>\n"
+           "  </extension>")
+    return text.replace("  </extension>", ext, 1)
+
+
+def _flight_sensors(text: str, *, air: bool, servo: bool) -> str:
+    """``text`` with the flight model's sensors added: the wing wrenches (with air) and the hinge
+    torques (λ, or the servo law's kp·(u − θ))."""
+    if air:  # the wrenches, for recording (a sensor costs one more strip integral per step)
+        text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world "
+                            "frame, left then right -->\n"
+                            '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
+    prefix, what = ("servo", "the servo torques kp·(u − θ), N·m, paper order (add −kv·θ̇ for the total)") \
+        if servo else ("lambda", "the constraint torques λ, N·m, paper order")
+    lam = "\n".join(f'    <actuatorfrc name="{prefix}_{j}_{s}" actuator="{j}_{s}"/>'
+                     for s in ("left", "right") for j in _JOINTS)
+    return text.replace("  </sensor>", f"    <!-- {what} -->\n" + lam + "\n  </sensor>", 1)
+
+
 def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool = False,
                      t0: float = PAPER_T0, T: float = PERCH_RAMP_T, d_deg=None, symmetry: str = "paper",
                      target: str = "closed", kp: float = CLOSED_LOOP_KP, kd: float = CLOSED_LOOP_KD,
@@ -188,31 +245,14 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
     if law not in ("exact", "servo"):
         raise ValueError(f"law must be 'exact' or 'servo', got {law!r}")
     servo = law == "servo"
-    if servo:
-        gains = {}
-        for name, v, positive in (("servo_kp", servo_kp, True), ("servo_kv", servo_kv, True),
-                                  ("servo_inertia", np.zeros(8) if servo_inertia is None else servo_inertia, False)):
-            if v is None:
-                raise ValueError(f"law='servo' needs {name}: eight numbers, paper order (see constraint.pd_gains)")
-            a = np.asarray(v, dtype=float)
-            if a.shape != (8,) or not np.all(np.isfinite(a)) or np.any(a < 0) or (positive and np.any(a <= 0)):
-                raise ValueError(f"{name} must be eight finite numbers {'> 0' if positive else '>= 0'}, got {v!r}")
-            gains[name] = a
+    gains = _servo_gains(servo_kp, servo_kv, servo_inertia) if servo else None
     k1 = PAPER_K1_DEG if k1_deg is None else k1_deg
     d = PAPER_K2[1] if d_deg is None else d_deg
     if air:
         text = aero_model_xml(**aero)
     else:
         text = model_path().read_text().replace("  <worldbody>", "  <extension>\n  </extension>\n\n  <worldbody>", 1)
-    start, end = text.index("  <actuator>"), text.index("  </actuator>") + len("  </actuator>")
-    rows = "\n".join(f'    <plugin name="{j}_{s}" joint="{j}_{s}" instance="gait"/>'
-                      for s in ("left", "right") for j in _JOINTS)
-    actuators = ("  <actuator>\n"
-                 "    <!-- the exact constraint drives the eight hinges, paper order; its forces are λ, N·m.\n"
-                 "         These actuators take no control input (ctrl is ignored). -->\n"
-                 f"{rows}\n"
-                 "  </actuator>")
-    text = text[:start] + actuators + text[end:]
+    text = _gait_actuators(text)
     config = [("k1", _fmt(k1), "[θ̄p θ̄m θ̄e θ̄f Ap Am Ae Af φm φe φf], degrees (eq. optimized_parameters)"),
               ("frequency", f"{frequency_hz:.17g}", "flapping frequency, Hz"),
               ("perching", "on" if perching else "off", "add the perching offset (eq. offset_trajectory)"),
@@ -227,32 +267,10 @@ def flight_model_xml(*, k1_deg=None, frequency_hz: float = 10.0, perching: bool 
                    ("servo_kp", _fmt(gains["servo_kp"]), "servo position gains, N·m/rad, paper order"),
                    ("servo_inertia", _fmt(gains["servo_inertia"]),
                     "acceleration feed-forward inertias, kg·m², paper order")]
-    rows = "\n".join(f'        <config key="{k}" value="{v}"/>  <!-- {c} -->' for k, v, c in config)
-    ext = ("    <!-- the paper's joint-acceleration constraint: exact λ at every integrator stage\n"
-           "         (aerobat_mj/native/gait_constraint.c); its config is the reset value of the\n"
-           "         per-simulation gait state (plugin_state) -->\n"
-           f'    <plugin plugin="{GAIT_PLUGIN}">\n'
-           '      <instance name="gait">\n'
-           f"{rows}\n"
-           "      </instance>\n"
-           "    </plugin>\n"
-           "  </extension>")
-    text = text.replace("  </extension>", ext, 1)
-    if air:  # the wrenches, for recording (a sensor costs one more strip integral per step)
-        text = text.replace("  </sensor>", "    <!-- each wing's aerodynamic [force N, torque about the elbow N·m], world "
-                            "frame, left then right -->\n"
-                            '    <plugin name="wing_wrench" instance="aero"/>\n  </sensor>', 1)
-    prefix, what = ("servo", "the servo torques kp·(u − θ), N·m, paper order (add −kv·θ̇ for the total)") \
-        if servo else ("lambda", "the constraint torques λ, N·m, paper order")
-    lam = "\n".join(f'    <actuatorfrc name="{prefix}_{j}_{s}" actuator="{j}_{s}"/>'
-                     for s in ("left", "right") for j in _JOINTS)
-    text = text.replace("  </sensor>", f"    <!-- {what} -->\n" + lam + "\n  </sensor>", 1)
-    if not servo:
-        text = text.replace('<option timestep="0.0002" integrator="implicitfast"',
-                            '<option timestep="0.0002" integrator="RK4"', 1)
-    else:
-        text = text.replace('<option timestep="0.0002" integrator="implicitfast"',
-                            '<option timestep="0.0001" integrator="implicitfast"', 1)
+    text = _gait_extension(text, config)
+    text = _flight_sensors(text, air=air, servo=servo)
+    step = '<option timestep="0.0001" integrator="implicitfast"' if servo else '<option timestep="0.0002" integrator="RK4"'
+    text = text.replace('<option timestep="0.0002" integrator="implicitfast"', step, 1)
     # Table I's hinges are undamped: the plain file keeps its soft servos' damping on the joints
     text = re.sub(r'(<joint axis="[^"]*") damping="[^"]*"', r"\1", text)
     text = re.sub(r'(<key name="[^"]*" qpos="[^"]*") ctrl="[^"]*"', r"\1", text)
