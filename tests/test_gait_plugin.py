@@ -295,7 +295,7 @@ def test_pack_and_unpack_are_inverse_and_refuse_bad_fields_in_one_line():
     assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="'d' must be 4 finite"):
         layout.pack(fields | {"d": [1.0, 2.0]})
-    with pytest.raises(ValueError, match="41 numbers"):
+    with pytest.raises(ValueError, match=f"{layout.NSTATE} numbers"):
         layout.unpack(np.zeros(3))
 
 

@@ -40,7 +40,10 @@
 // The servo law (law="servo").  The same instance can instead drive the hinges as the package's PD
 // mode does: eight position servos whose command is the gait with velocity and acceleration
 // feed-forward (servo_compute below; the gains are per-simulation state too, so perturbed members
-// carry their own).  It is an ordinary actuator: none of the exact law's structure checks apply.
+// carry their own).  Its command can be shaped per simulation and per control step (the state's
+// COMMAND fields, off on reset): a fade-out of the flapping and a ramped joint offset with its rate
+// as feed-forward (the Gymnasium env's control law).
+// It is an ordinary actuator: none of the exact law's structure checks apply.
 // It needs one integrator stage per step with the joint damping implicit (implicitfast, implicit,
 // or Euler with its implicit joint damping, which gives implicitfast's numbers bit for bit here);
 // init refuses RK4 (4 stages, damping explicit: the 320-Hz servos diverge within 3 steps at 0.1 ms)
@@ -283,8 +286,9 @@ static GaitConfig* make_config(const mjModel* m, int instance) {
 // theta_ddot_c (mirrors gait.FlappingGait, gait.PhaseShiftedGait, gait.PerchingOffset and
 // constraint.ClosedLoopTarget).
 
-static void reference(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT],
-                      mjtNum thdd[NJOINT]) {
+// the flapping base of eq. desired_trajectory at the shifted time t + shift
+static void flapping(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT],
+                     mjtNum thdd[NJOINT]) {
   const mjtNum w = 2.0 * mjPI * s[S_FREQ];
   const mjtNum tb = t + s[S_SHIFT];  // the flapping base's time (shift 0: exactly t)
   for (int k = 0; k < NJOINT; k++) {
@@ -297,17 +301,26 @@ static void reference(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[N
     thd[k] = -(amp * w) * sn;
     thdd[k] = -(amp * w * w) * c;
   }
-  if (s[S_PERCH] != 0) {
-    mjtNum u = (t - s[S_T0]) / s[S_T];
-    mjtNum shape = u < 1.0 ? u : 2.0 - u;
-    shape = shape < 0 ? 0 : (shape > 1 ? 1 : shape);
-    mjtNum rate = ((u >= 0 && u < 1) ? 1.0 : ((u >= 1 && u < 2) ? -1.0 : 0.0)) / s[S_T];
-    for (int k = 0; k < NJOINT; k++) {
-      mjtNum dd = s[S_D + k % 4] * (k < 4 ? 1.0 : s[S_RIGHT]);
-      th[k] += shape * dd;
-      thd[k] += rate * dd;
-    }
+}
+
+// the perching offset of eq. offset_trajectory at the unshifted t, added when perching is on
+static void perching_offset(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT]) {
+  if (s[S_PERCH] == 0) return;
+  mjtNum u = (t - s[S_T0]) / s[S_T];
+  mjtNum shape = u < 1.0 ? u : 2.0 - u;
+  shape = shape < 0 ? 0 : (shape > 1 ? 1 : shape);
+  mjtNum rate = ((u >= 0 && u < 1) ? 1.0 : ((u >= 1 && u < 2) ? -1.0 : 0.0)) / s[S_T];
+  for (int k = 0; k < NJOINT; k++) {
+    mjtNum dd = s[S_D + k % 4] * (k < 4 ? 1.0 : s[S_RIGHT]);
+    th[k] += shape * dd;
+    thd[k] += rate * dd;
   }
+}
+
+static void reference(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT],
+                      mjtNum thdd[NJOINT]) {
+  flapping(s, t, th, thd, thdd);
+  perching_offset(s, t, th, thd);
 }
 
 static void commanded(const mjData* d, const GaitConfig* cfg, const mjtNum* s, mjtNum thdd_c[NJOINT]) {
@@ -326,6 +339,35 @@ static void commanded(const mjData* d, const GaitConfig* cfg, const mjtNum* s, m
 // ---------------------------------------------------------------------------------------------
 // The two laws.
 
+// The servo law's fade-out (fade_T > 0): the flapping base's oscillation about its mean theta_bar
+// (the k1 means) faded to zero with the C2 smoothstep s of u = (t - fade_t0)/fade_T (gait.smoothstep:
+// s = 10u^3 - 15u^4 + 6u^5 on [0, 1], 0 below, 1 above), differentiated exactly:
+//     theta = theta_bar + (1 - s) osc,  theta_dot = (1 - s) theta_dot - s' osc,
+//     theta_ddot = (1 - s) theta_ddot - 2 s' theta_dot - s'' osc,   osc = theta - theta_bar,
+// s' and s'' the derivatives in t.  The operations and their order are those of the env's numpy
+// reference (aerobat_mj/envs/engine.py, _BaseCommand), so the two round alike.
+static void fade_out(const mjtNum* s, mjtNum t, mjtNum th[NJOINT], mjtNum thd[NJOINT],
+                     mjtNum thdd[NJOINT]) {
+  const mjtNum T = s[S_FADE_T];
+  const mjtNum u = (t - s[S_FADE_T0]) / T;
+  const int inside = u > 0.0 && u < 1.0;
+  const mjtNum v = u < 0.0 ? 0.0 : (u > 1.0 ? 1.0 : u);
+  const mjtNum v2 = v * v;
+  const mjtNum one_v = 1.0 - v;
+  const mjtNum sm = v2 * v * (10.0 - 15.0 * v + 6.0 * v2);
+  const mjtNum sd = (inside ? 30.0 * v2 * (one_v * one_v) : 0.0) / T;
+  const mjtNum sdd = (inside ? 60.0 * v * one_v * (1.0 - 2.0 * v) : 0.0) / (T * T);
+  const mjtNum one_s = 1.0 - sm;
+  for (int k = 0; k < NJOINT; k++) {
+    mjtNum mean = s[S_K1 + k % 4];
+    mjtNum osc = th[k] - mean;
+    mjtNum a = one_s * thdd[k] - (2.0 * sd) * thd[k];
+    thdd[k] = a - sdd * osc;
+    thd[k] = one_s * thd[k] - sd * osc;
+    th[k] = mean + one_s * osc;
+  }
+}
+
 // The servo law: each hinge's actuator is a position servo on the gait,
 //     force = kp (u - theta),  u = theta_r + (kv/kp) theta_dot_r + (I/kp) theta_ddot_r,
 // the command of aerobat_mj.constraint.pd_command, with the gait taken at t + h/2 (h the timestep):
@@ -333,12 +375,36 @@ static void commanded(const mjData* d, const GaitConfig* cfg, const mjtNum* s, m
 // at the step's midpoint that the package's Python PD loop sets as ctrl.  The servo's damping
 // -kv theta_dot is the hinge's joint damping (dof_damping, read here as kv), so that the implicit
 // integrators treat it implicitly, as they would a position actuator's kv.
+//
+// Command shaping (the COMMAND fields of the state, all 0 on reset: off).  With fade_T > 0 the
+// flapping base fades out (fade_out above; before the perching offset, which is not faded).  With
+// ramp_T > 0 a joint offset ramps linearly from offset_prev to offset_next over [ramp_t, ramp_t +
+// ramp_T] (a first-order hold of a control signal; before the ramp offset_prev, after it
+// offset_next), and the ramp's rate is velocity feed-forward:
+//     u += (prev + (next - prev) a) + ((kv/kp) (next - prev)) / ramp_T,   a = (t + h/2 - ramp_t)/ramp_T,
+// the rate term only while 0 < a < 1 (aerobat_mj.envs.engine.ramp_command, in its order of operations).
 static void servo_compute(const mjModel* m, mjData* d, const GaitConfig* cfg, const mjtNum* s) {
   mjtNum th[NJOINT], thd[NJOINT], thdd[NJOINT];
-  reference(s, d->time + 0.5 * m->opt.timestep, th, thd, thdd);
+  const mjtNum t = d->time + 0.5 * m->opt.timestep;
+  flapping(s, t, th, thd, thdd);
+  if (s[S_FADE_T] > 0) fade_out(s, t, th, thd, thdd);
+  perching_offset(s, t, th, thd);
+  const mjtNum ramp_T = s[S_RAMP_T];
+  const mjtNum a = ramp_T > 0 ? (t - s[S_RAMP_T0]) / ramp_T : 0.0;
   for (int k = 0; k < NJOINT; k++) {
     mjtNum kp = s[S_SKP + k], kv = m->dof_damping[cfg->dof[k]];
-    mjtNum u = th[k] + (kv / kp) * thd[k] + (s[S_SI + k] / kp) * thdd[k];
+    mjtNum kv_kp = kv / kp;
+    mjtNum u = th[k] + kv_kp * thd[k] + (s[S_SI + k] / kp) * thdd[k];
+    if (ramp_T > 0) {
+      mjtNum prev = s[S_OPREV + k], next = s[S_ONEXT + k], step = next - prev;
+      if (a <= 0.0) {
+        u = u + prev;
+      } else if (a >= 1.0) {
+        u = u + next;
+      } else {
+        u = (u + (prev + step * a)) + kv_kp * step / ramp_T;
+      }
+    }
     d->actuator_force[cfg->out[k]] = (kp * u + (-kp) * d->qpos[cfg->qadr[k]]) / cfg->gear[k];
   }
 }

@@ -12,9 +12,11 @@ table :data:`FIELDS` below is the only definition of that layout:
   :func:`pack` / :func:`unpack`, which ``aerobat_mj.constraint.gait_state`` and the model
   constants use.
 
-The state holds two parts: the gait (:data:`GAIT_FIELDS`, what ``gait_state`` writes from a gait's
+The state holds three parts: the gait (:data:`GAIT_FIELDS`, what ``gait_state`` writes from a gait's
 ``plugin_fields()``), then the servo law's gains (:data:`SERVO_FIELDS`, set from the config on
-reset).  Units are SI with angles in radians.
+reset), then the servo law's command shaping (:data:`COMMAND_FIELDS`: a fade-out of the flapping and
+a ramped joint offset, 0 on reset, i.e. off; the Gymnasium env sets them).  Units are SI with angles
+in radians.
 
 Pure Python and numpy (no MuJoCo, no other module of this package), so the build can load this
 file by its path, and ``python -m aerobat_mj.native.layout`` prints the header.
@@ -28,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Field", "GAIT_FIELDS", "SERVO_FIELDS", "FIELDS", "OFFSET", "SIZE", "GAIT_SIZE", "NSTATE",
+__all__ = ["Field", "GAIT_FIELDS", "SERVO_FIELDS", "COMMAND_FIELDS", "FIELDS", "OFFSET", "SIZE", "GAIT_SIZE", "NSTATE",
            "HEADER_NAME", "pack", "unpack", "signature", "header_text", "markdown_table"]
 
 
@@ -68,7 +70,22 @@ SERVO_FIELDS: tuple[Field, ...] = (
 )
 """The servo law's gains (law="servo"), after the gait; set from the config on every reset."""
 
-FIELDS: tuple[Field, ...] = GAIT_FIELDS + SERVO_FIELDS
+COMMAND_FIELDS: tuple[Field, ...] = (
+    Field("fade_t0", "S_FADE_T0", 1, "s",
+          "servo law: start of the fade-out of the flapping base's oscillation about its mean"),
+    Field("fade_T", "S_FADE_T", 1, "s",
+          "servo law: fade duration (C2 smoothstep of (t - fade_t0)/fade_T); 0: no fade"),
+    Field("offset_prev", "S_OPREV", 8, "rad", "servo law: joint offset at the ramp's start, paper order"),
+    Field("offset_next", "S_ONEXT", 8, "rad", "servo law: joint offset at the ramp's end, paper order"),
+    Field("ramp_t", "S_RAMP_T0", 1, "s", "servo law: start time of the offset ramp"),
+    Field("ramp_T", "S_RAMP_T", 1, "s",
+          "servo law: duration of the offset ramp (its rate is velocity feed-forward); 0: no offset"),
+)
+"""The servo law's command shaping (law="servo"), after the gains; 0 on every reset (no fade, no
+offset: the servo law of the gait alone).  The Gymnasium env writes them per member and control step:
+its base target's fade after t0, and the action's linear ramp from the previous offset to the new one."""
+
+FIELDS: tuple[Field, ...] = GAIT_FIELDS + SERVO_FIELDS + COMMAND_FIELDS
 """The whole state, in order."""
 
 
