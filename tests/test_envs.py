@@ -14,25 +14,41 @@ from gymnasium.utils.env_checker import check_env
 
 import aerobat_mj.envs  # noqa: F401  (registers aerobat_mj/Perch-v0)
 from aerobat_mj.control import simulate_controlled
+from aerobat_mj.constraint import gait_state
 from aerobat_mj.envs import (
+    DEFAULT_ACTION_SCALE,
     ENV_ID,
+    MAX_EPISODE_STEPS,
     OBS_DIM,
     OBS_LAYOUT,
     PerchConfig,
     PerchEngine,
     PerchEnv,
+    PerchVectorEnv,
     Randomization,
     RewardWeights,
     base_target,
     reward,
 )
-from aerobat_mj.envs.engine import ramp_command
+from aerobat_mj.envs.engine import (
+    env_model,
+    initial_states,
+    member_model,
+    nominal_gains,
+    reference_commands,
+    time_grid,
+    warm_up,
+)
 from aerobat_mj.envs.observation import ENTRIES
+from aerobat_mj.gait import FlappingGait, PhaseShiftedGait
+from aerobat_mj.native import layout
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.gait import JOINT_ORDER
-from aerobat_mj.model import BODY_NAMES, load_aero_model
+from aerobat_mj.model import BODY_NAMES, AerobatIndex, gait_instance, load_aero_model
 from aerobat_mj.native import available
 from aerobat_mj.perturbation import Distribution
+
+from _states import roundoff
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
@@ -41,13 +57,23 @@ EPS = float(np.finfo(float).eps)
 
 
 def test_registered_and_check_env_passes():
-    env = gym.make(ENV_ID, **SHORT)
+    """The spec carries the default episode's length; actions in [−1, 1]; a finite observation space."""
+    assert gym.spec(ENV_ID).max_episode_steps == MAX_EPISODE_STEPS == PerchConfig().n_steps == 300
+    env = gym.make(ENV_ID, max_episode_steps=PerchConfig.make(**SHORT).n_steps, **SHORT)
     assert isinstance(env.unwrapped, PerchEnv)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=3)
     assert env.observation_space.contains(obs)
+    assert np.all(np.isfinite(env.observation_space.low)) and np.all(np.isfinite(env.observation_space.high))
+    assert env.action_space.shape == (8,) and np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
     assert info["time_since_t0"] == pytest.approx(-0.02, abs=1e-9)
     env.close()
+    # other timing: gymnasium.make's TimeLimit given the env's own length truncates where the env does
+    env = gym.make(ENV_ID, control_hz=1000, t0=0.2, pre_t0=0.02, horizon=0.005, randomize=False,
+                   max_episode_steps=PerchConfig.make(control_hz=1000, t0=0.2, pre_t0=0.02, horizon=0.005).n_steps)
+    env.reset(seed=0)
+    trunc = [env.step(np.zeros(8))[3] for _ in range(25)]
+    assert trunc == [False] * 24 + [True]
 
 
 def test_reset_seed_is_deterministic_and_seeds_differ():
@@ -69,10 +95,13 @@ def test_reset_seed_is_deterministic_and_seeds_differ():
     assert not np.array_equal(a, c) and case_a["phase_shift"] != case_c["phase_shift"]
 
 
-def test_vector_env_equals_single_envs_through_autoresets():
-    """Member i of make_vec(...).reset(seed=s) is PerchEnv.reset(seed=s+i), autoresets (NEXT_STEP) included."""
+@pytest.mark.parametrize("bank", [0, 3])
+def test_vector_env_equals_single_envs_through_autoresets(bank):
+    """Member i of make_vec(...).reset(seed=s) is PerchEnv.reset(seed=s+i), autoresets (NEXT_STEP) included,
+    with fresh warm-ups and with a bank of warm starts.  Bit for bit: each member is its own MjData in the
+    rollout (the same model, state and steps as the single env's), and the numpy around it is row-wise."""
     n, seed, steps = 3, 5, 9       # 4 control steps an episode: two autoresets per member
-    kw = {**SHORT, "horizon": 0.01}
+    kw = {**SHORT, "horizon": 0.01, "warm_starts": bank}
     venv = gym.make_vec(ENV_ID, num_envs=n, **kw)
     assert type(venv.unwrapped).__name__ == "PerchVectorEnv"
     singles = [PerchEnv(**kw) for _ in range(n)]
@@ -96,18 +125,56 @@ def test_vector_env_equals_single_envs_through_autoresets():
             assert np.array_equal(vobs[i], o), f"member {i}"
             assert (vr[i], vte[i], vtr[i]) == (r, te, tr)
     assert n_resets >= n
+    if bank:
+        assert all("warm_start" in e.case for e in singles)
     venv.close()
 
 
-def test_env_episode_equals_simulate_controlled_with_the_same_law():
-    """One env episode against simulate_controlled driven by the same policy, on the same physics path.
+def test_same_step_autoreset_keeps_the_final_observation():
+    """AutoresetMode.SAME_STEP: an ending member's last observation and info are final_obs/final_info, the
+    returned observation is its next episode's first (what a fresh single env of the next seed state gives)."""
+    kw = {**SHORT, "horizon": 0.01}
+    v = PerchVectorEnv(2, autoreset_mode="SameStep", **kw)
+    ref = PerchVectorEnv(2, **kw)                            # NEXT_STEP: the same episodes, one step later
+    o, _ = v.reset(seed=4)
+    ro, _ = ref.reset(seed=4)
+    assert np.array_equal(o, ro)
+    act = np.full((2, 8), 0.05)
+    ended = 0
+    for _ in range(8):
+        o, r, te, tr, info = v.step(act)
+        ro, rr, rte, rtr, rinfo = ref.step(act)
+        assert np.array_equal(r, rr) and np.array_equal(te, rte) and np.array_equal(tr, rtr)
+        done = te | tr
+        if done.any():
+            ended += 1
+            assert np.array_equal(info["final_obs"][done], ro[done]) and np.array_equal(info["_final_obs"], done)
+            assert np.array_equal(info["final_info"]["is_success"][done], rinfo["success"][done])
+            nxt = ref.step(act)[0]                           # NEXT_STEP resets now: its first observation
+            assert np.array_equal(o[done], nxt[done])
+            break
+    assert ended
+    v.close()
+    ref.close()
 
-    Error model: both run the plugin model with the same gains, integrator and
-    step, the same command formula at the same float times and the same
-    observations; MuJoCo's batch is bit-identical to an MjData loop, so every
-    sample must agree exactly (0 difference), on a perturbed case (masses,
-    wind, phase; noise off since the law controller sees the true state).
-    """
+
+# Error model of the env's physics (the gait plugin's servo law with the command shaping, one rollout
+# call a control step) against simulate_controlled on the bundled servos (the former engine's physics
+# path, with EnvLawController's numpy commands): the same physics with differently ordered round-offs,
+# as tests/test_engine.py's native PD against the reference loop (the servo damping as joint damping
+# instead of the actuator's bias, the ramp's fraction from times instead of (j + ½)/nsub).  Each step
+# adds at most PD_STEP_OPS roundings of each quantity's magnitude, accumulated linearly over the
+# steps (the servo-damped hinges and a 0.12-s manoeuvre do not amplify it: measured 9e-15 m in qpos
+# and 8e-12 rad/s in qvel over 3200 steps, against the bounds 3e-11 and 9e-10).  The attitude
+# controller's feedback sees the two states, so its actions differ by its gains times that, which
+# the same bound covers.  A wrong gain, a ramp one step late or a missing fade is off by >= 1e-4.
+PD_STEP_OPS = 16
+
+
+def test_env_episode_equals_simulate_controlled_with_the_same_law():
+    """One env episode against simulate_controlled driven by the same policy on the former physics path
+    (the bundled servos and numpy commands), to round-off (the error model above), on a perturbed case
+    (masses, wind, phase; noise off since the law controller sees the true state)."""
     rnd = Randomization(noise_attitude_deg=0.0, noise_rate=0.0)
     env = PerchEnv(t0=0.2, pre_t0=0.02, horizon=0.12, control_hz=500, randomize=rnd)
     cfg = env.config
@@ -130,8 +197,9 @@ def test_env_episode_equals_simulate_controlled_with_the_same_law():
     k0, n = cfg.n_start, len(tr_env.time)
     assert len(tr_sc.time) == k0 + n
     assert np.array_equal(tr_sc.time[k0:], tr_env.time)
-    assert np.array_equal(tr_sc.qpos[k0:], tr_env.qpos)
-    assert np.array_equal(tr_sc.qvel[k0:], tr_env.qvel)
+    steps = k0 + n
+    assert np.abs(tr_sc.qpos[k0:] - tr_env.qpos).max() <= roundoff(steps * PD_STEP_OPS, np.abs(tr_env.qpos).max())
+    assert np.abs(tr_sc.qvel[k0:] - tr_env.qvel).max() <= roundoff(steps * PD_STEP_OPS, np.abs(tr_env.qvel).max())
     # the policy acted: the commanded target left the env's base target by radians (a policy without effect
     # gives exactly 0 there: target = base + 0), and the hinges followed it, far beyond the servos' own
     # tracking error of the base target (0.06 rad on this case with the zero policy)
@@ -157,7 +225,8 @@ def test_attitude_controller_succeeds_and_zero_policy_fails_on_the_nominal_case(
     # docs/CONTROL.md, the controller's own 1-kHz run: reached at t0 + 0.231 s, max rate 1.23 rad/s, tilt 10.3°;
     # here it is a 200-Hz loop on observations, so the same criterion, not the same numbers
     assert 0.1 < out["t_reached"] - env.unwrapped.config.t0 < 0.4
-    assert ret > env.unwrapped.config.reward.success
+    w = env.unwrapped.config.reward
+    assert ret > w.success + w.reach  # plus the kept hold's reward less its cost, and the shaping
     env.close()
 
     env = gym.make(ENV_ID, randomize=False)
@@ -173,7 +242,7 @@ def test_attitude_controller_succeeds_and_zero_policy_fails_on_the_nominal_case(
 
 
 def test_bad_actions_raise_one_line_or_are_clipped():
-    env = PerchEnv(**SHORT, action_bound=0.2)
+    env = PerchEnv(**SHORT, action_scale=0.2)
     env.reset(seed=0)
     for bad, word in ((np.full(8, np.nan), "NaN"), (np.zeros(7), "shape"), ("x", "numbers")):
         with pytest.raises(ValueError, match=word) as err:
@@ -190,7 +259,9 @@ def test_bad_actions_raise_one_line_or_are_clipped():
         venv.step(np.zeros(8))
     venv.close()
     for kwargs, word in (({"control_hz": 300}, "control_hz"), ({"after_t0": "glide"}, "after_t0"),
-                         ({"action_bound": -1}, "action_bound"), ({"randomize": {"wind_halfwidth": -1}}, "wind"),
+                         ({"action_scale": -1}, "action_scale"), ({"action_scale": [1, 2]}, "action_scale"),
+                         ({"warm_starts": -1}, "warm_starts"), ({"reward": {"spin_rate": 0.0}}, "spin_rate"),
+                         ({"randomize": {"wind_halfwidth": -1}}, "wind"),
                          ({"randomize": {"mass_spread": 1.5}}, "mass_spread"), ({"randomize": {"gust": 1}}, "gust"),
                          ({"randomize": Distribution(t0_spread=0.1)}, "t0_spread"),
                          ({"t0": 0.2, "randomize": Distribution()}, "t0")):
@@ -199,15 +270,22 @@ def test_bad_actions_raise_one_line_or_are_clipped():
         assert "\n" not in str(err.value)
 
 
-def test_clipped_action_equals_the_bound():
-    """An out-of-bounds action runs exactly as the action clipped to the bound."""
-    a, b = PerchEnv(**SHORT, action_bound=0.3), PerchEnv(**SHORT, action_bound=0.3)
+def test_clipped_action_equals_the_bound_and_scales_per_joint():
+    """An out-of-bounds action runs exactly as the action clipped to [−1, 1]; the offset is a·action_scale, per
+    joint: a scale of 4 numbers is both wings', and action a with scale s is action a·s/s' with scale s'."""
+    a, b = PerchEnv(**SHORT, action_scale=0.3), PerchEnv(**SHORT, action_scale=0.3)
     a.reset(seed=2)
     b.reset(seed=2)
     act = np.array([9.0, -9.0, 0.1, 0, 0, 0, 0, 0])
     oa = a.step(act)[0]
-    ob = b.step(np.clip(act, -0.3, 0.3))[0]
+    ob = b.step(np.clip(act, -1, 1))[0]
     assert np.array_equal(oa, ob)
+    assert PerchConfig.make(action_scale=(1, 2, 3, 4)).action_scale == (1.0, 2.0, 3.0, 4.0) * 2
+    assert PerchConfig.make().action_scale == DEFAULT_ACTION_SCALE
+    c, d = PerchEnv(**SHORT, action_scale=0.5), PerchEnv(**SHORT, action_scale=0.25)
+    c.reset(seed=2)
+    d.reset(seed=2)
+    assert np.array_equal(c.step(np.full(8, 0.25))[0], d.step(np.full(8, 0.5))[0])  # 0.125 rad both (exact)
 
 
 def test_env_randomization_is_the_study_distribution():
@@ -288,32 +366,113 @@ def test_reset_with_a_study_row_flies_that_case():
         assert "\n" not in str(err.value)
 
 
-def test_engine_fast_paths_equal_the_reference_formulas():
-    """The engine's command and attitude code is bit-identical to the reference functions it replaces.
+def test_servo_law_command_shaping_equals_its_numpy_reference():
+    """The gait plugin's servo law with the env's command shaping (the base target's fade-out and the
+    action's ramp with its rate as feed-forward, in plugin state) against the numpy reference of the same
+    formulas (:func:`aerobat_mj.envs.engine.reference_commands`): the torque kp·(u − θ) at every physics
+    step of control periods before t0, across t0, in the fade, across its end and after it.
 
-    ``PerchEngine.commands`` (shared rows for equal (step, phase shift), θ̄ rows after t0 + t_stop,
-    four-column gait) against ramp_command(pd_command(base_target(...))) on members spread over
-    every phase (before t0, across t0, in the fade-out, across its end, after it, duplicates).
-    No physics: only arithmetic.  (The attitude code is aerobat_mj.so3's: tests/test_so3.py.)
-    """
-    from aerobat_mj.constraint import pd_command
-
+    Error model: the same operations in the same order on the same numbers, except cos and sin (libm in
+    C, numpy here), each within 1 ulp of the true value, so |Δu| ≤ 2·eps·(|A| + (kv/kp)·|A|ω + (I/kp)·|A|ω²)·3
+    (the fade multiplies by at most 1 + 2|s'| T + |s''| T² < 3 at these steps' T; measured 0 here: the two
+    cos/sin agree on these arguments), times kp.  A command one step late, a wrong fade or ramp fraction
+    differs by >= 1e-3 rad."""
+    cfg = PerchConfig.make()
+    m = env_model()
+    d = mujoco.MjData(m)
+    ix = AerobatIndex(m)
+    kp, kv, inertia = nominal_gains()
+    g = int(m.plugin_stateadr[gait_instance(m)])
+    tg = time_grid(cfg.timestep, cfg.n_start + cfg.n_steps * cfg.nsub + 1)
     rng = np.random.default_rng(0)
-    for after in ("stop", "flap"):
-        cfg = PerchConfig.make(after_t0=after)
-        eng = PerchEngine(7, cfg)
-        n_fade = round(cfg.t_stop / cfg.timestep)
-        eng.k[:] = [cfg.n_start, cfg.n_t0 - 20, cfg.n_t0 + n_fade // 2, cfg.n_t0 + n_fade - 10,
-                    cfg.n_t0 + n_fade + 100, cfg.n_t0 + n_fade + 100, cfg.n_t0 + 2 * n_fade]
-        eng.shift[:] = [0.0, 0.013, 0.05, 0.0, 0.02, 0.02, 0.07]
-        eng.offset[:] = rng.normal(0.0, 0.1, (7, 8))
-        new = rng.normal(0.0, 0.1, (7, 8))
-        tm = eng.tgrid[eng.k[:, None] + np.arange(cfg.nsub)] + 0.5 * cfg.timestep
-        base = pd_command(*base_target(eng.gait, tm, eng.shift[:, None], cfg), eng.kp, eng.kv, eng.inertia)
-        frac = ((np.arange(cfg.nsub) + 0.5) / cfg.nsub)[None, :, None]
-        want = ramp_command(base, eng.offset[:, None, :], new[:, None, :], frac, eng.kv / eng.kp, cfg.control_period)
-        for ids in (np.arange(7), np.array([4, 5]), np.array([6]), np.array([0, 4]), np.array([2])):
-            assert np.array_equal(eng.commands(ids, new[ids]), want[ids]), (after, ids.tolist())
+    n_fade = round(cfg.t_stop / cfg.timestep)
+    ks = np.array([cfg.n_start, cfg.n_t0 - 20, cfg.n_t0 + n_fade // 2, cfg.n_t0 + n_fade - 10, cfg.n_t0 + n_fade + 100])
+    shift = rng.uniform(0.0, 0.1, len(ks))
+    prev, new = rng.normal(0.0, 1.0, (len(ks), 8)), rng.normal(0.0, 1.0, (len(ks), 8))
+    ref = reference_commands(cfg, ks, shift, prev, new, tg)
+    gait = FlappingGait.paper()
+    A = np.concatenate([gait.amplitude, gait.amplitude])
+    tol = kp * 2 * EPS * 3 * (A + kv / kp * A * gait.omega + inertia / kp * A * gait.omega ** 2)
+    off = layout.OFFSET
+    for r, k in enumerate(ks):
+        for j in range(0, cfg.nsub, 7):
+            mujoco.mj_resetData(m, d)
+            s = d.plugin_state[g:]
+            s[:layout.GAIT_SIZE] = gait_state(PhaseShiftedGait(gait, shift[r]))
+            s[off["fade_t0"]], s[off["fade_T"]] = cfg.t0, cfg.t_stop
+            s[off["offset_prev"]:off["offset_prev"] + 8], s[off["offset_next"]:off["offset_next"] + 8] = prev[r], new[r]
+            s[off["ramp_t"]], s[off["ramp_T"]] = tg[k], cfg.control_period
+            d.time = tg[k + j]
+            th = rng.uniform(-1.5, 1.5, 8)
+            ix.set_joints(d.qpos, th)
+            mujoco.mj_forward(m, d)
+            want = kp * ref[r, j] + (-kp) * th
+            assert np.all(np.abs(d.actuator_force - want) <= tol), (k, j)
+    # the ramp's fraction and rate: at a period's middle step the offset is (prev + new)/2 plus (kv/kp)(new − prev)/T
+    mid = reference_commands(cfg, ks[:1], shift[:1], prev[:1], new[:1], tg)[0, cfg.nsub // 2]
+    base = reference_commands(cfg, ks[:1], shift[:1], 0 * prev[:1], 0 * new[:1], tg)[0, cfg.nsub // 2]
+    frac = (cfg.nsub // 2 + 0.5) / cfg.nsub
+    np.testing.assert_allclose(mid - base, prev[0] + (new[0] - prev[0]) * frac
+                               + kv / kp * (new[0] - prev[0]) / cfg.control_period, rtol=0, atol=1e-12)
+    # command shaping off (every field 0: the reset value) is the servo law of the gait alone, bit for bit
+    mujoco.mj_resetData(m, d)
+    s = d.plugin_state[g:]
+    assert not s[layout.OFFSET["fade_t0"]:].any()
+
+
+def test_a_bank_warm_start_is_the_fresh_warm_up_of_its_case():
+    """WarmStarts: entry j's case is the bank generator's j-th Distribution.sample, and its state the one a
+    fresh warm-up of that case reaches (bit for bit: the same model, initial state and rollout steps; a
+    rollout member does not depend on the others), and a reset from it equals a reset flying that case."""
+    cfg = PerchConfig.make(**SHORT)
+    eng = PerchEngine(1, cfg, warm_starts=3, warm_start_seed=9)
+    rng = np.random.default_rng(9)
+    for j in range(3):
+        want = cfg.randomization.sample(rng)
+        got = eng.bank.cases[j]
+        assert all(np.array_equal(np.asarray(got[k]), np.asarray(want[k])) for k in want)
+    j = 2
+    case = eng.bank.cases[j]
+    m = member_model(env_model(), case)
+    import mujoco.rollout
+
+    with mujoco.rollout.Rollout(nthread=0) as roll:
+        x = warm_up([m], initial_states([m], [case], cfg, FlappingGait.paper()), cfg.n_start, roll, [mujoco.MjData(m)])
+    assert np.array_equal(x[0], eng.bank.states[j])
+    assert np.array_equal(m.body_mass, eng.bank.models[j].body_mass)
+    # a reset from the bank against one flying the same case afresh: the same observations
+    a = PerchEnv(**SHORT, randomize=False, warm_starts=3, warm_start_seed=9, record=False)
+    b = PerchEnv(**SHORT, randomize=False, record=False)
+    oa, _ = a.reset(seed=0)
+    assert a.case["warm_start"] in (0, 1, 2)
+    ob, _ = b.reset(seed=0, options={"case": {k: a.case[k] for k in ("mass_scale", "wind", "phase_shift")}})
+    assert np.array_equal(oa, ob)
+    assert np.array_equal(a.step(np.full(8, 0.1))[0], b.step(np.full(8, 0.1))[0])
+
+
+def test_a_diverged_step_reports_mujoco_warning_in_info_not_on_stderr(tmp_path, monkeypatch, capfd):
+    """A blow-up (offsets of 60 rad in one 5-ms ramp): terminated, diverged, MuJoCo's message in
+    info["mujoco_warning"]; nothing on stderr/stdout and no MUJOCO_LOG.TXT in the working directory; the
+    previous warning handler is back afterwards."""
+    monkeypatch.chdir(tmp_path)
+    before = mujoco.get_mju_user_warning()
+    env = PerchEnv(**SHORT, action_scale=60.0, randomize=False)
+    env.reset(seed=0)
+    for _ in range(3):
+        _, r, te, tr, info = env.step(np.ones(8))
+        if te:
+            break
+    assert te and info["diverged"] and info["is_success"] is False and r <= -env.config.reward.diverge
+    assert "unstable" in info["mujoco_warning"] or "QACC" in info["mujoco_warning"]
+    out, err = capfd.readouterr()
+    assert "WARNING" not in out + err and not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is before
+    venv = PerchVectorEnv(2, **SHORT, action_scale=60.0, randomize=False)
+    venv.reset(seed=0)
+    _, _, te, _, info = venv.step(np.stack([np.ones(8), np.zeros(8)]))
+    assert te.tolist() == [True, False] and info["mujoco_warning"][0] and info["mujoco_warning"][1] == ""
+    out, err = capfd.readouterr()
+    assert "WARNING" not in out + err and not (tmp_path / "MUJOCO_LOG.TXT").exists()
 
 
 def test_linear_policy_features_vanish_before_t0_and_batch():
@@ -354,16 +513,25 @@ def _quat2mat(q):
 
 def test_observation_layout_is_the_entries_in_order():
     """OBS_LAYOUT: contiguous slices covering 0 … OBS_DIM − 1, one per entry, in the table's order; the
-    observation space bounds exactly the bounded entries (attitude, sin/cos) to ±1."""
+    observation space is finite: the attitude and sin/cos ±1, the rates ±1e4 rad/s (the divergence
+    limit), the hinges ±10π rad, t − t0 within the episode; observations are clipped into it."""
     assert [e.name for e in ENTRIES] == list(OBS_LAYOUT)
     ends = [0] + [sl.stop for sl in OBS_LAYOUT.values()]
     assert [sl.start for sl in OBS_LAYOUT.values()] == ends[:-1] and ends[-1] == OBS_DIM == 31
     assert [sl.stop - sl.start for sl in OBS_LAYOUT.values()] == [e.size for e in ENTRIES]
-    space = PerchEnv(**SHORT, record=False).observation_space
-    bounded = np.zeros(OBS_DIM, bool)
-    bounded[OBS_LAYOUT["attitude"]] = bounded[OBS_LAYOUT["phase_sin_cos"]] = True
-    assert np.all(space.high[bounded] == 1) and np.all(space.low[bounded] == -1)
-    assert np.all(np.isinf(space.high[~bounded]))
+    env = PerchEnv(**SHORT, record=False)
+    space = env.observation_space
+    want = {"attitude": 1.0, "phase_sin_cos": 1.0, "body_rate": 1e4, "joint_rates": 1e4, "joints": np.float32(10 * np.pi)}
+    for name, b in want.items():
+        assert np.all(space.high[OBS_LAYOUT[name]] == b) and np.all(space.low[OBS_LAYOUT[name]] == -b), name
+    T = env.config.control_period
+    t = OBS_LAYOUT["time_since_t0"]
+    assert space.low[t][0] == np.float32(-SHORT["pre_t0"] - T) and space.high[t][0] == np.float32(SHORT["horizon"] + T)
+    eng = env.engine
+    env.reset(seed=0)
+    eng.qvel[0, 3:6] = [5e4, -5e4, 1.0]                       # beyond the bound: clipped
+    obs = eng.observe(np.array([0]))[0]
+    assert space.contains(obs) and obs[OBS_LAYOUT["body_rate"]][0] == 1e4 and obs[OBS_LAYOUT["body_rate"]][1] == -1e4
 
 
 def test_every_observation_entry_is_the_state_it_names():
@@ -410,17 +578,24 @@ def test_every_observation_entry_is_the_state_it_names():
 
 def test_reward_terms_on_constructed_situations():
     """Each term of aerobat_mj.envs.reward on situations whose value is known in closed form."""
-    w = RewardWeights(progress=2.0, rate=0.5, tilt=3.0, success=7.0, fail=4.0, diverge=9.0)
-    # progress: the potential u = (1 − R_rel[2, 2])/2 is 0 upright, 1/2 on the side, 1 inverted
+    w = RewardWeights(progress=2.0, spin=0.5, spin_rate=4.0, reach=3.0, hold=5.0, rate=0.5, tilt=3.0, success=7.0,
+                      fail=4.0, diverge=9.0)
+    # the potential: u = (1 − R_rel[2, 2])/2 is 0 upright, 1/2 on the side, 1 inverted; the spin part
+    # −spin·u²·min((ω/spin_rate)², 1): inverted at ω = 2 (a quarter of the cap) and beyond the cap
     assert reward.inversion(np.array([1.0, 0.0, -1.0])).tolist() == [0.0, 0.5, 1.0]
-    assert reward.progress(np.array([1.0, 0.25]), np.array([0.0, 0.75]), w).tolist() == [2.0, -1.0]
-    # hold penalty: at the criterion's limits (2 rad/s, 15 deg) a control period costs T·(w.rate + w.tilt);
-    # half the rate and twice the tilt: T·(w.rate/4 + 4·w.tilt); nothing before the band is reached
+    phi = reward.potential(np.array([1.0, 1.0, 0.5, 0.0]), np.array([2.0, 40.0, 4.0, 100.0]), w)
+    assert phi.tolist() == [2.0 - 0.5 * 0.25, 2.0 - 0.5, 1.0 - 0.5 * 0.25, 0.0]
+    assert reward.shaping(np.array([1.0, 0.25]), np.array([0.0, 0.75])).tolist() == [1.0, -0.5]
+    assert reward.reach_bonus(np.array([True, False]), w).tolist() == [3.0, 0.0]
+    # the hold: T/hold·w.hold for a kept step, less the smooth cost T·(w.rate·(ω/2)² + w.tilt·(tilt/15)²);
+    # at the criterion's limits (2 rad/s, 15 deg) T·(w.rate + w.tilt); nothing outside a kept hold
     T = 0.005
     pen = reward.hold_penalty(np.array([True, True, False]), np.array([2.0, 1.0, 2.0]), np.array([15.0, 30.0, 15.0]),
                               T, w)
     assert pen == pytest.approx([T * 3.5, T * (0.125 + 12.0), 0.0], rel=4 * EPS)
     assert pen[2] == 0.0
+    hr = reward.hold_reward(np.array([True, False]), np.array([2.0, 2.0]), np.array([15.0, 15.0]), T, w)
+    assert hr == pytest.approx([T * 5.0 - T * 3.5, 0.0], rel=8 * EPS)
     assert reward.success_bonus(np.array([True, False]), w).tolist() == [7.0, 0.0]
     # fail: only when it ends the episode and the run did not diverge (that is the diverge term's)
     failed, div = np.array([True, True, False]), np.array([False, True, False])
@@ -428,17 +603,21 @@ def test_reward_terms_on_constructed_situations():
     assert reward.fail_penalty(failed, div, False, w).tolist() == [0.0, 0.0, 0.0]
     assert reward.diverge_penalty(div, w).tolist() == [0.0, 9.0, 0.0]
     # the sum, in order; a NaN (a diverged state's attitude) counts as −w.diverge
-    r = reward.step_reward(np.array([1.0, np.nan]), np.array([0.5, 0.0]), np.array([False, False]),
-                           np.zeros(2), np.zeros(2), np.array([True, False]), np.array([False, True]),
-                           np.array([False, True]), T, w, True)
-    assert r.tolist() == [2.0 * 0.5 + 7.0, -9.0]
+    f, t = np.array([False, False]), np.array([True, False])
+    r = reward.step_reward(np.array([1.0, np.nan]), np.array([0.5, 0.0]), t, f, np.zeros(2), np.zeros(2),
+                           t, np.array([False, True]), np.array([False, True]), T, w, True)
+    assert r.tolist() == [0.5 + 3.0 + 7.0, -9.0]
+    # the design's claim: a kept hold pays more than breaking it can save (w.hold + w.fail > w.rate + w.tilt)
+    d = RewardWeights()
+    assert d.hold + d.fail > d.rate + d.tilt
 
 
 def test_engine_feeds_each_reward_term_its_quantity():
     """PerchEngine's reward from a constructed state: R0 = I, the torso rolled π − 0.1 rad about x (tilt
-    0.1 rad from inverted, u = (1 + cos 0.1)/2), ω_B = (1.2, −0.5, 0.3) rad/s, the band reached, u_prev =
-    0.3: reward = w.progress·(u − 0.3) − T·(w.rate·(|ω|/2)² + w.tilt·(5.73°/15°)²), computed here from
-    the definitions (≤ 20 roundings of numbers ≤ 1: 20 eps)."""
+    0.1 rad from inverted, u = (1 + cos 0.1)/2), ω_B = (1.2, −0.5, 0.3) rad/s, the band reached in this
+    step and the hold kept, Φ_prev = 0.3: reward = Φ − 0.3 + w.reach + T/1 s·w.hold − T·(w.rate·(|ω|/2)² +
+    w.tilt·(5.73°/15°)²), Φ = w.progress·u − w.spin·u²·(|ω|/w.spin_rate)², computed here from the
+    definitions (≤ 30 roundings of numbers ≤ 10: 300 eps)."""
     env = PerchEnv(**SHORT, randomize=False)
     env.reset(seed=0)
     eng, cfg, w = env.engine, env.config, env.config.reward
@@ -447,25 +626,32 @@ def test_engine_feeds_each_reward_term_its_quantity():
     R = np.array([[[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]]])
     eng.tracker.R0[0], eng.tracker.has_R0[0] = np.eye(3), True
     eng.qvel[0, 3:6] = [1.2, -0.5, 0.3]
-    eng.u_prev[0] = 0.3
+    eng.phi_prev[0] = 0.3
     out = {"reached": np.array([True]), "success": np.array([False]), "failed": np.array([False])}
-    got = eng._reward(ids, R, out, np.array([False]))[0]
+    got = eng._reward(ids, R, out, np.array([False]), np.array([False]))[0]
     u = (1.0 - np.cos(a)) / 2.0
     rate2 = 1.2 ** 2 + 0.5 ** 2 + 0.3 ** 2
-    want = w.progress * (u - 0.3) - cfg.control_period * (w.rate * rate2 / 4.0 + w.tilt * (np.rad2deg(0.1) / 15.0) ** 2)
-    assert got == pytest.approx(want, abs=20 * EPS)
-    assert eng.u_prev[0] == u
-    # diverged: no hold penalty, the diverge penalty instead
-    eng.u_prev[0] = 0.3
-    got = eng._reward(ids, R, out, np.array([True]))[0]
-    assert got == pytest.approx(w.progress * (u - 0.3) - w.diverge, abs=20 * EPS)
+    phi = w.progress * u - w.spin * u * u * rate2 / w.spin_rate ** 2
+    T = cfg.control_period
+    want = (phi - 0.3 + w.reach + T * w.hold
+            - T * (w.rate * rate2 / 4.0 + w.tilt * (np.rad2deg(0.1) / 15.0) ** 2))
+    assert got == pytest.approx(want, abs=300 * EPS)
+    assert eng.phi_prev[0] == pytest.approx(phi, abs=30 * EPS)
+    # reached before this step: no reach bonus again
+    eng.phi_prev[0] = 0.3
+    assert eng._reward(ids, R, out, np.array([False]), np.array([True]))[0] == pytest.approx(want - w.reach,
+                                                                                                abs=300 * EPS)
+    # diverged: no hold reward, the diverge penalty instead
+    eng.phi_prev[0] = 0.3
+    got = eng._reward(ids, R, out, np.array([True]), np.array([False]))[0]
+    assert got == pytest.approx(phi - 0.3 - w.diverge, abs=300 * EPS)
 
 
-def test_progress_rewards_sum_to_the_final_inversion():
-    """Without success, failure penalty or hold (zero policy: the flip is never reached; no termination on
-    failure), the return is Σ w.progress·(u_k − u_{k−1}) = u at the end, u from the recorded episode's
-    R(t0)ᵀ·R(t_end) (MuJoCo's quat2Mat).  Error model: a telescoping sum of n ≤ 300 terms of size ≤ 1,
-    each rounded, plus the references' 10 roundings: (n + 10)·eps."""
+def test_shaping_rewards_sum_to_the_final_potential():
+    """Without reach, hold, success or failure terms (zero policy: the flip is never reached; no termination
+    on failure), the return is Σ (Φ_k − Φ_{k−1}) = Φ at the end, Φ from the recorded episode's
+    R(t0)ᵀ·R(t_end) (MuJoCo's quat2Mat) and ω_B at the end.  Error model: a telescoping sum of n ≤ 300
+    terms of size ≤ 2, each rounded, plus the references' 20 roundings: 2·(n + 20)·eps."""
     env = PerchEnv(t0=0.2, pre_t0=0.02, horizon=0.5, randomize=False, terminate_on_failure=False)
     obs, _ = env.reset(seed=0)
     total, n = 0.0, 0
@@ -479,22 +665,35 @@ def test_progress_rewards_sum_to_the_final_inversion():
     i0 = int(np.searchsorted(traj.time, env.config.t0))
     rel = _quat2mat(traj.qpos[i0, 3:7]).T @ _quat2mat(traj.qpos[-1, 3:7])
     u_end = (1.0 - rel[2, 2]) / 2.0
+    w = env.config.reward
+    rate = np.linalg.norm(traj.qvel[-1, 3:6])
+    phi_end = w.progress * u_end - w.spin * u_end ** 2 * min((rate / w.spin_rate) ** 2, 1.0)
     assert u_end > 0.05  # the torso did turn: the test is not 0 = 0
-    assert abs(total - env.config.reward.progress * u_end) <= (n + 10) * EPS
+    assert abs(total - phi_end) <= 2 * (n + 20) * EPS
 
 
 def test_env_members_fly_the_perturbed_model():
-    """The env writes each member's case into its batch: the members' body masses and inertias are those of
-    ``perturbation.perturbed_model`` (the study's model of the case), checked against an independent
-    scaling by body name."""
+    """Each member flies its own model: its case's body masses and inertias (those of
+    ``perturbation.perturbed_model``, the study's model of the case), checked against an independent
+    scaling by body name, its derived constants recomputed (the subtree mass of the torso is the sum of
+    the scaled masses), and the nominal servo gains (the hinges' damping kv and the plugin's kp)."""
     venv = gym.make_vec(ENV_ID, num_envs=3, **SHORT)
     venv.reset(seed=2)
     eng = venv.unwrapped.engine
     base = load_aero_model()
+    kp, kv, _ = nominal_gains()
     for i in range(3):
-        case = eng.case[i]
+        case, m = eng.case[i], eng.models[i]
+        total = 0.0
         for name, s in zip(BODY_NAMES, case["mass_scale"], strict=True):
             b = base.body(name).id
-            assert eng.member_fields["body_mass"][i, b] == base.body_mass[b] * s
-            assert np.array_equal(eng.member_fields["body_inertia"][i, b], base.body_inertia[b] * s)
+            assert m.body_mass[m.body(name).id] == base.body_mass[b] * s
+            assert np.array_equal(m.body_inertia[m.body(name).id], base.body_inertia[b] * s)
+            total += base.body_mass[b] * s
+        assert m.body_subtreemass[m.body("torso").id] == pytest.approx(total, rel=10 * EPS)
+        ix = AerobatIndex(m)
+        assert np.array_equal(m.dof_damping[ix.dof_adr], kv)
+        g = eng._g
+        assert np.array_equal(eng.x[i, g + layout.OFFSET["servo_kp"]:g + layout.OFFSET["servo_kp"] + 8], kp)
+    assert len({id(m) for m in eng.models}) == 3
     venv.close()

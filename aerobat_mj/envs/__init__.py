@@ -26,18 +26,27 @@ from __future__ import annotations
 import gymnasium as gym
 
 from ..perturbation import Distribution
-from .config import PerchConfig, Randomization, RewardWeights
+from .config import DEFAULT_ACTION_SCALE, PerchConfig, Randomization, RewardWeights
 from .engine import PerchEngine, base_target
 from .env import PerchEnv
 from .observation import OBS_DIM, OBS_LAYOUT
+from .sb3 import make_sb3_vec_env
 from .vector import PerchVectorEnv
 
 __all__ = ["OBS_DIM", "OBS_LAYOUT", "Distribution", "PerchConfig", "PerchEngine", "PerchEnv", "PerchVectorEnv",
-           "Randomization", "RewardWeights", "base_target", "ENV_ID"]
+           "Randomization", "RewardWeights", "base_target", "ENV_ID", "MAX_EPISODE_STEPS", "DEFAULT_ACTION_SCALE",
+           "make_sb3_vec_env"]
 
 ENV_ID = "aerobat_mj/Perch-v0"
+
+MAX_EPISODE_STEPS = PerchConfig().n_steps
+"""Control steps of a default episode (300: 5 ms each, t0 − 0.05 s to t0 + 1.45 s): the registered
+spec's ``max_episode_steps`` (gymnasium.make's TimeLimit, which then coincides with the env's own
+``truncated``).  An env made with other timing (``control_hz``, ``pre_t0``, ``horizon``) needs
+``gymnasium.make(ENV_ID, max_episode_steps=PerchConfig.make(...).n_steps, ...)``, or the TimeLimit
+truncates its episodes after 300 steps."""
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="aerobat_mj.envs.env:PerchEnv",
                  vector_entry_point="aerobat_mj.envs.vector:PerchVectorEnv",
-                 disable_env_checker=False)
+                 max_episode_steps=MAX_EPISODE_STEPS, disable_env_checker=False)

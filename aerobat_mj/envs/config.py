@@ -26,7 +26,12 @@ from ..params import PAPER_K2
 from ..perturbation import Distribution
 from ..sim import DEFAULT_PD_TIMESTEP
 
-__all__ = ["Randomization", "RewardWeights", "PerchConfig", "with_config"]
+__all__ = ["Randomization", "RewardWeights", "PerchConfig", "with_config", "DEFAULT_ACTION_SCALE"]
+
+DEFAULT_ACTION_SCALE = (0.5, 2.5, 1.0, 4.0) * 2
+"""The joint offset of an action of ±1 per joint, rad, paper order [plunge, mediolateral, elbow,
+feathering] left then right: the attitude controller's largest offsets through the env (0.28, 2.2,
+0.8 and 3.8 rad over randomised episodes, docs/LEARNING.md) with some margin."""
 
 _RENAMED = {"wind_spread": "wind_halfwidth", "phase_spread": "phase"}
 
@@ -107,14 +112,31 @@ class Randomization:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the reward terms (:mod:`aerobat_mj.envs.reward`), dimensionless."""
+    """Weights of the reward terms (:mod:`aerobat_mj.envs.reward`), dimensionless but ``spin_rate`` (rad/s).
+
+    progress, spin, spin_rate: the shaping potential Φ = progress·u − spin·u²·min((|ω|/spin_rate)², 1);
+    reach: the bonus for entering the roll band; hold: paid over a kept 1-s hold; rate, tilt: the hold's
+    smooth cost (per second at the criterion's limits); success, fail, diverge: the episode's end.
+    """
 
     progress: float = 1.0
+    spin: float = 1.0
+    spin_rate: float = 10.0
+    reach: float = 2.0
+    hold: float = 4.0
     rate: float = 0.1
     tilt: float = 1.0
     success: float = 10.0
     fail: float = 2.0
     diverge: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
+        if self.spin_rate <= 0:
+            raise ValueError(f"RewardWeights.spin_rate must be > 0 rad/s, got {self.spin_rate!r}")
 
 
 def _positive(name: str, v) -> float:
@@ -133,7 +155,7 @@ class PerchConfig:
     horizon: float = 1.45
     after_t0: str = "stop"
     t_stop: float = AttitudeParams().t_stop
-    action_bound: tuple = field(default=(np.pi,) * 8)
+    action_scale: tuple = field(default=DEFAULT_ACTION_SCALE)
     randomization: Distribution = field(default_factory=Distribution)
     reward: RewardWeights = field(default_factory=RewardWeights)
     terminate_on_failure: bool = True
@@ -145,7 +167,7 @@ class PerchConfig:
 
     @staticmethod
     def make(control_hz=200.0, t0=None, pre_t0=0.05, horizon=1.45, after_t0="stop", t_stop=None,
-             action_bound=np.pi, randomize=True, reward=None, terminate_on_failure=True) -> PerchConfig:
+             action_scale=None, randomize=True, reward=None, terminate_on_failure=True) -> PerchConfig:
         """Validate the keyword arguments of :class:`~aerobat_mj.envs.PerchEnv` into a config (one-line ValueErrors)."""
         if isinstance(randomize, Distribution) and t0 is None:
             t0 = randomize.t0
@@ -161,8 +183,14 @@ class PerchConfig:
         if after_t0 not in ("stop", "flap"):
             raise ValueError(f"after_t0 must be 'stop' or 'flap', got {after_t0!r}")
         t_stop = AttitudeParams().t_stop if t_stop is None else _positive("t_stop", t_stop)
-        return PerchConfig(hz, t0, pre, horizon, after_t0, t_stop, _action_bound(action_bound),
+        scale = DEFAULT_ACTION_SCALE if action_scale is None else _action_scale(action_scale)
+        return PerchConfig(hz, t0, pre, horizon, after_t0, t_stop, scale,
                            _distribution(randomize, t0), _reward_weights(reward), bool(terminate_on_failure), dt)
+
+    @property
+    def action_bound(self) -> tuple:
+        """The largest joint offset per joint, rad: :attr:`action_scale` (an action of ±1)."""
+        return self.action_scale
 
     @property
     def nsub(self) -> int:
@@ -210,15 +238,19 @@ def _control_rate(control_hz, dt: float) -> float:
     return hz
 
 
-def _action_bound(action_bound) -> tuple:
-    """The bound (8,) rad of a number or 8 numbers, positive and finite."""
+def _action_scale(action_scale) -> tuple:
+    """The scale (8,) rad of a number, 4 numbers (one per joint kind, both wings) or 8, positive and finite."""
     try:
-        b = np.broadcast_to(np.asarray(action_bound, dtype=float), (8,))
+        a = np.asarray(action_scale, dtype=float)
+        if a.shape == (4,):
+            a = np.concatenate([a, a])
+        b = np.broadcast_to(a, (8,))
     except (TypeError, ValueError):
-        raise ValueError(f"action_bound must be a number or 8 numbers (rad), got {action_bound!r}") from None
+        raise ValueError(f"action_scale must be a number, 4 numbers (plunge, mediolateral, elbow, feathering) or "
+                         f"8 (paper order), rad, got {action_scale!r}") from None
     if not (np.all(np.isfinite(b)) and np.all(b > 0)):
-        raise ValueError(f"action_bound must be positive and finite (rad), got {np.asarray(action_bound).tolist()}")
-    return tuple(b.tolist())
+        raise ValueError(f"action_scale must be positive and finite (rad), got {np.asarray(action_scale).tolist()}")
+    return tuple(float(x) for x in b)
 
 
 def _reward_weights(reward) -> RewardWeights:

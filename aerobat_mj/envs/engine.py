@@ -25,26 +25,31 @@ sensor noise.  The success criterion is tracked sample by sample by
 
 from __future__ import annotations
 
+import copy
 import functools
+import threading
 from collections import OrderedDict
 
 import mujoco
-import mujoco.batch
+import mujoco.rollout
 import numpy as np
 
 from .. import perturbation
-from ..constraint import pd_gains, set_pd_gains
+from ..constraint import GAIT_STATE_SIZE, gait_state, pd_gains, set_pd_gains
 from ..control import FLIP_AND_HOLD, tilt_from_inverted
 from ..control.runs import QVEL_LIMIT
+from ..engine import initial_state, member_variants
+from ..engine.variants import plugin_state_offset
 from ..gait import FlappingGait, smoothstep
-from ..model import AerobatIndex, aero_instance, load_aero_model, load_model
-from ..sim import DEFAULT_PD_TIMESTEP, initial_state
-from ..so3 import quat_to_mat
+from ..model import AerobatIndex, aero_instance, flight_model_xml, gait_instance, load_aero_model, load_model
+from ..native import layout
+from ..sim import DEFAULT_PD_TIMESTEP
 from . import reward
 from .config import PerchConfig
-from .observation import finite, observation, safe_quat
+from .observation import attitude_matrices, finite, observation
 
-__all__ = ["PerchEngine", "base_target", "nominal_gains", "time_grid", "prepared_model", "ramp_command"]
+__all__ = ["PerchEngine", "WarmStarts", "base_target", "nominal_gains", "time_grid", "prepared_model", "ramp_command",
+           "env_model", "member_model", "initial_states", "warm_up", "reference_commands", "FULL_STATE"]
 
 
 def base_target(gait: FlappingGait, t, shift, cfg: PerchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -180,204 +185,384 @@ def ramp_command(base_cmd: np.ndarray, prev: np.ndarray, new: np.ndarray, frac, 
     return base_cmd + (prev + (new - prev) * frac) + kv_over_kp * (new - prev) / period
 
 
-class PerchEngine:
-    """n perching episodes on one :class:`mujoco.batch.Batch` (the physics of both envs).
+# ----------------------------------------------------------------------------
+# The env's physics model, MuJoCo's warnings, warm-ups and the bank of warm starts
+# ----------------------------------------------------------------------------
 
-    Per control step, the servo commands of all physics substeps of all members
-    are computed in numpy ((n, nsub, 8): the base target's
-    ``pd_command`` at every substep's mid-time plus the held offset) and run in
-    one native ``Batch.rollout`` call, which sets ``ctrl`` before every
-    substep and records qpos and qvel after each: no Python in the physics loop.
+FULL_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+"""The state each member's rollout starts from and records (time, qpos, qvel, plugin state)."""
+
+WARM_UP_CHUNK = 512
+"""Physics steps per rollout call of a warm-up (bounds the recorded states' memory)."""
+
+
+@functools.lru_cache(maxsize=4)
+def _servo_model(timestep: float) -> mujoco.MjModel:
+    kp, kv, inertia = nominal_gains()
+    spec = mujoco.MjSpec.from_string(flight_model_xml(law="servo", servo_kp=kp, servo_kv=kv, servo_inertia=inertia))
+    for sensor in list(spec.sensors):  # the env reads qpos/qvel only; the wrench sensors cost a strip integral
+        spec.delete(sensor)
+    m = spec.compile()
+    m.opt.timestep = timestep
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    return m
+
+
+def env_model(timestep: float = DEFAULT_PD_TIMESTEP) -> mujoco.MjModel:
+    """The env's physics model (a private copy): the flight model whose gait plugin runs its servo law.
+
+    :func:`aerobat_mj.model.flight_model_xml` with ``law="servo"`` and the nominal model's PD gains
+    (:func:`nominal_gains`: kp and the acceleration feed-forward inertia in the plugin's config, kv
+    as the hinges' joint damping), the air of the aero plugin (quasi-steady, 16 strips), no sensors
+    (the env reads the state), ``implicitfast`` at ``timestep`` (s), MuJoCo's auto-reset off.  The
+    servo law's command-shaping fields (:data:`aerobat_mj.native.layout.COMMAND_FIELDS`) carry the
+    env's base target (the fade-out after t0) and the action's ramp, per member and control step.
+    """
+    return copy.copy(_servo_model(float(timestep)))
+
+
+class _WarningCapture:
+    """MuJoCo's warnings raised inside ``with``, collected instead of printed (stderr) and logged
+    (``MUJOCO_LOG.TXT`` in the working directory).
+
+    The handler (``mujoco.set_mju_user_warning``) is process-wide, so it is installed only around
+    the env's own rollout calls and the previous handler is restored after; a lock serialises the
+    env's stepping across Python threads while it is installed.  The rollout's worker threads call
+    it without the GIL held by the caller (the rollout releases it), and the bindings take the GIL
+    for the Python callback, so appending to the list is safe.
     """
 
-    def __init__(self, n: int, cfg: PerchConfig, nthread: int = 1) -> None:
+    _lock = threading.Lock()
+
+    def __enter__(self) -> list[str]:
+        self._lock.acquire()
+        self.messages: list[str] = []
+        self._prev = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(self.messages.append)
+        return self.messages
+
+    def __exit__(self, *exc) -> None:
+        try:
+            mujoco.set_mju_user_warning(self._prev)
+        finally:
+            self._lock.release()
+
+
+def member_model(base: mujoco.MjModel, case: dict) -> mujoco.MjModel:
+    """The member model of ``case``: ``base`` with the case's body masses and inertias
+    (:func:`aerobat_mj.perturbation.perturbed_model` of the bundled robot, carried over by
+    :func:`aerobat_mj.engine.member_variants`, which recomputes the derived constants).  The servo
+    gains stay the nominal model's (as the study's controller)."""
+    return member_variants(base, [perturbation.perturbed_model(_plain_model(), case)])[0]
+
+
+@functools.lru_cache(maxsize=1)
+def _plain_model() -> mujoco.MjModel:
+    return load_model()
+
+
+def initial_states(models: list, cases: list[dict], cfg: PerchConfig, gait: FlappingGait) -> np.ndarray:
+    """(m, nstate) full physics states at t = 0 of the cases on their member models: the
+    ``"momentum"`` initial state of the case's shifted gait, the gait and the fade-out as the gait
+    plugin's state (no offset), the case's wind as the aero plugin's."""
+    m0 = models[0]
+    psa = plugin_state_offset(m0)
+    g = psa + int(m0.plugin_stateadr[gait_instance(m0)])
+    w = psa + int(m0.plugin_stateadr[aero_instance(m0)])
+    x = np.empty((len(cases), mujoco.mj_stateSize(m0, FULL_STATE)))
+    for j, (m, case) in enumerate(zip(models, cases, strict=True)):
+        d = mujoco.MjData(m)
+        sg = perturbation.shifted_gait(case, gait)
+        d.qpos[:], d.qvel[:] = initial_state(m, sg, None, t0=0.0)
+        mujoco.mj_getState(m, d, x[j], FULL_STATE)
+        x[j, g:g + GAIT_STATE_SIZE] = gait_state(sg)
+        x[j, g + layout.OFFSET["fade_t0"]] = cfg.t0
+        x[j, g + layout.OFFSET["fade_T"]] = cfg.t_stop if cfg.after_t0 == "stop" else 0.0
+        x[j, w:w + 3] = perturbation.wind(case)
+    return x
+
+
+def warm_up(models: list, x0: np.ndarray, nstep: int, roll: mujoco.rollout.Rollout, datas: list) -> np.ndarray:
+    """The states ``x0`` (m, nstate) flown ``nstep`` physics steps on their ``models`` in native rollout
+    calls of :data:`WARM_UP_CHUNK` steps (the base target only: the gait before t0); RuntimeError if
+    a member diverges (MuJoCo stopped it, or a non-finite state)."""
+    x = np.array(x0, dtype=float)
+    m = len(models)
+    done = 0
+    with _WarningCapture() as msgs:
+        while done < nstep:
+            k = min(WARM_UP_CHUNK, nstep - done)
+            out = np.empty((m, k, x.shape[1]))
+            roll.rollout(models, datas, x, nstep=k, state=out, sensordata=np.empty((m, k, 0)), skip_checks=True)
+            bad = ~np.isfinite(out[:, -1]).all(axis=1) | (np.diff(out[:, :, 0], axis=1) <= 0).any(axis=1)
+            if bad.any():
+                raise RuntimeError(f"the warm-up diverged in members {np.flatnonzero(bad).tolist()}: "
+                                   f"{'; '.join(msgs) or 'non-finite state'}")
+            x = out[:, -1].copy()
+            done += k
+    return x
+
+
+class WarmStarts:
+    """A bank of warm starts: ``size`` cases drawn from the env's distribution and their warm-up states.
+
+    The cases are ``cfg.randomization.sample(numpy.random.default_rng(seed))`` drawn one after the
+    other, each flown from t = 0 to the episode's start (t0 − pre_t0) on its own member model in
+    one batch of native rollout calls (:func:`warm_up`, the same calls a fresh reset makes), so an
+    entry's state is the state a fresh warm-up of its case reaches, bit for bit (tests/test_envs.py).
+    A reset that uses the bank draws an entry uniformly with the env's generator: the case of each
+    episode is then marginally distributed as the distribution itself (a uniform pick among i.i.d.
+    draws), but episodes repeat cases (``size`` distinct physics), and the sensor noise seed is
+    the reset's own draw.  Units: s.
+    """
+
+    def __init__(self, base: mujoco.MjModel, cfg: PerchConfig, gait: FlappingGait, size: int, seed: int,
+                 roll: mujoco.rollout.Rollout, datas: list) -> None:
+        rng = np.random.default_rng(int(seed))
+        self.size, self.seed = int(size), int(seed)
+        self.cases = [cfg.randomization.sample(rng) for _ in range(self.size)]
+        self.models = [member_model(base, c) for c in self.cases]
+        x0 = initial_states(self.models, self.cases, cfg, gait)
+        self.states = warm_up(self.models, x0, cfg.n_start, roll, datas)
+        self.states.flags.writeable = False
+
+
+_BANKS: dict[tuple, WarmStarts] = {}
+
+
+def _bank_key(cfg: PerchConfig, size: int, seed: int) -> tuple:
+    return (cfg.timestep, cfg.t0, cfg.n_start, cfg.after_t0, cfg.t_stop, cfg.randomization, int(size), int(seed))
+
+
+class PerchEngine:
+    """n perching episodes on the native engine (the physics of both envs): one ``mujoco.rollout`` call
+    of all members per control step, per-member models and plugin states, no Python per physics step.
+
+    Each member has its own model (its case's masses, :func:`member_model`) and its full physics state
+    (``x``), whose gait-plugin state carries the case's phase shift, the base target's fade-out and,
+    each control step, the action's ramp (prev → new offset over the period).
+
+    Args:
+        n: members.
+        cfg: the env's :class:`~aerobat_mj.envs.PerchConfig`.
+        nthread: rollout threads (1: the calling thread).
+        warm_starts: 0 (every reset flies its warm-up: all members resetting together in one batch of
+            native rollout calls), or the size of a bank of warm starts (:class:`WarmStarts`).
+        warm_start_seed: the bank's seed (banks are shared between engines of the same settings).
+    """
+
+    def __init__(self, n: int, cfg: PerchConfig, nthread: int = 1, warm_starts: int = 0,
+                 warm_start_seed: int = 0) -> None:
         self.n, self.cfg = int(n), cfg
-        self.model = prepared_model(cfg.timestep)
+        self.model = env_model(cfg.timestep)
         self.ix = AerobatIndex(self.model)
         self.gait = FlappingGait.paper()
         self.kp, self.kv, self.inertia = nominal_gains()
-        self.batch = mujoco.batch.Batch(self.model, nsim=self.n, nthread=max(1, min(int(nthread), self.n)))
-        self.member_fields = {name: self.batch.expand(name) for name in perturbation.MODEL_FIELDS}
-        """The batch's per-member model arrays a case changes, name → (n, …) (:data:`aerobat_mj.perturbation.MODEL_FIELDS`)."""
-        adr = int(self.model.plugin_stateadr[aero_instance(self.model)])
-        self._wind_slice = slice(adr, adr + 3)
+        nth = max(1, min(int(nthread), self.n))
+        self.nthread = nth
+        self._roll = mujoco.rollout.Rollout(nthread=0 if nth == 1 else nth)
+        self._datas = [mujoco.MjData(self.model) for _ in range(nth)]
+        m = self.model
+        self.nstate = mujoco.mj_stateSize(m, FULL_STATE)
+        self._g = plugin_state_offset(m) + int(m.plugin_stateadr[gait_instance(m)])
+        self._prev = slice(self._g + layout.OFFSET["offset_prev"], self._g + layout.OFFSET["offset_prev"] + 8)
+        self._next = slice(self._g + layout.OFFSET["offset_next"], self._g + layout.OFFSET["offset_next"] + 8)
+        self._ramp_t = self._g + layout.OFFSET["ramp_t"]
+        self._ramp_T = self._g + layout.OFFSET["ramp_T"]
+        self._q = slice(1, 1 + m.nq)
+        self._v = slice(1 + m.nq, 1 + m.nq + m.nv)
         n_end = cfg.n_start + cfg.n_steps * cfg.nsub
         self.tgrid = time_grid(cfg.timestep, n_end + 1)
+        self.models: list[mujoco.MjModel] = [m] * self.n
+        """Each member's model (its case's masses and inertias)."""
+        self.x = np.zeros((self.n, self.nstate))
+        """Each member's full physics state (``mjSTATE_FULLPHYSICS``)."""
         self.k = np.zeros(self.n, dtype=int)         # physics step index of each member
         self.shift = np.zeros(self.n)                # gait phase shift, s
         self.noise = [np.random.default_rng(0) for _ in range(self.n)]
         self.noise_sigma = np.zeros((self.n, 2))     # per member: attitude σ deg, body-rate σ rad/s
         self.case: list[dict] = [{} for _ in range(self.n)]
         self._warm_cache: OrderedDict = OrderedDict()
-        self.qpos = np.zeros((self.n, self.model.nq))
-        self.qvel = np.zeros((self.n, self.model.nv))
+        self.qpos = np.zeros((self.n, m.nq))
+        self.qvel = np.zeros((self.n, m.nv))
         self.tracker = FLIP_AND_HOLD.tracker(self.n, cfg.t0)
-        self.u_prev = np.zeros(self.n)
-        self.offset = np.zeros((self.n, 8))          # the action of the last control step, rad
-        self.R = np.tile(np.eye(3), (self.n, 1, 1))  # torso attitude of qpos (quat_to_mat), kept with qpos
-        self._base = _BaseCommand(self.gait, cfg, self.kp, self.kv, self.inertia)
+        self.phi_prev = np.zeros(self.n)             # the reward's potential after the last step
+        self.offset = np.zeros((self.n, 8))          # the applied offset at the end of the last step, rad
+        self.R = np.tile(np.eye(3), (self.n, 1, 1))  # torso attitude of qpos (attitude_matrices), kept with qpos
+        self.warnings: list[str] = [""] * self.n
+        """Per member: MuJoCo's warning of its last step ("" if none)."""
         self._sub = np.arange(cfg.nsub)
-        self._frac = ((self._sub + 0.5) / cfg.nsub)[None, :, None]
-        self._kv_kp = self.kv / self.kp
+        self._out = np.empty((self.n, cfg.nsub, self.nstate))
+        self._nosens = np.empty((self.n, cfg.nsub, 0))
+        self.bank: WarmStarts | None = None
+        if warm_starts:
+            key = _bank_key(cfg, warm_starts, warm_start_seed)
+            if key not in _BANKS:
+                _BANKS[key] = WarmStarts(m, cfg, self.gait, warm_starts, warm_start_seed, self.roll, self._datas)
+            self.bank = _BANKS[key]
+
+    def close(self) -> None:
+        """Stop the rollout's threads (a later step or reset starts them again)."""
+        if self._roll is not None:
+            self._roll.close()
+            self._roll = None
+
+    @property
+    def roll(self) -> mujoco.rollout.Rollout:
+        """The rollout (its thread pool), started on first use."""
+        if self._roll is None:
+            self._roll = mujoco.rollout.Rollout(nthread=0 if self.nthread == 1 else self.nthread)
+        return self._roll
 
     # -- reset -----------------------------------------------------------------
+    def draw_case(self, rng: np.random.Generator) -> dict:
+        """One episode's case: ``cfg.randomization.sample(rng)``; with a bank, its physics (masses,
+        wind, phase) replaced by those of a bank entry drawn uniformly from ``rng`` (``warm_start``:
+        its index); the sensor noise stays the fresh draw's."""
+        case = self.cfg.randomization.sample(rng)
+        if self.bank is not None:
+            j = int(rng.integers(self.bank.size))
+            b = self.bank.cases[j]
+            case.update(mass_scale=b["mass_scale"].copy(), wind=b["wind"].copy(), phase_shift=b["phase_shift"],
+                        warm_start=j)
+        return case
+
     def reset(self, ids: np.ndarray, cases: list[dict]) -> None:
-        """Start members ``ids`` on the given perturbations (warm-up from t = 0 to t_start).
+        """Start members ``ids`` on the given cases at t_start = t0 − pre_t0.
 
         A case holds the keys of :meth:`aerobat_mj.perturbation.Distribution.sample` (``mass_scale``
         (5,), ``wind`` (3,) m/s, ``phase_shift`` wingbeats, ``noise_seed``; ``noise_attitude_deg`` /
-        ``noise_rate`` default to the config's distribution's).  Warm states are cached by the case's
-        :func:`~aerobat_mj.perturbation.physics_key` (the same case twice is warmed up once).
+        ``noise_rate`` default to the config's distribution's), and ``warm_start`` (a bank index,
+        :meth:`draw_case`) when its state is the bank's.  Otherwise the members' warm-ups (t = 0 to
+        t_start) are flown together in one batch of native rollout calls; states are cached by the
+        case's :func:`~aerobat_mj.perturbation.physics_key` (a case twice is flown once).
         """
         ids = np.asarray(ids, dtype=int)
-        todo, states, pending, twins = [], {}, {}, []
+        todo: dict[tuple, list[int]] = {}
         for i, case in zip(ids, cases, strict=True):
             self._set_case(i, case)
-            key = perturbation.physics_key(case)
+            j = case.get("warm_start")
+            if j is not None and self.bank is not None:
+                b = self.bank.cases[j]
+                if not (np.array_equal(b["mass_scale"], case["mass_scale"]) and np.array_equal(b["wind"], case["wind"])
+                        and b["phase_shift"] == case["phase_shift"]):
+                    raise ValueError(f"case warm_start={j} does not carry that bank entry's physics; drop "
+                                     f"'warm_start' to fly the case's own warm-up")
+                self.models[i], self.x[i] = self.bank.models[j], self.bank.states[j]
+                continue
+            key = perturbation.physics_key({k: v for k, v in case.items() if k != "warm_start"})
             if key in self._warm_cache:
                 self._warm_cache.move_to_end(key)
-                states[i] = self._warm_cache[key]
-            elif key in pending:            # the same case twice in one reset: warm it up once
-                twins.append((i, pending[key]))
+                self.models[i], self.x[i] = self._warm_cache[key]
             else:
-                pending[key] = i
-                todo.append((i, key))
-        st = self.batch.state
+                todo.setdefault(key, []).append(int(i))
         if todo:
-            self._warm_up([i for i, _ in todo])
-            for i, key in todo:
-                states[i] = st[i].copy()
-                self._warm_cache[key] = states[i]
-                while len(self._warm_cache) > 64:
-                    self._warm_cache.popitem(last=False)
-        for i, j in twins:
-            states[i] = states[j]
-        for i in ids:
-            st[i] = states[i]
-            self.k[i] = self.cfg.n_start
-        self._read_state(ids)
+            first = [v[0] for v in todo.values()]
+            models = [member_model(self.model, self.case[i]) for i in first]
+            x0 = initial_states(models, [self.case[i] for i in first], self.cfg, self.gait)
+            x = warm_up(models, x0, self.cfg.n_start, self.roll, self._datas)
+            for (key, members), mm, xi in zip(todo.items(), models, x, strict=True):
+                self._warm_cache[key] = (mm, xi)
+                for i in members:
+                    self.models[i], self.x[i] = mm, xi
+            while len(self._warm_cache) > 64:
+                self._warm_cache.popitem(last=False)
+        self.k[ids] = self.cfg.n_start
+        self.qpos[ids] = self.x[ids][:, self._q]
+        self.qvel[ids] = self.x[ids][:, self._v]
+        self.R[ids] = attitude_matrices(self.qpos[ids, 3:7])
         self.tracker.reset(ids)
-        self.u_prev[ids] = 0.0
+        self.phi_prev[ids] = 0.0
         self.offset[ids] = 0.0
+        for i in ids:
+            self.warnings[i] = ""
 
     def _set_case(self, i: int, case: dict) -> None:
-        """Member i's perturbation: its model arrays, gait phase shift and sensor noise."""
+        """Member i's case: its gait phase shift and sensor noise (the model and state follow in reset)."""
         self.case[i] = case
         self.shift[i] = case["phase_shift"] * self.gait.period
-        for name, value in perturbation.model_fields(self.model, case).items():
-            self.member_fields[name][i] = value
-        self.batch.set_const([i])  # the member's subtree masses (its CoM and momenta) follow its masses
         self.noise[i] = np.random.default_rng(case["noise_seed"])
         rnd = self.cfg.randomization
         self.noise_sigma[i] = (case.get("noise_attitude_deg", rnd.noise_attitude_deg),
                                case.get("noise_rate", rnd.noise_rate))
 
-    def _warm_up(self, members: list[int]) -> None:
-        """The initial states of ``members`` (on their perturbed models, with their wind) flown to t_start."""
-        cfg, st = self.cfg, self.batch.state
-        full = int(mujoco.mjtState.mjSTATE_INTEGRATION)
-        for i in members:
-            case = self.case[i]
-            m = perturbation.perturbed_model(self.model, case)
-            d = mujoco.MjData(m)
-            d.qpos[:], d.qvel[:] = initial_state(m, perturbation.shifted_gait(case, self.gait), None, t0=0.0)
-            d.plugin_state[self._wind_slice] = perturbation.wind(case)
-            mujoco.mj_getState(m, d, st[i], full)
-        n = cfg.n_start
-        if n > 0:
-            tid = np.array(members)
-            tm = self.tgrid[:n] + 0.5 * cfg.timestep
-            ctrl = self._base(np.broadcast_to(tm, (len(tid), n)), self.shift[tid])
-            try:
-                self.batch.rollout(n, control=ctrl, record=(), ids=tid)
-            except mujoco.batch.SimulationError as err:
-                raise RuntimeError(f"the warm-up diverged in members {err.ids.tolist()}: {err}") from None
-
-    def _read_state(self, ids: np.ndarray) -> None:
-        self.qpos[ids] = self.batch.qpos[ids]
-        self.qvel[ids] = self.batch.qvel[ids]
-        self.R[ids] = quat_to_mat(safe_quat(self.qpos[ids, 3:7]))
-
     # -- step ------------------------------------------------------------------
-    def commands(self, ids: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """Servo commands (len(ids), nsub, 8), rad, for the members' next control step.
-
-        The offset ramps linearly from the previous action to ``offsets`` over the
-        period (evaluated at each physics step's middle, with its rate as velocity
-        feed-forward): :func:`ramp_command`.
-        """
-        cfg = self.cfg
-        k, shift = self.k[ids], self.shift[ids]
-        # members at the same step with the same phase shift share their base command: compute it once
-        if (k == k[0]).all() and (shift == shift[0]).all():
-            k, shift, inv = k[:1], shift[:1], None
-        else:
-            _, first, inv = np.unique(np.stack([k.astype(float), shift], axis=1), axis=0, return_index=True,
-                                      return_inverse=True)
-            k, shift, inv = k[first], shift[first], inv.reshape(-1)
-        tm = self.tgrid[k[:, None] + self._sub[None, :]] + 0.5 * cfg.timestep
-        base = self._base(tm, shift)
-        return ramp_command(base if inv is None else base[inv], self.offset[ids][:, None, :], offsets[:, None, :],
-                            self._frac, self._kv_kp, cfg.control_period)
-
-    def _rollout(self, ids: np.ndarray, ctrl: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One control period of members ``ids``: (qpos (m, nsub, nq), qvel (m, nsub, nv), diverged (m,)).
-
-        A member that raises in the rollout (or whose MuJoCo warnings rose: it stopped stepping inside
-        the rollout) has diverged; the others are stepped again from their unchanged state, and a
-        diverged member's samples hold its last state.
-        """
-        nsub = self.cfg.nsub
-        diverged = np.zeros(len(ids), dtype=bool)
-        warn0 = self.batch.warning[ids, :, 1].sum(axis=1)
-        try:
-            rec = self.batch.rollout(nsub, control=ctrl, record=("qpos", "qvel"), ids=ids)
-        except mujoco.batch.SimulationError as err:
-            diverged |= np.isin(ids, err.ids)
-            rec = None
-        if rec is None:  # some members raised: step the others again from their unchanged state
-            ok = ids[~diverged]
-            rec_ok = self.batch.rollout(nsub, control=ctrl[~diverged], record=("qpos", "qvel"), ids=ok) \
-                if ok.size else {"qpos": np.zeros((0, nsub, self.model.nq)), "qvel": np.zeros((0, nsub, self.model.nv))}
-            qp = np.repeat(self.qpos[ids][:, None, :], nsub, axis=1)
-            qv = np.repeat(self.qvel[ids][:, None, :], nsub, axis=1)
-            qp[~diverged], qv[~diverged] = rec_ok["qpos"], rec_ok["qvel"]
-            rec = {"qpos": qp, "qvel": qv}
-        diverged |= self.batch.warning[ids, :, 1].sum(axis=1) > warn0
-        return rec["qpos"], rec["qvel"], diverged | _out_of_bounds(rec["qpos"], rec["qvel"])
+    def _rollout(self, ids: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """One control period of members ``ids`` with the new offsets (m, 8) rad: their recorded
+        states (m, nsub, nstate) after each physics step, and MuJoCo's warnings of the call."""
+        m = len(ids)
+        x = self.x[ids]
+        x[:, self._prev] = self.offset[ids]
+        x[:, self._next] = offsets
+        x[:, self._ramp_t] = x[:, 0]                 # the ramp starts at the period's start ...
+        x[:, self._ramp_T] = self.cfg.control_period  # ... and lasts the period
+        out = self._out[:m]
+        models = self.models if m == self.n and (ids == np.arange(self.n)).all() else [self.models[i] for i in ids]
+        with _WarningCapture() as msgs:
+            self.roll.rollout(models, self._datas, x, nstep=self.cfg.nsub, state=out, sensordata=self._nosens[:m],
+                               skip_checks=True)
+        return out, list(msgs)
 
     def step(self, ids: np.ndarray, offsets: np.ndarray) -> dict:
         """Advance members ``ids`` by one control step with joint offsets (len(ids), 8), rad.
 
         Returns per-member arrays: reward, success, failed, diverged (bool), the tracker's
-        reached/t_reached, and the period's samples qpos, qvel, time.
+        reached/t_reached, and the period's samples qpos, qvel, time.  A member diverged if MuJoCo
+        stopped it inside the rollout (an unstable step: its time stops advancing and its last state
+        repeats; :attr:`warnings` holds MuJoCo's message), if a state is not finite, or if
+        |qvel| > QVEL_LIMIT.
         """
         cfg = self.cfg
         ids = np.asarray(ids, dtype=int)
-        ctrl = self.commands(ids, offsets)
-        self.offset[ids] = offsets
-        qp, qv, diverged = self._rollout(ids, ctrl)
+        out, msgs = self._rollout(ids, offsets)
         times = self.tgrid[self.k[ids][:, None] + 1 + self._sub[None, :]]
+        qp, qv = out[:, :, self._q], out[:, :, self._v]
+        stalled = (out[:, :, 0] != times).any(axis=1)
+        diverged = stalled | _out_of_bounds(qp, qv)
+        if msgs or diverged.any():
+            self._attribute(ids, diverged, out[:, -1, 0], msgs)
+        self.offset[ids] = offsets
         self.k[ids] += cfg.nsub
+        self.x[ids] = out[:, -1]
         self.qpos[ids], self.qvel[ids] = qp[:, -1], qv[:, -1]
-        R = quat_to_mat(safe_quat(self.qpos[ids, 3:7]))
+        R = attitude_matrices(self.qpos[ids, 3:7])
         self.R[ids] = R
-        out = self.tracker.update(ids, times, qp[:, :, 3:7], qv[:, :, 3:6], diverged)
-        out["reward"] = self._reward(ids, R, out, diverged)
-        out["diverged"] = diverged
-        out["qpos"], out["qvel"], out["time"] = qp, qv, times
-        return out
+        was = self.tracker.reached[ids]
+        res = self.tracker.update(ids, times, qp[:, :, 3:7], qv[:, :, 3:6], diverged)
+        res["reward"] = self._reward(ids, R, res, diverged, was)
+        res["diverged"] = diverged
+        res["qpos"], res["qvel"], res["time"] = qp, qv, times  # views of the engine's buffer: copy to keep
+        return res
 
-    def _reward(self, ids: np.ndarray, R: np.ndarray, out: dict, diverged: np.ndarray) -> np.ndarray:
-        """The step's reward (:func:`aerobat_mj.envs.reward.step_reward`) of members ``ids`` at attitudes R."""
+    def _attribute(self, ids: np.ndarray, diverged: np.ndarray, t_end: np.ndarray, msgs: list[str]) -> None:
+        """MuJoCo's warnings of a step to the members that diverged: by the time the message names
+        (``Time = …``, MuJoCo's %.4f of the member's time), all of them to a lone diverged member."""
+        bad = np.flatnonzero(diverged)
+        for r in bad:
+            i = int(ids[r])
+            mine = [s for s in msgs if f"Time = {t_end[r] + self.cfg.timestep:.4f}" in s or
+                    f"Time = {t_end[r]:.4f}" in s] if len(bad) > 1 else msgs
+            self.warnings[i] = "; ".join(mine) if mine else ("|qvel| beyond the divergence limit or a non-finite "
+                                                             "state (no MuJoCo warning)")
+
+    def _reward(self, ids: np.ndarray, R: np.ndarray, out: dict, diverged: np.ndarray,
+                was_reached: np.ndarray) -> np.ndarray:
+        """The step's reward (:func:`aerobat_mj.envs.reward.step_reward`) of members ``ids`` at their
+        attitudes R, the tracker's verdicts ``out`` and the band's state before the step."""
         cfg, tr = self.cfg, self.tracker
-        rel22 = np.where(tr.has_R0[ids], tr.relative_row2(ids, R)[2], 1.0)
+        R0 = tr.R0[ids]
+        rel22 = np.where(tr.has_R0[ids], R0[:, 0, 2] * R[:, 0, 2] + R0[:, 1, 2] * R[:, 1, 2] + R0[:, 2, 2] * R[:, 2, 2],
+                         1.0)
         u = reward.inversion(rel22)
-        rate = np.linalg.norm(finite(self.qvel[ids, 3:6]), axis=1)
-        r = reward.step_reward(u, self.u_prev[ids], out["reached"] & ~diverged, rate,
-                               tilt_from_inverted(rel22), out["success"], out["failed"], diverged,
+        w = finite(self.qvel[ids, 3:6])
+        rate = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + w[:, 2] * w[:, 2])
+        phi = reward.potential(u, rate, cfg.reward)
+        keeping = out["reached"] & ~diverged & ~out["failed"]
+        r = reward.step_reward(phi, self.phi_prev[ids], keeping & ~was_reached, keeping,
+                               rate, tilt_from_inverted(rel22), out["success"], out["failed"], diverged,
                                cfg.control_period, cfg.reward, cfg.terminate_on_failure, tr.criterion)
-        self.u_prev[ids] = u
+        self.phi_prev[ids] = phi
         return r
 
     # -- observation -----------------------------------------------------------
@@ -396,6 +581,26 @@ class PerchEngine:
     def done_by_time(self, ids: np.ndarray) -> np.ndarray:
         """Members whose episode reached the time limit (``truncated``)."""
         return self.k[ids] >= self.cfg.n_start + self.cfg.n_steps * self.cfg.nsub
+
+
+def reference_commands(cfg: PerchConfig, k: np.ndarray, shift: np.ndarray, prev: np.ndarray, new: np.ndarray,
+                       tgrid: np.ndarray) -> np.ndarray:
+    """The servo commands (m, nsub, 8), rad, of members at physics steps k (m,) with phase shifts
+    ``shift`` (m,) s ramping from offsets ``prev`` to ``new`` (m, 8): the numpy reference of the gait
+    plugin's servo law with the env's command shaping (tests/test_envs.py holds the C to it).
+
+    ``pd_command`` of the base target at each physics step's middle t_j + h/2
+    (:class:`_BaseCommand`), plus :func:`ramp_command` with the ramp's fraction
+    (t_j + h/2 − t_k)/T, T the control period, in the plugin's order of operations.
+    """
+    kp, kv, inertia = nominal_gains()
+    sub = np.arange(cfg.nsub)
+    tj = tgrid[k[:, None] + sub[None, :]]
+    tm = tj + 0.5 * cfg.timestep
+    base = _BaseCommand(FlappingGait.paper(), cfg, kp, kv, inertia)(tm, shift)
+    frac = ((tm - tgrid[k][:, None]) / cfg.control_period)[..., None]
+    return ramp_command(base, prev[:, None, :], new[:, None, :], frac, kv / kp, cfg.control_period)
+
 
 
 def _out_of_bounds(qp: np.ndarray, qv: np.ndarray) -> np.ndarray:

@@ -13,11 +13,12 @@ Time line (s): 0 … t_start = t0 − pre_t0 (warm-up, part of ``reset``) … t0
 … t0 + ``horizon`` (time limit, ``truncated``).  Defaults: t0 = 1.0724 (the paper's k2 start),
 pre_t0 = 0.05, horizon = 1.45 (the control study's), so an episode is 300 steps of 5 ms.
 
-Action (8,), rad, paper joint order [θp, θm, θe, θf] left then right: joint target offsets added to
-the base target θ_b(t), one per control period (default 200 Hz: 50 physics steps), ramped over the
-period (:func:`~aerobat_mj.envs.engine.ramp_command`: a step of the servo target makes the 320-Hz
-servos swing the light hinges at hundreds of rad/s, which the simulation does not survive).  The
-action space is ``Box(−action_bound, action_bound)``; a finite action outside it is clipped
+Action (8,), dimensionless in [−1, 1], paper joint order [θp, θm, θe, θf] left then right: joint
+target offsets a·``action_scale`` (rad, :data:`~aerobat_mj.envs.config.DEFAULT_ACTION_SCALE` by
+default) added to the base target θ_b(t), one per control period (default 200 Hz: 50 physics
+steps), ramped over the period (:func:`~aerobat_mj.envs.engine.ramp_command`: a step of the servo
+target makes the 320-Hz servos swing the light hinges at hundreds of rad/s, which the simulation
+does not survive).  The action space is ``Box(−1, 1)``; a finite action outside it is clipped
 (``info["action_clipped"]``), a NaN/inf or wrongly shaped one raises ValueError.
 
 Success is the flip-and-hold criterion (:data:`aerobat_mj.control.FLIP_AND_HOLD`, with
@@ -55,7 +56,7 @@ from .observation import observation_space
 __all__ = ["PerchEnv", "check_action", "action_space", "episode_trajectory"]
 
 
-def check_action(action, bound: np.ndarray, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+def check_action(action, bound, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
     """The action as float64 of ``shape``, clipped to ±bound; ValueError (one line) if it cannot be used.
 
     Returns (clipped action, per-row bool "was clipped").
@@ -63,20 +64,20 @@ def check_action(action, bound: np.ndarray, shape: tuple) -> tuple[np.ndarray, n
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"action must be numbers of shape {shape} (rad), got {type(action).__name__}") from None
+        raise ValueError(f"action must be numbers of shape {shape} (in [-1, 1]), got {type(action).__name__}") \
+            from None
     if a.shape != shape:
-        raise ValueError(f"action must have shape {shape} (joint offsets, rad, paper order), got {a.shape}")
+        raise ValueError(f"action must have shape {shape} (joint offsets / action_scale, paper order), got {a.shape}")
     if not np.all(np.isfinite(a)):
         bad = np.argwhere(~np.isfinite(a))[0].tolist()
-        raise ValueError(f"action contains NaN or inf at index {bad}; pass finite joint offsets (rad)")
+        raise ValueError(f"action contains NaN or inf at index {bad}; pass finite actions in [-1, 1]")
     c = np.clip(a, -bound, bound)
     return c, (c != a).reshape(a.shape[0], -1).any(axis=1) if a.ndim == 2 else np.array([(c != a).any()])
 
 
 def action_space(cfg: PerchConfig) -> spaces.Box:
-    """The Box of one action: ±``cfg.action_bound`` rad (float32)."""
-    b = np.asarray(cfg.action_bound, dtype=np.float32)
-    return spaces.Box(-b, b, dtype=np.float32)
+    """The Box of one action: [−1, 1]⁸ (float32), an action a meaning the offsets a·``cfg.action_scale`` rad."""
+    return spaces.Box(-1.0, 1.0, (8,), dtype=np.float32)
 
 
 def episode_trajectory(time: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, diverged_at=None) -> Trajectory:
@@ -113,7 +114,9 @@ class PerchEnv(gym.Env):
         horizon: time limit after t0, s (``truncated``).
         after_t0: ``"stop"`` (the base target stops flapping over t_stop) or ``"flap"``.
         t_stop: s.
-        action_bound: rad, scalar or (8,): the action space is ±action_bound.
+        action_scale: rad, a number, 4 (plunge, mediolateral, elbow, feathering; both wings) or 8
+            (paper order): the joint offset of an action of ±1 (default
+            :data:`~aerobat_mj.envs.config.DEFAULT_ACTION_SCALE`).
         randomize: True (``aerobat_mj.perturbation.Distribution()``, the control study's
             distribution), False (``Distribution.nominal()``), an
             :class:`aerobat_mj.perturbation.Distribution` (its t0 is the env's t0 when ``t0`` is not
@@ -126,26 +129,35 @@ class PerchEnv(gym.Env):
         render_width, render_height: px.
         record: keep every physics sample of the episode, for ``info["outcome"]``
             (perching_outcome on the episode) at its end and :meth:`trajectory`.
+        warm_starts: 0 (default: every reset flies its own warm-up from t = 0, natively), or the
+            size of a bank of warm starts drawn from the distribution (computed once per process and
+            settings, :class:`~aerobat_mj.envs.engine.WarmStarts`): resets then cost a state copy.
+        warm_start_seed: the bank's seed.
+
+    ``info`` holds ``success`` and, when the episode ends, ``is_success`` (Stable-Baselines3's key),
+    ``outcome`` (``record=True``), ``diverged`` and, for a diverged step, ``mujoco_warning``
+    (MuJoCo's message, which is never printed nor written to ``MUJOCO_LOG.TXT``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, control_hz: float = 200.0, t0: float | None = None, pre_t0: float = 0.05,
                  horizon: float = 1.45, after_t0: str = "stop", t_stop: float | None = None,
-                 action_bound=np.pi, randomize=True, reward=None, terminate_on_failure: bool = True,
+                 action_scale=None, randomize=True, reward=None, terminate_on_failure: bool = True,
                  render_mode: str | None = None, render_width: int = 480, render_height: int = 360,
-                 record: bool = True) -> None:
-        self.config = PerchConfig.make(control_hz, t0, pre_t0, horizon, after_t0, t_stop, action_bound,
+                 record: bool = True, warm_starts: int = 0, warm_start_seed: int = 0) -> None:
+        self.config = PerchConfig.make(control_hz, t0, pre_t0, horizon, after_t0, t_stop, action_scale,
                                        randomize, reward, terminate_on_failure)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.render_size = (int(render_width), int(render_height))
         self.record = bool(record)
-        self.engine = PerchEngine(1, self.config, nthread=1)
+        self.engine = PerchEngine(1, self.config, nthread=1, warm_starts=_count("warm_starts", warm_starts),
+                                  warm_start_seed=int(warm_start_seed))
         self.action_space = action_space(self.config)
-        self.observation_space = observation_space()
-        self._bound = np.asarray(self.config.action_bound, dtype=float)
+        self.observation_space = observation_space(self.config)
+        self._scale = np.asarray(self.config.action_scale, dtype=float)
         self._ids = np.array([0])
         self._done = True
         self._rec: dict[str, list] = {}
@@ -163,7 +175,7 @@ class PerchEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        case = self.config.randomization.sample(self.np_random)
+        case = self.engine.draw_case(self.np_random)
         if options:
             unknown = set(options) - {"case"}
             if unknown:
@@ -197,18 +209,22 @@ class PerchEnv(gym.Env):
     def step(self, action):
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        a, clipped = check_action(action, self._bound, (8,))
-        out = self.engine.step(self._ids, a[None, :])
+        a, clipped = check_action(action, 1.0, (8,))
+        out = self.engine.step(self._ids, (a * self._scale)[None, :])
         if self.record:
             self._rec["time"].append(out["time"][0])
-            self._rec["qpos"].append(out["qpos"][0])
-            self._rec["qvel"].append(out["qvel"][0])
+            self._rec["qpos"].append(out["qpos"][0].copy())
+            self._rec["qvel"].append(out["qvel"][0].copy())
         diverged = bool(out["diverged"][0])
         if diverged and self._diverged_at is None:
             self._diverged_at = float(out["time"][0][-1])
         terminated = bool(out["success"][0] or diverged or (out["failed"][0] and self.config.terminate_on_failure))
         truncated = bool(self.engine.done_by_time(self._ids)[0]) and not terminated
         info = self._info({"action_clipped": bool(clipped[0]), "diverged": diverged})
+        if diverged:
+            info["mujoco_warning"] = self.engine.warnings[0]
+        if terminated or truncated:
+            info["is_success"] = info["success"]
         if (terminated or truncated) and self.record:
             o = self.outcome()
             info["outcome"] = {k: (None if isinstance(v, float) and math.isnan(v) else v)
@@ -244,3 +260,10 @@ class PerchEnv(gym.Env):
 
     def close(self) -> None:
         self._done = True
+        self.engine.close()
+
+
+def _count(name: str, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+    return int(v)

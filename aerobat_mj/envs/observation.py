@@ -15,6 +15,13 @@ name                  index  quantity                                           
 ``time_since_t0``     30     t − t0, time since the start of the manoeuvre                          s
 ====================  =====  =====================================================================  =====
 
+Bounds (the observation space is finite, and observations are clipped to it): the attitude and
+sin/cos ±1; body and hinge rates ±:data:`RATE_BOUND` (10⁴ rad/s, the divergence limit: a larger
+|qvel| ends the episode); hinge angles ±:data:`JOINT_BOUND` (5 turns); t − t0 within the episode,
+[−pre_t0 − T, horizon + T].  The rates' natural scales differ by orders of magnitude (±160 rad/s
+for the flapping torso, < 2 rad/s in the hold), so learners should normalise observations
+(Stable-Baselines3's ``VecNormalize``, as scripts/train_perch_ppo.py does).
+
 "t0" is the first physics sample at or after t0 (the rule of
 :func:`aerobat_mj.control.relative_attitude`).  Sensor noise (as the control study's,
 :func:`aerobat_mj.perturbation.sensor_noise`): R_rel·exp([n]×), n ~ N(0, σ_att²I), and
@@ -30,14 +37,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from ..engine import QVEL_LIMIT
 from ..gait import FlappingGait
 from ..model import AerobatIndex
-from ..so3 import quat_to_mat, relative, rotvec_to_mat
+from ..so3 import SMALL_ANGLE
 
-__all__ = ["Entry", "Sensed", "ENTRIES", "OBS_LAYOUT", "OBS_DIM", "observation", "observation_space",
+__all__ = ["Entry", "Sensed", "ENTRIES", "OBS_LAYOUT", "OBS_DIM", "RATE_BOUND", "JOINT_BOUND", "observation",
+           "observation_space", "observation_bounds", "attitude_matrices", "learner_features", "LEARNER_SCALES",
            "finite", "safe_quat"]
 
 
@@ -79,13 +89,21 @@ def _phase(s: Sensed) -> np.ndarray:
     return np.stack([np.sin(phi), np.cos(phi)], axis=1)
 
 
+RATE_BOUND = float(QVEL_LIMIT)
+"""Bound of the body and hinge rates, rad/s: the divergence limit |qvel| ≤ QVEL_LIMIT (10⁴), beyond
+which the episode ends as diverged (the noisy body rate is clipped to it as well)."""
+
+JOINT_BOUND = 10.0 * np.pi
+"""Bound of the hinge angles, rad: five turns (the hinges are unlimited; the working ranges lie within
+[−3.7, 2.1] rad, so the clip only hides how far a wild hinge went)."""
+
 ENTRIES = (
     Entry("attitude", 9, lambda s: s.rel.reshape(-1, 9), 1.0),
-    Entry("body_rate", 3, lambda s: s.omega),
-    Entry("joints", 8, lambda s: s.ix.joints(s.qpos)),
-    Entry("joint_rates", 8, lambda s: s.ix.joint_rates(s.qvel)),
+    Entry("body_rate", 3, lambda s: s.omega, RATE_BOUND),
+    Entry("joints", 8, lambda s: s.ix.joints(s.qpos), JOINT_BOUND),
+    Entry("joint_rates", 8, lambda s: s.ix.joint_rates(s.qvel), RATE_BOUND),
     Entry("phase_sin_cos", 2, _phase, 1.0),
-    Entry("time_since_t0", 1, lambda s: (s.t - s.t0)[:, None]),
+    Entry("time_since_t0", 1, lambda s: (s.t - s.t0)[:, None], None),
 )
 """The observation's entries, in order (the table of the module docstring)."""
 
@@ -105,14 +123,25 @@ OBS_DIM = sum(e.size for e in ENTRIES)
 """Length of the observation vector."""
 
 
-def observation_space() -> spaces.Box:
-    """The Box of one observation: each entry within its bound (float32)."""
-    lo = np.full(OBS_DIM, -np.inf, dtype=np.float32)
-    hi = np.full(OBS_DIM, np.inf, dtype=np.float32)
+def observation_bounds(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) (OBS_DIM,) float64 of the env ``cfg``: each entry's ±bound, and for
+    ``time_since_t0`` the episode's [−pre_t0 − T, horizon + T] (s, T the control period)."""
+    lo, hi = np.empty(OBS_DIM), np.empty(OBS_DIM)
     for e in ENTRIES:
+        sl = OBS_LAYOUT[e.name]
         if e.bound is not None:
-            lo[OBS_LAYOUT[e.name]], hi[OBS_LAYOUT[e.name]] = -e.bound, e.bound
-    return spaces.Box(lo, hi, dtype=np.float32)
+            lo[sl], hi[sl] = -e.bound, e.bound
+    T = cfg.control_period
+    lo[OBS_LAYOUT["time_since_t0"]] = -(cfg.n_pre * T + T)
+    hi[OBS_LAYOUT["time_since_t0"]] = cfg.horizon + T
+    return lo, hi
+
+
+def observation_space(cfg) -> spaces.Box:
+    """The Box of one observation of the env ``cfg``: finite, each entry within its bound
+    (:func:`observation_bounds`), float32; observations are clipped to it."""
+    lo, hi = observation_bounds(cfg)
+    return spaces.Box(lo.astype(np.float32), hi.astype(np.float32), dtype=np.float32)
 
 
 def finite(x: np.ndarray) -> np.ndarray:
@@ -127,37 +156,56 @@ def safe_quat(q: np.ndarray) -> np.ndarray:
     return np.where(nrm > 0, q, np.array([1.0, 0.0, 0.0, 0.0]))
 
 
-def _standard_normals(rngs: list, da: np.ndarray, dr: np.ndarray) -> np.ndarray:
-    """(n, 6) standard normals, attitude then rate, drawn row by row from each row's generator, only where
-    its σ is on (da: attitude, dr: rate); 0 elsewhere."""
-    if da.all() and dr.all():
-        return np.array([g.standard_normal(6) for g in rngs]).reshape(len(rngs), 6)
-    z = np.zeros((len(rngs), 6))
-    for j, g in enumerate(rngs):
-        if da[j] and dr[j]:
-            z[j] = g.standard_normal(6)
-        elif da[j]:
-            z[j, :3] = g.standard_normal(3)
-        elif dr[j]:
-            z[j, 3:] = g.standard_normal(3)
-    return z
+def attitude_matrices(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of quaternions (n, 4) (w, x, y, z), row by row with MuJoCo's
+    ``mju_normalize4`` and ``mju_quat2Mat`` (C, the same numbers whatever n is); a non-finite or zero
+    quaternion gives the identity."""
+    q = np.array(quat, dtype=float).reshape(-1, 4)
+    out = np.empty((len(q), 9))
+    for j in range(len(q)):
+        qj = q[j]
+        if np.isfinite(qj).all() and mujoco.mju_normalize4(qj) > 0:
+            mujoco.mju_quat2Mat(out[j], qj)
+        else:
+            out[j] = _EYE9
+    return out.reshape(-1, 3, 3)
+
+
+_EYE9 = np.eye(3).ravel()
+
+
+def _rotate_by(rel: np.ndarray, v: np.ndarray) -> None:
+    """rel ← rel·exp([v]×) in place, rel (3, 3), v (3,) rad (MuJoCo's axis-angle quaternion and 3×3 product)."""
+    a = float(np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    if a < SMALL_ANGLE:
+        return
+    q, Rn, out = np.empty(4), np.empty(9), np.empty((3, 3))
+    mujoco.mju_axisAngle2Quat(q, v / a, a)
+    mujoco.mju_quat2Mat(Rn, q)
+    mujoco.mju_mulMatMat(out, np.ascontiguousarray(rel), Rn.reshape(3, 3))
+    rel[:] = out
 
 
 def _add_noise(rel: np.ndarray, w: np.ndarray, rngs: list, sigma: np.ndarray) -> None:
-    """The sensor noise, in place: rel (n, 3, 3) ← rel·exp([σ_att·z]×), w (n, 3) ← w + σ_ω·z.
+    """The sensor noise, in place, row by row: rel (n, 3, 3) ← rel·exp([σ_att·z]×), w (n, 3) ← w + σ_ω·z.
 
-    As ``g.normal(0, σ, 3)`` draws (σ·z of the generator's standard normals, one call per row);
-    ``Generator.normal(loc, σ)`` is loc + σ·(standard normal): 0.0 + σ·z, the same numbers.
+    As ``g.normal(0, σ, 3)`` draws (σ·z of the generator's standard normals, one call per row:
+    6 numbers, attitude then rate, or 3 where only one σ is on).  σ_att (deg) is taken in rad as
+    σ·π/180; the rotation exp([v]×) is MuJoCo's (axis-angle quaternion: :func:`_rotate_by`).
     """
-    sa, sr = np.deg2rad(sigma[:, 0]), sigma[:, 1]
-    da, dr = sa > 0, sr > 0
-    z = _standard_normals(rngs, da, dr)
-    if da.any():
-        rows = np.flatnonzero(da)
-        rel[rows] = rel[rows] @ rotvec_to_mat(0.0 + sa[rows, None] * z[rows, :3])
-    if dr.any():
-        rows = np.flatnonzero(dr)
-        w[rows] += 0.0 + sr[rows, None] * z[rows, 3:]
+    for j, g in enumerate(rngs):
+        sa, sr = float(sigma[j, 0]) * _DEG, float(sigma[j, 1])
+        if sa > 0.0 and sr > 0.0:
+            z = g.standard_normal(6)
+            _rotate_by(rel[j], sa * z[:3])
+            w[j] += sr * z[3:]
+        elif sa > 0.0:
+            _rotate_by(rel[j], sa * g.standard_normal(3))
+        elif sr > 0.0:
+            w[j] += sr * g.standard_normal(3)
+
+
+_DEG = float(np.pi / 180.0)
 
 
 def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.ndarray, t: np.ndarray,
@@ -170,19 +218,57 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
     :class:`~aerobat_mj.envs.PerchConfig`; ``rngs`` one generator per row for the sensor noise
     (None: no noise), whose σ per row are ``sigma`` (n, 2): attitude deg, body rate rad/s (None:
     those of ``cfg.randomization`` for every row).  ``R`` (n, 3, 3), optional, is the torso
-    attitude of qpos when the caller has it (``quat_to_mat`` of its finite, non-zero quaternions).
+    attitude of qpos when the caller has it (:func:`attitude_matrices`).  R_rel = R0ᵀ·R is summed over
+    j = 0, 1, 2 in order (Σ_j R0[j, i]·R[j, k]).
     All rows at once, with row-wise numpy operations (the same numbers as row by row).
     """
     qp, qv = finite(qpos), finite(qvel)
     if R is None:
-        R = quat_to_mat(safe_quat(qp[:, 3:7]))
-    rel = np.where(has_R0[:, None, None], relative(R0, R), np.eye(3))
+        R = attitude_matrices(qp[:, 3:7])
+    rel = np.where(has_R0[:, None, None], (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1), np.eye(3))
     w = qv[:, 3:6].copy()
     if sigma is None:
         rnd = cfg.randomization
         sigma = np.tile([rnd.noise_attitude_deg, rnd.noise_rate], (len(t), 1))
-    if rngs is not None and np.any(sigma > 0):
+    if rngs is not None:
         _add_noise(rel, w, rngs, sigma)
     s = Sensed(qp, qv, t, shift, cfg.t0, gait, ix, rel, w)
-    obs = np.concatenate([e.value(s) for e in ENTRIES], axis=1)
-    return np.clip(obs, -3.0e38, 3.0e38).astype(np.float32)
+    obs = np.empty((len(t), OBS_DIM))
+    for e in ENTRIES:
+        obs[:, OBS_LAYOUT[e.name]] = e.value(s)
+    lo, hi = _bounds(cfg)
+    return np.clip(obs, lo, hi, out=obs).astype(np.float32)
+
+
+LEARNER_SCALES = {"body_rate": 2.0, "joints": np.pi, "joint_rates": 20.0, "time_since_t0": 0.5}
+"""The scales of :func:`learner_features`: rad/s (the hold's 2 rad/s), rad, rad/s, s."""
+
+
+def learner_features(obs: np.ndarray) -> np.ndarray:
+    """A fixed normalisation of observations (…, OBS_DIM) for learners, float32, the same layout:
+    the attitude and sin/cos as they are, body rates asinh(ω_B/2 rad/s), hinge angles θ/π, hinge rates
+    asinh(θ̇/20 rad/s), t − t0 in units of 0.5 s (:data:`LEARNER_SCALES`).
+
+    asinh keeps the resolution of the small rates the hold is judged on (2 rad/s ↦ 0.88) while the
+    flapping torso's ±160 rad/s stay O(5); a running mean/std (``VecNormalize``) would instead scale
+    the rates by the flapping's spread and blur the hold's."""
+    x = np.array(obs, dtype=float)
+    sc = LEARNER_SCALES
+    br, jr, jt, tt = (OBS_LAYOUT[k] for k in ("body_rate", "joint_rates", "joints", "time_since_t0"))
+    x[..., br] = np.arcsinh(x[..., br] / sc["body_rate"])
+    x[..., jr] = np.arcsinh(x[..., jr] / sc["joint_rates"])
+    x[..., jt] = x[..., jt] / sc["joints"]
+    x[..., tt] = x[..., tt] / sc["time_since_t0"]
+    return x.astype(np.float32)
+
+
+_BOUNDS: dict = {}
+
+
+def _bounds(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`observation_bounds` of cfg, as float32-representable values (cached per config)."""
+    key = (cfg.n_pre, cfg.control_period, cfg.horizon)
+    if key not in _BOUNDS:
+        lo, hi = observation_bounds(cfg)
+        _BOUNDS[key] = (lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float))
+    return _BOUNDS[key]

@@ -58,8 +58,9 @@ class AttitudeControllerPolicy:
     by the env's definition it is the identity at t0, so "inverted" is −z of the
     t0 attitude, as the controller's own) and the observed body rate; ``advance``
     integrates the controller's offsets over T; the action is the controller's
-    joint target at the period's end minus the env's base target there (the
-    env ramps the offset to it over the period).  The feedback therefore runs at
+    joint target at the period's end minus the env's base target there, divided by the env's
+    ``action_scale`` (the env ramps the offset to it over the period; an offset beyond the scale
+    is clipped to it).  The feedback therefore runs at
     the control rate (200 Hz by default, 1 kHz in the controller's own runs).
 
     Args:
@@ -113,7 +114,7 @@ class AttitudeControllerPolicy:
         te = t + T                       # the env's offset ramp reaches the action at the period's end
         target = ctl.target(te)[0]
         base = base_target(self.gait, np.array([te]), self.shift, cfg)[0][0]
-        return (target - base).astype(np.float32)
+        return np.clip((target - base) / np.asarray(cfg.action_scale), -1.0, 1.0).astype(np.float32)
 
 
 N_FEATURES = 6
@@ -121,7 +122,8 @@ N_FEATURES = 6
 
 
 class LinearPolicy:
-    """a = W·φ(obs), clipped to ±bound, with a small feature vector φ (:data:`N_FEATURES`).
+    """Offsets W·φ(obs) (rad) as the env's action a = clip(W·φ / scale, −1, 1), with a small feature vector φ
+    (:data:`N_FEATURES`).
 
     φ is zero before t0.  After it: four Gaussian bumps in τ = t − t0 centred at
     0.05, 0.15, 0.3, 0.6 s (widths 0.05, 0.05, 0.1, 0.2 s; the open-loop part),
@@ -134,7 +136,7 @@ class LinearPolicy:
 
     Args:
         weights: (8, 6) or (48,) W.
-        bound: the env's action bound, rad.
+        bound: the env's ``action_scale`` (``config.action_bound``, its alias), rad.
     """
 
     centres = np.array([0.05, 0.15, 0.3, 0.6])
@@ -162,7 +164,7 @@ class LinearPolicy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         a = self.features(obs) @ self.W.T
-        return np.clip(a, -self.bound, self.bound).astype(np.float32)
+        return np.clip(a / self.bound, -1.0, 1.0).astype(np.float32)
 
 
 class EnvLawController:
@@ -194,7 +196,7 @@ class EnvLawController:
         self.kp, self.kd, self.inertia = nominal_gains()
         self.reference = PhaseShiftedGait(self.gait, self.shift)
         self.ix = AerobatIndex(load_model())
-        self._bound = np.asarray(config.action_bound, dtype=float)
+        self._scale = np.asarray(config.action_scale, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -222,7 +224,7 @@ class EnvLawController:
         obs = observation(qpos[None], qvel[None], self._R0, self._has, np.array([t]), np.array([self.shift]),
                           cfg, self.gait, self.ix, None)[0]
         self.prev = self.offset
-        self.offset = check_action(self.policy(obs), self._bound, (8,))[0]
+        self.offset = check_action(self.policy(obs), 1.0, (8,))[0] * self._scale
 
     def _frac(self) -> float:
         return (self._j + 0.5) / self.config.nsub

@@ -1,23 +1,40 @@
 """The reward of ``aerobat_mj/Perch-v0``, term by term (dimensionless, per control step).
 
-With the weights w of :class:`~aerobat_mj.envs.RewardWeights` and the flip-and-hold criterion's
-thresholds (:data:`aerobat_mj.control.FLIP_AND_HOLD`: hold rate 2 rad/s, tilt 15°):
+Designed so that its optimum is the flip-and-hold of :data:`aerobat_mj.control.FLIP_AND_HOLD` (roll
+180° ± 10° relative to t0 within 0.4 s with |pitch| ≤ 10°, then 1 s with |ω_B| < 2 rad/s and a
+tilt from inverted ≤ 15°).  With the weights w of :class:`~aerobat_mj.envs.RewardWeights`, u =
+:func:`inversion` = (1 − R_rel[2, 2])/2 ∈ [0, 1] (0 upright relative to t0, 1 inverted) and the
+body rate ω = |ω_B| (rad/s):
 
-* :func:`progress`: ``w.progress·(u_k − u_{k−1})`` with u = :func:`inversion` = (1 − R_rel[2, 2])/2
-  ∈ [0, 1] (0 upright relative to t0, 1 inverted), a potential difference: its sum over an episode
-  is u at the end;
-* :func:`hold_penalty`, after the criterion's roll band was reached:
-  ``T·(w.rate·(|ω_B|/2 rad/s)² + w.tilt·(tilt/15°)²)``, T the control period (so 1 s at the
-  criterion's limits costs w.rate + w.tilt);
+* :func:`shaping`: the potential Φ = w.progress·u − w.spin·u²·min((ω/w.spin_rate)², 1), paid as its
+  change over the step, Φ_k − Φ_{k−1} (potential-based shaping: its sum over an episode is Φ at the
+  end minus Φ at the start, 0 before t0, so it cannot change which behaviour is optimal).  The first
+  part pays for turning over, the second for arriving there slowly: the hold starts at the very
+  sample the roll band is entered, so the body must already spin at < 2 rad/s when it gets there.
+  (Within 10° of inverted the roll band and |pitch| ≤ 10° hold whatever the axis of the turn:
+  tilt ≤ θ from inverted gives |pitch| ≤ θ and |roll| ≥ 180° − θ.)
+* :func:`reach_bonus`: w.reach once, at the step in which the roll band is first entered (within
+  the reach window) and the hold is not broken by its end (entering the band spinning, which fails
+  at once, earns nothing);
+* :func:`hold_reward`, after the band was reached, in each step that keeps the hold (no sample over
+  the criterion's limits): ``T/hold·w.hold − T·(w.rate·(ω/2 rad/s)² + w.tilt·(tilt/15°)²)``, T the
+  control period: w.hold over the whole 1-s hold for staying within the limits, minus a smooth
+  cost of the distance from still and inverted (at most w.rate + w.tilt over 1 s, since it is paid
+  only within the limits: the step that breaks the hold pays w.fail instead);
 * :func:`success_bonus`: ``w.success`` when the criterion is met (terminated);
 * :func:`fail_penalty`: ``w.fail`` when it can no longer be met (not reached within 0.4 s of t0,
-  or the hold broken) and ``terminate_on_failure`` (default 2 > w.rate + w.tilt = 1.1, so failing
-  early never pays better than holding within the band);
-* :func:`diverge_penalty`: ``w.diverge`` when the simulation diverges (NaN/inf, a MuJoCo error, or
-  |qvel| beyond :data:`aerobat_mj.control.runs.QVEL_LIMIT`) (terminated).
+  or the hold broken) and ``terminate_on_failure``;
+* :func:`diverge_penalty`: ``w.diverge`` when the simulation diverges (NaN/inf, a MuJoCo warning, or
+  |qvel| beyond :data:`aerobat_mj.engine.QVEL_LIMIT`) (terminated).
 
-:func:`step_reward` is progress − hold penalty + success − fail − diverge, in that order, with a
-NaN (a diverged state) counted as −w.diverge.  Every function is elementwise over members (arrays).
+Why the optimum is the criterion's: apart from the shaping, which telescopes, the reward is positive
+only for reaching the band (w.reach), for each step of a kept hold (at most w.hold in all) and for
+success (w.success); failing early forfeits all of the hold's and the success's reward and costs
+w.fail, while keeping the hold costs at most w.rate + w.tilt in penalties, so with w.hold + w.fail
+> w.rate + w.tilt (the defaults: 6 > 1.1) no failing policy beats a succeeding one.
+
+:func:`step_reward` sums the terms in that order, with a NaN (a diverged state) counted as
+−w.diverge.  Every function is elementwise over members (arrays).
 """
 
 from __future__ import annotations
@@ -27,18 +44,33 @@ import numpy as np
 from ..control import FLIP_AND_HOLD, FlipAndHold
 from .config import RewardWeights
 
-__all__ = ["inversion", "progress", "hold_penalty", "success_bonus", "fail_penalty", "diverge_penalty",
-           "step_reward"]
+__all__ = ["inversion", "potential", "shaping", "reach_bonus", "hold_reward", "progress", "hold_penalty",
+           "success_bonus", "fail_penalty", "diverge_penalty", "step_reward"]
 
 
 def inversion(rel22: np.ndarray) -> np.ndarray:
-    """u = (1 − R_rel[2, 2])/2 ∈ [0, 1]: 0 upright relative to t0, 1 inverted (the progress potential)."""
+    """u = (1 − R_rel[2, 2])/2 ∈ [0, 1]: 0 upright relative to t0, 1 inverted."""
     return (1.0 - rel22) / 2.0
 
 
+def potential(u: np.ndarray, rate: np.ndarray, w: RewardWeights) -> np.ndarray:
+    """Φ = w.progress·u − w.spin·u²·min((rate/w.spin_rate)², 1), rate |ω_B| rad/s."""
+    return w.progress * u - w.spin * (u * u) * np.minimum((rate / w.spin_rate) ** 2, 1.0)
+
+
+def shaping(phi: np.ndarray, phi_prev: np.ndarray) -> np.ndarray:
+    """Φ_k − Φ_{k−1}: the potential's change over the control step."""
+    return phi - phi_prev
+
+
 def progress(u: np.ndarray, u_prev: np.ndarray, w: RewardWeights) -> np.ndarray:
-    """w.progress·(u − u_prev): the potential's change over the control step."""
+    """w.progress·(u − u_prev): the inversion part of the shaping alone."""
     return w.progress * (u - u_prev)
+
+
+def reach_bonus(newly_reached: np.ndarray, w: RewardWeights) -> np.ndarray:
+    """w.reach where the roll band was first entered in this step, else 0."""
+    return np.where(newly_reached, w.reach, 0.0)
 
 
 def hold_penalty(holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float, w: RewardWeights,
@@ -49,6 +81,14 @@ def hold_penalty(holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, pe
     """
     return np.where(holding, period * (w.rate * (rate / criterion.hold_rate) ** 2
                                        + w.tilt * (tilt_deg / criterion.hold_tilt_deg) ** 2), 0.0)
+
+
+def hold_reward(keeping: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float,
+                w: RewardWeights, criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
+    """T/hold·w.hold − :func:`hold_penalty` where ``keeping`` (reached, the hold not broken, not
+    diverged), else 0."""
+    return np.where(keeping, period / criterion.hold * w.hold, 0.0) \
+        - hold_penalty(keeping, rate, tilt_deg, period, w, criterion)
 
 
 def success_bonus(success: np.ndarray, w: RewardWeights) -> np.ndarray:
@@ -67,12 +107,18 @@ def diverge_penalty(diverged: np.ndarray, w: RewardWeights) -> np.ndarray:
     return np.where(diverged, w.diverge, 0.0)
 
 
-def step_reward(u: np.ndarray, u_prev: np.ndarray, holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray,
-                success: np.ndarray, failed: np.ndarray, diverged: np.ndarray, period: float, w: RewardWeights,
+def step_reward(phi: np.ndarray, phi_prev: np.ndarray, newly_reached: np.ndarray, keeping: np.ndarray,
+                rate: np.ndarray, tilt_deg: np.ndarray, success: np.ndarray,
+                failed: np.ndarray, diverged: np.ndarray, period: float, w: RewardWeights,
                 terminate_on_failure: bool, criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
-    """The reward of a control step: the terms above summed in order; NaN → −w.diverge."""
-    reward = progress(u, u_prev, w)
-    reward -= hold_penalty(holding, rate, tilt_deg, period, w, criterion)
+    """The reward of a control step: the terms above summed in order; NaN → −w.diverge.
+
+    phi, phi_prev: :func:`potential` now and a step ago; newly_reached: the band entered in this
+    step with the hold kept; keeping: reached and the hold not broken (nor diverged).
+    """
+    reward = shaping(phi, phi_prev)
+    reward += reach_bonus(newly_reached, w)
+    reward += hold_reward(keeping, rate, tilt_deg, period, w, criterion)
     reward += success_bonus(success, w)
     reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
     reward -= diverge_penalty(diverged, w)

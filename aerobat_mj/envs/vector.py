@@ -1,23 +1,29 @@
-"""The vector form of ``aerobat_mj/Perch-v0``: N episodes on one :class:`mujoco.batch.Batch`.
+"""The vector form of ``aerobat_mj/Perch-v0``: N episodes on the native engine, one rollout call a step.
 
-``gymnasium.make_vec("aerobat_mj/Perch-v0", num_envs=N)`` builds a
-:class:`PerchVectorEnv` (the registration's ``vector_entry_point``).  Each
-``step`` computes the servo commands of all N members for all physics substeps
-of the control period in numpy ((N, nsub, 8)) and runs them in **one** native
-``Batch.rollout`` call on ``nthread`` threads; members are bit-identical to
-single :class:`~aerobat_mj.envs.PerchEnv` instances with the same seeds
-(member i of ``reset(seed=s)`` is ``PerchEnv.reset(seed=s + i)``, and each
-member's random stream continues through its autoresets as a single env's does).
+``gymnasium.make_vec("aerobat_mj/Perch-v0", num_envs=N)`` builds a :class:`PerchVectorEnv` (the
+registration's ``vector_entry_point``).  Each ``step`` runs all N members' control period in **one**
+native ``mujoco.rollout`` call on ``nthread`` threads (per-member models and plugin states: the gait
+plugin's servo law applies each member's base target and action ramp, :mod:`~aerobat_mj.envs.engine`);
+members are bit-identical to single :class:`~aerobat_mj.envs.PerchEnv` instances with the same seeds
+(member i of ``reset(seed=s)`` is ``PerchEnv.reset(seed=s + i)``, and each member's random stream
+continues through its autoresets as a single env's does).
 
-Autoreset: ``AutoresetMode.NEXT_STEP`` (gymnasium's default): the step after a
-member's episode ended resets that member (its action is ignored) and returns
-its first observation with reward 0 and terminated = truncated = False.  The
-reset's warm-up (the gait flown from t = 0 to t0 − pre_t0) runs for the
-resetting members only, again in one rollout call.
+Autoreset (``autoreset_mode``): ``AutoresetMode.NEXT_STEP`` (gymnasium's default) — the step after a
+member's episode ended resets that member (its action is ignored) and returns its first
+observation with reward 0 and terminated = truncated = False; or ``AutoresetMode.SAME_STEP`` — a
+member whose episode ends in a step is reset in that step: the returned observation is the new
+episode's first, the last one is ``info["final_obs"]`` and that step's info ``info["final_info"]``
+(gymnasium's convention; Stable-Baselines3's adapter, :mod:`~aerobat_mj.envs.sb3`, uses it).
+Resetting members fly their warm-ups together in one batch of native rollout calls, or copy a
+bank's warm start (``warm_starts``).
 
-``info`` holds, per member, ``success``, ``reached``, ``t_reached`` (s),
-``time_since_t0`` (s), ``diverged`` and ``action_clipped`` (each with the
-gymnasium ``_key`` mask).  Rendering is not offered here (use a single env).
+``info`` holds, per member, ``success``, ``reached``, ``t_reached`` (s), ``time_since_t0`` (s),
+``diverged``, ``action_clipped``, ``is_success`` (meaningful where an episode ended: its success)
+and ``mujoco_warning`` ("" unless the member diverged in this step), each with the gymnasium
+``_key`` mask.  Rendering is not offered here (use a single env).
+
+Public methods beyond gymnasium's: :meth:`PerchVectorEnv.reset_members` (restart some members) and
+:meth:`PerchVectorEnv.observe` (the current observations).
 """
 
 from __future__ import annotations
@@ -31,15 +37,15 @@ from gymnasium.vector.utils import batch_space
 
 from .config import PerchConfig
 from .engine import PerchEngine
-from .env import action_space, check_action
+from .env import _count, action_space, check_action
 from .observation import observation_space
 
-__all__ = ["PerchVectorEnv"]
+__all__ = ["PerchVectorEnv", "default_nthread"]
 
 
-def _nthread(n: int, nthread: int | None) -> int:
-    """The batch's threads: ``nthread``, or min(n, CPUs)."""
-    return max(1, min(n, os.cpu_count() or 1)) if nthread is None else int(nthread)
+def default_nthread(n: int) -> int:
+    """The rollout threads of an N-member env by default: min(N, CPUs)."""
+    return max(1, min(n, os.cpu_count() or 1))
 
 
 class PerchVectorEnv(VectorEnv):
@@ -47,7 +53,9 @@ class PerchVectorEnv(VectorEnv):
 
     Args:
         num_envs: N.
-        nthread: threads of the batch (default: min(N, CPUs)).
+        nthread: rollout threads (default: :func:`default_nthread`, min(N, CPUs)).
+        autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default) or ``AutoresetMode.SAME_STEP`` (or
+            their names ``"NextStep"``, ``"SameStep"``).
         max_episode_steps: accepted for ``make_vec`` and ignored unless given:
             then it must not be less than the episode's own length.
         **kwargs: those of :class:`~aerobat_mj.envs.PerchEnv` but
@@ -56,10 +64,11 @@ class PerchVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, *, nthread: int | None = None, max_episode_steps: int | None = None,
-                 render_mode: str | None = None, control_hz: float = 200.0, t0: float | None = None,
-                 pre_t0: float = 0.05, horizon: float = 1.45, after_t0: str = "stop", t_stop: float | None = None,
-                 action_bound=np.pi, randomize=True, reward=None, terminate_on_failure: bool = True,
+    def __init__(self, num_envs: int = 1, *, nthread: int | None = None, autoreset_mode=AutoresetMode.NEXT_STEP,
+                 max_episode_steps: int | None = None, render_mode: str | None = None, control_hz: float = 200.0,
+                 t0: float | None = None, pre_t0: float = 0.05, horizon: float = 1.45, after_t0: str = "stop",
+                 t_stop: float | None = None, action_scale=None, randomize=True, reward=None,
+                 terminate_on_failure: bool = True, warm_starts: int = 0, warm_start_seed: int = 0,
                  **ignored) -> None:
         if isinstance(num_envs, bool) or not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -69,51 +78,87 @@ class PerchVectorEnv(VectorEnv):
         unknown = set(ignored) - {"record", "render_width", "render_height"}
         if unknown:
             raise ValueError(f"unknown argument(s) {sorted(unknown)} for aerobat_mj/Perch-v0")
-        self.config = PerchConfig.make(control_hz, t0, pre_t0, horizon, after_t0, t_stop, action_bound,
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(f"autoreset_mode must be AutoresetMode.NEXT_STEP or SAME_STEP, got {autoreset_mode!r}") \
+                from None
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.config = PerchConfig.make(control_hz, t0, pre_t0, horizon, after_t0, t_stop, action_scale,
                                        randomize, reward, terminate_on_failure)
         if max_episode_steps is not None and max_episode_steps < self.config.n_steps:
             raise ValueError(f"max_episode_steps = {max_episode_steps} is shorter than an episode "
                              f"({self.config.n_steps} steps); use horizon= to shorten episodes")
         self.num_envs = int(num_envs)
-        self.engine = PerchEngine(self.num_envs, self.config, nthread=_nthread(self.num_envs, nthread))
+        nth = default_nthread(self.num_envs) if nthread is None else _count("nthread", nthread) or 1
+        self.engine = PerchEngine(self.num_envs, self.config, nthread=nth,
+                                  warm_starts=_count("warm_starts", warm_starts), warm_start_seed=int(warm_start_seed))
         self.single_action_space = action_space(self.config)
-        self.single_observation_space = observation_space()
+        self.single_observation_space = observation_space(self.config)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.render_mode = None
-        self._bound = np.asarray(self.config.action_bound, dtype=float)
+        self._scale = np.asarray(self.config.action_scale, dtype=float)
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._needs_reset = np.ones(self.num_envs, dtype=bool)
         self._all = np.arange(self.num_envs)
 
-    def _reset_members(self, ids: np.ndarray) -> None:
-        cases = [self.config.randomization.sample(self._rngs[i]) for i in ids]
+    @property
+    def autoreset_mode(self) -> AutoresetMode:
+        return self.metadata["autoreset_mode"]
+
+    def reset_members(self, ids, seeds=None) -> np.ndarray:
+        """Start new episodes in members ``ids`` (each drawing its case from its own generator, reseeded
+        first where ``seeds`` gives an int; None keeps the stream); returns their first observations
+        (len(ids), OBS_DIM)."""
+        ids = np.asarray(ids, dtype=int).reshape(-1)
+        self._restart(ids, seeds)
+        return self.engine.observe(ids)
+
+    def _restart(self, ids: np.ndarray, seeds=None) -> None:
+        if seeds is not None:
+            seeds = list(seeds)
+            if len(seeds) != len(ids):
+                raise ValueError(f"seeds must give one seed (or None) per member, got {len(seeds)} for {len(ids)}")
+            for i, s in zip(ids, seeds, strict=True):
+                if s is not None:
+                    self._rngs[i] = seeding.np_random(int(s))[0]
+        cases = [self.engine.draw_case(self._rngs[i]) for i in ids]
         self.engine.reset(ids, cases)
         self._needs_reset[ids] = False
+
+    def observe(self) -> np.ndarray:
+        """The current observations of all members (N, OBS_DIM), float32 (fresh sensor noise)."""
+        return self.engine.observe(self._all)
 
     def reset(self, *, seed=None, options: dict | None = None):
         super().reset(seed=seed if isinstance(seed, int) or seed is None else None)
         if options:
             raise ValueError(f"the vector env takes no reset options, got {sorted(options)}")
+        seeds = None
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or {self.num_envs} ints, got {len(seeds)}")
-            self._rngs = [seeding.np_random(int(s))[0] for s in seeds]
-        self._reset_members(self._all)
-        return self.engine.observe(self._all), self._infos(np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool))
+        obs = self.reset_members(self._all, seeds)
+        zeros = np.zeros(self.num_envs, bool)
+        return obs, self._infos(zeros, zeros, zeros)
 
-    def _infos(self, clipped: np.ndarray, diverged: np.ndarray) -> dict:
+    def _infos(self, clipped: np.ndarray, diverged: np.ndarray, ended: np.ndarray) -> dict:
         tr = self.engine.tracker
         info = {"success": tr.success.copy(), "reached": tr.reached.copy(), "t_reached": tr.t_reached.copy(),
                 "time_since_t0": self.engine.time(self._all) - self.config.t0,
-                "diverged": diverged, "action_clipped": clipped}
+                "diverged": diverged, "action_clipped": clipped, "is_success": tr.success & ended,
+                "mujoco_warning": np.array([self.engine.warnings[i] if diverged[i] else "" for i in self._all],
+                                           dtype=object)}
         for k in list(info):
             info["_" + k] = np.ones(self.num_envs, dtype=bool)
         return info
 
     def step(self, actions):
-        a, clipped = check_action(actions, self._bound, (self.num_envs, 8))
+        a, clipped = check_action(actions, 1.0, (self.num_envs, 8))
         rew = np.zeros(self.num_envs)
         term = np.zeros(self.num_envs, dtype=bool)
         trunc = np.zeros(self.num_envs, dtype=bool)
@@ -121,16 +166,31 @@ class PerchVectorEnv(VectorEnv):
         resetting = np.flatnonzero(self._needs_reset)
         live = np.flatnonzero(~self._needs_reset)
         if live.size:
-            out = self.engine.step(live, a[live])
+            out = self.engine.step(live, a[live] * self._scale)
             rew[live] = out["reward"]
             diverged[live] = out["diverged"]
             term[live] = out["success"] | out["diverged"] | (out["failed"] & self.config.terminate_on_failure)
             trunc[live] = self.engine.done_by_time(live) & ~term[live]
+        ended = term | trunc
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            info = self._infos(clipped, diverged, ended)
+            obs = self.engine.observe(self._all)
+            done = np.flatnonzero(ended)
+            if done.size:
+                final_obs = obs.copy()
+                final_info = info
+                obs = obs.copy()
+                obs[done] = self.reset_members(done)
+                info = self._infos(clipped, np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool))
+                info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
+                info["final_info"], info["_final_info"] = final_info, ended.copy()
+            return obs, rew, term, trunc, info
         if resetting.size:
-            self._reset_members(resetting)
+            self._restart(resetting)
             clipped[resetting] = False  # their actions were ignored
-        self._needs_reset = term | trunc
-        return self.engine.observe(self._all), rew, term, trunc, self._infos(clipped, diverged)
+        self._needs_reset = ended
+        return self.engine.observe(self._all), rew, term, trunc, self._infos(clipped, diverged, ended)
 
     def close_extras(self, **kwargs) -> None:
         self._needs_reset[:] = True
+        self.engine.close()

@@ -1,0 +1,239 @@
+"""Train PPO (Stable-Baselines3) from scratch on aerobat_mj/Perch-v0, and evaluate a trained policy.
+
+    .venv/bin/python scripts/train_perch_ppo.py train [--minutes 60] [--timesteps N] [--num-envs 32]
+        [--seed 0] [--out results/perch_ppo.zip] [--log out/perch_ppo_log.csv]
+    .venv/bin/python scripts/train_perch_ppo.py evaluate --policy results/perch_ppo.zip --seed S
+        --episodes N --out FILE.json
+
+Needs the optional extra: ``pip install -e '.[rl]'`` (docs/LEARNING.md).  The policy is a plain
+``MlpPolicy`` (no hand-designed controller inside); observations are normalised by ``VecNormalize``,
+whose statistics are saved beside the policy (``<out stem>_vecnormalize.pkl``).  Training episodes
+start from a bank of warm starts (``--warm-starts`` cases drawn from the env's distribution with seed
+``--bank-seed``, docs/LEARNING.md); evaluation episodes fly their own warm-ups from t = 0 on cases
+drawn from ``reset(seed=S + k)``, which no training episode used.
+
+``train`` stops at ``--timesteps`` or ``--minutes`` of wall time, whichever comes first, saving the
+policy with the best held-in success rate (over the last 200 training episodes) and the learning
+curve (CSV: timesteps, wall s, success rate, mean return, mean length).  Settings and reward design:
+docs/LEARNING.md, section 5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ENV_SETTINGS: dict = {}
+"""The env's keyword arguments for training and evaluation (the registered defaults)."""
+
+PPO_SETTINGS = dict(n_steps=256, batch_size=2048, n_epochs=10, gamma=0.995, gae_lambda=0.95, learning_rate=3e-4,
+                    clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5)
+POLICY_KWARGS = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-1.0)
+
+
+def _learner_features_wrapper():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from aerobat_mj.envs.observation import learner_features
+
+    class LearnerFeatures(VecEnvWrapper):
+        """The observations through :func:`aerobat_mj.envs.observation.learner_features` (terminal ones too)."""
+
+        def reset(self):
+            return learner_features(self.venv.reset())
+
+        def step_wait(self):
+            obs, rew, done, infos = self.venv.step_wait()
+            for info in infos:
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = learner_features(info["terminal_observation"])
+            return learner_features(obs), rew, done, infos
+
+    return LearnerFeatures
+
+
+def _vecnormalize_path(policy: Path) -> Path:
+    return policy.with_name(policy.stem + "_vecnormalize.pkl")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def train(args) -> None:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from aerobat_mj.envs import make_sb3_vec_env
+
+    LearnerFeatures = _learner_features_wrapper()
+    torch.manual_seed(args.seed)
+    venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
+                            warm_start_seed=args.bank_seed, torch_threads=1, **ENV_SETTINGS)
+    venv = LearnerFeatures(venv)
+    venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=PPO_SETTINGS["gamma"])
+    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=POLICY_KWARGS, device="cpu",
+                **PPO_SETTINGS)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log = Path(args.log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    deadline = wall0 + 60.0 * args.minutes
+
+    class Log(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.rows, self.best = [], -1.0
+            self.succ: list[float] = []
+            self.rets: list[float] = []
+            self.lens: list[int] = []
+            self.reach: list[float] = []
+            self.div: list[float] = []
+
+        def _on_step(self) -> bool:
+            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                if done:
+                    self.succ.append(float(info["is_success"]))
+                    self.rets.append(info["episode"]["r"])
+                    self.lens.append(info["episode"]["l"])
+                    self.reach.append(float(info["reached"]))
+                    self.div.append(float(info.get("diverged", False)))
+            return time.perf_counter() < deadline
+
+        def _on_rollout_end(self) -> None:
+            if not self.succ:
+                return
+            k = 200
+            sr, ret, ln = np.mean(self.succ[-k:]), np.mean(self.rets[-k:]), np.mean(self.lens[-k:])
+            row = {"timesteps": self.num_timesteps, "wall_s": round(time.perf_counter() - wall0, 1),
+                   "episodes": len(self.succ), "success_rate": round(float(sr), 4), "mean_return": round(float(ret), 4),
+                   "mean_length": round(float(ln), 1), "reached": round(float(np.mean(self.reach[-k:])), 4),
+                   "diverged": round(float(np.mean(self.div[-k:])), 4), "load1": round(os.getloadavg()[0], 2)}
+            self.rows.append(row)
+            with log.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(row))
+                w.writeheader()
+                w.writerows(self.rows)
+            print(json.dumps(row), flush=True)
+            if len(self.succ) >= k and sr > self.best:
+                self.best = float(sr)
+                self.model.save(out)
+                venv.save(str(_vecnormalize_path(out)))
+
+    cb = Log()
+    model.learn(total_timesteps=args.timesteps, callback=cb, progress_bar=False)
+    if cb.best < 0:  # never had a full window: keep the last
+        model.save(out)
+        venv.save(str(_vecnormalize_path(out)))
+    meta = {"settings": {"ppo": PPO_SETTINGS, "policy_kwargs": {**POLICY_KWARGS}, "num_envs": args.num_envs,
+                         "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
+                         "env": ENV_SETTINGS},
+            "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
+            "best_training_success_rate": cb.best, "curve": cb.rows}
+    _write_json(out.with_name(out.stem + "_training.json"), meta)
+    venv.close()
+
+
+def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: bool = True) -> dict:
+    """{"success_rate", "episodes": [{"seed", "success", "return", "steps", "t_reached"}]} of the policy on
+    ``episodes`` randomised episodes ``reset(seed=seed + k)`` (fresh warm-ups)."""
+    import pickle
+
+    from stable_baselines3 import PPO
+
+    from aerobat_mj.envs import PerchEnv
+    from aerobat_mj.envs.observation import learner_features
+
+    model = PPO.load(policy, device="cpu")
+    norm_path = _vecnormalize_path(policy)
+    norm = None
+    if norm_path.exists():
+        with norm_path.open("rb") as f:
+            norm = pickle.load(f)
+    env = PerchEnv(record=False, **ENV_SETTINGS)
+    rows = []
+    for k in range(episodes):
+        s = seed + k
+        obs, _ = env.reset(seed=s)
+        ret, n = 0.0, 0
+        while True:
+            o = learner_features(obs)
+            if norm is not None and norm.norm_obs:
+                o = norm.normalize_obs(o[None])[0]
+            act, _ = model.predict(o, deterministic=deterministic)
+            obs, r, te, tr, info = env.step(act)
+            ret, n = ret + r, n + 1
+            if te or tr:
+                break
+        rows.append({"seed": s, "success": bool(info["is_success"]), "return": round(float(ret), 6), "steps": n,
+                     "t_reached": None if not info["reached"] else round(float(info["t_reached"]) - env.config.t0, 4),
+                     "diverged": bool(info["diverged"])})
+        print(json.dumps(rows[-1]), flush=True)
+    env.close()
+    return {"policy": str(policy), "seed": seed, "episodes": rows,
+            "success_rate": sum(r["success"] for r in rows) / max(1, len(rows))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train PPO from scratch")
+    t.add_argument("--timesteps", type=int, default=50_000_000)
+    t.add_argument("--minutes", type=float, default=60.0, help="wall-time budget")
+    t.add_argument("--num-envs", type=int, default=32)
+    t.add_argument("--nthread", type=int, default=None, help="rollout threads (default min(N, CPUs))")
+    t.add_argument("--warm-starts", type=int, default=256, help="size of the bank of warm starts")
+    t.add_argument("--bank-seed", type=int, default=12345)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="results/perch_ppo.zip")
+    t.add_argument("--log", default="out/perch_ppo_log.csv")
+    e = sub.add_parser("evaluate", help="evaluate a trained policy on randomised episodes")
+    e.add_argument("--policy", required=True)
+    e.add_argument("--seed", type=int, required=True)
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--out", required=True)
+    e.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    args = ap.parse_args(argv)
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        print("train_perch_ppo: Stable-Baselines3 is not installed: pip install -e '.[rl]'", file=sys.stderr)
+        return 2
+    if args.cmd == "train":
+        if args.num_envs < 1 or args.timesteps < 1 or not (math.isfinite(args.minutes) and args.minutes > 0):
+            print("train_perch_ppo: --num-envs, --timesteps and --minutes must be positive", file=sys.stderr)
+            return 2
+        train(args)
+        return 0
+    policy = Path(args.policy)
+    if not policy.is_file():
+        print(f"train_perch_ppo: --policy {policy}: no such file", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print(f"train_perch_ppo: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        print(f"train_perch_ppo: --out {out}: the folder {out.parent} does not exist", file=sys.stderr)
+        return 2
+    res = evaluate_policy_file(policy, args.seed, args.episodes, deterministic=not args.stochastic)
+    _write_json(out, res)
+    print(f"success rate {res['success_rate']:.2f} over {args.episodes} episodes -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
