@@ -1,85 +1,123 @@
-"""Env steps per second of aerobat_mj/Perch-v0: the vector env against N sequential single envs.
+"""Env steps per second of aerobat_mj/Perch-v0 against bare ``mujoco.rollout`` stepping of the same model.
 
-    .venv/bin/python benchmarks/env.py [--steps 20] [--sizes 1 16 128] [--nthread 2]
+    .venv/bin/python benchmarks/env.py [--steps 200] [--num-envs 32] [--nthread 2] [--quick]
 
-Both sides are measured in this run, on the same machine state: for each N,
-the vector env (one ``Batch.rollout`` per step for all N members) and N single
-envs stepped one after the other, each for ``--steps`` control steps (5 ms,
-50 physics steps each) after a reset that is not timed.  Zero-offset actions,
-nominal case (no episode ends within the measured steps).  Prints env steps
-per second (member-steps per wall second) and the ratio, plus where the vector
-env's time goes (the native rollout vs the numpy around it).
+Both sides are measured in this run, interleaved, on the same machine state (the load average is
+printed before and after; ratios measured in one run are what to compare, not absolute rates):
+
+* the vector env at N members with resets: randomised cases from a bank of warm starts (built
+  before timing), zero-offset actions, so every episode fails at t0 + 0.4 s and its member resets
+  (about every 91 steps) — autoresets, warm-start copies, observations, reward and criterion
+  included;
+* bare stepping: the same N member models stepped by one ``mujoco.rollout`` call per control
+  period (nsub physics steps, the env's calls without the Python around them), the same number of
+  calls; and the same physics steps in one long call (the rollout's own best case);
+* the single env (one member) against bare single stepping the same way.
+
+Target (issue 23): vector env ≥ 0.6 of bare at N = 32, single env ≥ 0.5 of bare single stepping.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
-import gymnasium as gym
+import mujoco
+import mujoco.rollout
 import numpy as np
 from _common import Rows, add_jsonl_arg
 
-import aerobat_mj.envs  # noqa: F401
-from aerobat_mj.envs import ENV_ID, PerchEnv
+from aerobat_mj.envs import PerchEnv, PerchVectorEnv
 
 
-def bench_vector(n: int, steps: int, nthread: int | None) -> tuple[float, float]:
-    venv = gym.make_vec(ENV_ID, num_envs=n, randomize=False, nthread=nthread)
+def _bare(models, x0, nsub: int, calls: int, nthread: int) -> tuple[float, float]:
+    """Wall s of ``calls`` rollout calls of nsub steps, and of one call of calls·nsub steps."""
+    n = len(models)
+    roll = mujoco.rollout.Rollout(nthread=0 if nthread <= 1 else nthread)
+    datas = [mujoco.MjData(models[0]) for _ in range(max(1, nthread))]
+    x = np.array(x0)
+    out = np.empty((n, nsub, x.shape[1]))
+    sens = np.empty((n, nsub, 0))
+    tic = time.perf_counter()
+    for _ in range(calls):
+        roll.rollout(models, datas, x, nstep=nsub, state=out, sensordata=sens, skip_checks=True)
+        x[:] = out[:, -1]
+    per_call = time.perf_counter() - tic
+    x = np.array(x0)
+    tic = time.perf_counter()
+    roll.rollout(models, datas, x, nstep=calls * nsub)
+    long = time.perf_counter() - tic
+    roll.close()
+    return per_call, long
+
+
+def bench_vector(n: int, steps: int, nthread: int, bank: int) -> dict:
+    venv = PerchVectorEnv(n, nthread=nthread, warm_starts=bank, warm_start_seed=1)
     venv.reset(seed=0)
-    eng = venv.unwrapped.engine
-    rollout_time = [0.0]
-    orig = eng.batch.rollout
-
-    def timed(*a, **k):
-        tic = time.perf_counter()
-        try:
-            return orig(*a, **k)
-        finally:
-            rollout_time[0] += time.perf_counter() - tic
-
-    eng.batch.rollout = timed
-    act = np.zeros((n, 8), np.float32)
+    eng = venv.engine
+    act = np.zeros((n, 8))
+    x0, models = eng.x.copy(), list(eng.models)
     tic = time.perf_counter()
+    resets = 0
     for _ in range(steps):
-        venv.step(act)
+        _, _, te, tr, _ = venv.step(act)
+        resets += int((te | tr).sum())
     wall = time.perf_counter() - tic
+    per_call, long = _bare(models, x0, venv.config.nsub, steps, nthread)
     venv.close()
-    return n * steps / wall, rollout_time[0] / wall
+    return {"env": n * steps / wall, "bare": n * steps / per_call, "bare_long": n * steps / long, "resets": resets}
 
 
-def bench_singles(n: int, steps: int) -> float:
-    envs = [PerchEnv(randomize=False, record=False) for _ in range(n)]
-    for e in envs:
-        e.reset(seed=0)
-    act = np.zeros(8, np.float32)
+def bench_single(steps: int, bank: int) -> dict:
+    env = PerchEnv(record=False, warm_starts=bank, warm_start_seed=1)
+    env.reset(seed=0)
+    x0, models = env.engine.x.copy(), list(env.engine.models)
+    act = np.zeros(8)
     tic = time.perf_counter()
-    for e in envs:
-        for _ in range(steps):
-            e.step(act)
-    return n * steps / (time.perf_counter() - tic)
+    resets = 0
+    for _ in range(steps):
+        _, _, te, tr, _ = env.step(act)
+        if te or tr:
+            env.reset()
+            resets += 1
+    wall = time.perf_counter() - tic
+    per_call, long = _bare(models, x0, env.config.nsub, steps, 1)
+    env.close()
+    return {"env": steps / wall, "bare": steps / per_call, "bare_long": steps / long, "resets": resets}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 128])
-    ap.add_argument("--nthread", type=int, default=None, help="batch threads (default min(N, CPUs))")
-    ap.add_argument("--quick", action="store_true", help="5 steps at N = 1 and 16 (a smoke test, not figures)")
+    ap.add_argument("--steps", type=int, default=200, help="control steps timed (per member)")
+    ap.add_argument("--num-envs", type=int, default=32)
+    ap.add_argument("--nthread", type=int, default=min(32, os.cpu_count() or 1))
+    ap.add_argument("--bank", type=int, default=32, help="warm starts in the bank")
+    ap.add_argument("--repeat", type=int, default=3, help="alternating repetitions; the best ratio of each")
+    ap.add_argument("--quick", action="store_true", help="30 steps, N = 8, once (a smoke test, not figures)")
     add_jsonl_arg(ap)
     args = ap.parse_args()
     if args.quick:
-        args.steps, args.sizes = 5, [1, 16]
+        args.steps, args.num_envs, args.bank, args.repeat = 30, 8, 8, 1
+    if min(args.steps, args.num_envs, args.nthread, args.bank, args.repeat) < 1:
+        raise SystemExit("--steps, --num-envs, --nthread, --bank and --repeat must be positive")
     out = Rows("env", args.jsonl)
-    if args.steps < 1 or any(n < 1 for n in args.sizes):
-        raise SystemExit("--steps and --sizes must be positive")
-    print(f"{'N':>5} {'vector steps/s':>15} {'singles steps/s':>16} {'ratio':>7} {'rollout share':>14}")
-    for n in args.sizes:
-        v, share = bench_vector(n, args.steps, args.nthread)
-        s = bench_singles(n, args.steps)
-        print(f"{n:5d} {v:15.0f} {s:16.0f} {v / s:7.2f} {share:14.0%}", flush=True)
-        out.add(f"vector env, N = {n}", f"{n} single envs, one after the other", v, s, unit="env steps/s",
-                target_min=10.0 if n >= 128 else None, rollout_share=share)
+    load0 = os.getloadavg()
+    vec, single = [], []
+    for _ in range(args.repeat):
+        vec.append(bench_vector(args.num_envs, args.steps, args.nthread, args.bank))
+        single.append(bench_single(args.steps, args.bank))
+    load1 = os.getloadavg()
+    print(f"load average before {load0[0]:.2f}, after {load1[0]:.2f} (on {os.cpu_count()} cores)")
+    print(f"{'case':<34} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'bare long':>10} {'ratio':>6} {'resets':>7}")
+    for name, rows in ((f"vector env, N = {args.num_envs}, {args.nthread} threads", vec), ("single env", single)):
+        best = max(rows, key=lambda r: r["env"] / r["bare"])
+        print(f"{name:<34} {best['env']:12.0f} {best['bare']:13.0f} {best['env'] / best['bare']:6.2f} "
+              f"{best['bare_long']:10.0f} {best['env'] / best['bare_long']:6.2f} {best['resets']:7d}", flush=True)
+        target = 0.6 if "vector" in name else 0.5
+        out.add(name + " (with resets)", "bare mujoco.rollout, one call per control period", best["env"], best["bare"],
+                unit="member-steps/s", target_min=target, bare_long=best["bare_long"], resets=best["resets"],
+                load_before=load0[0], load_after=load1[0])
 
 
 if __name__ == "__main__":

@@ -60,6 +60,21 @@ def _learner_features_wrapper():
     return LearnerFeatures
 
 
+def curriculum(frac: float):
+    """The training criterion at fraction ``frac`` of the curriculum (0 → 1, then the real one): the
+    flip-and-hold thresholds relaxed, the hold's rate limit 10 → 2 rad/s and its tilt 30° → 15°, linearly;
+    the roll band, the reach window and the hold's length are the real ones throughout."""
+    from dataclasses import replace
+
+    from aerobat_mj.control import FLIP_AND_HOLD
+
+    r = max(0.0, 1.0 - float(frac))
+    if r == 0.0:
+        return FLIP_AND_HOLD
+    return replace(FLIP_AND_HOLD, hold_rate=FLIP_AND_HOLD.hold_rate + 8.0 * r,
+                   hold_tilt_deg=FLIP_AND_HOLD.hold_tilt_deg + 15.0 * r)
+
+
 def _vecnormalize_path(policy: Path) -> Path:
     return policy.with_name(policy.stem + "_vecnormalize.pkl")
 
@@ -77,6 +92,8 @@ def train(args) -> None:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from aerobat_mj.envs import make_sb3_vec_env
+
+    from aerobat_mj.control import FLIP_AND_HOLD
 
     LearnerFeatures = _learner_features_wrapper()
     torch.manual_seed(args.seed)
@@ -97,6 +114,7 @@ def train(args) -> None:
         def __init__(self):
             super().__init__()
             self.rows, self.best = [], -1.0
+            self.crit, self.final_seen = FLIP_AND_HOLD, False
             self.succ: list[float] = []
             self.rets: list[float] = []
             self.lens: list[int] = []
@@ -114,6 +132,9 @@ def train(args) -> None:
             return time.perf_counter() < deadline
 
         def _on_rollout_end(self) -> None:
+            frac = (time.perf_counter() - wall0) / max(1e-9, 60.0 * args.curriculum_minutes)
+            self.crit = curriculum(frac) if args.curriculum_minutes > 0 else FLIP_AND_HOLD
+            venv.env_method("set_criterion", self.crit)
             if not self.succ:
                 return
             k = 200
@@ -121,14 +142,19 @@ def train(args) -> None:
             row = {"timesteps": self.num_timesteps, "wall_s": round(time.perf_counter() - wall0, 1),
                    "episodes": len(self.succ), "success_rate": round(float(sr), 4), "mean_return": round(float(ret), 4),
                    "mean_length": round(float(ln), 1), "reached": round(float(np.mean(self.reach[-k:])), 4),
-                   "diverged": round(float(np.mean(self.div[-k:])), 4), "load1": round(os.getloadavg()[0], 2)}
+                   "diverged": round(float(np.mean(self.div[-k:])), 4), "hold_rate": self.crit.hold_rate,
+                   "hold_tilt_deg": self.crit.hold_tilt_deg, "load1": round(os.getloadavg()[0], 2)}
             self.rows.append(row)
             with log.open("w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(row))
                 w.writeheader()
                 w.writerows(self.rows)
             print(json.dumps(row), flush=True)
-            if len(self.succ) >= k and sr > self.best:
+            final = self.crit == FLIP_AND_HOLD
+            if final and not self.final_seen:  # the criterion is the real one: judge from here on
+                self.final_seen, self.succ, self.rets, self.lens, self.reach, self.div = True, [], [], [], [], []
+                return
+            if final and len(self.succ) >= k and sr > self.best:
                 self.best = float(sr)
                 self.model.save(out)
                 venv.save(str(_vecnormalize_path(out)))
@@ -139,6 +165,7 @@ def train(args) -> None:
         model.save(out)
         venv.save(str(_vecnormalize_path(out)))
     meta = {"settings": {"ppo": PPO_SETTINGS, "policy_kwargs": {**POLICY_KWARGS}, "num_envs": args.num_envs,
+                         "curriculum_minutes": args.curriculum_minutes,
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
                          "env": ENV_SETTINGS},
             "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
@@ -198,6 +225,8 @@ def main(argv=None) -> int:
     t.add_argument("--warm-starts", type=int, default=256, help="size of the bank of warm starts")
     t.add_argument("--bank-seed", type=int, default=12345)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--curriculum-minutes", type=float, default=25.0,
+                   help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
     t.add_argument("--out", default="results/perch_ppo.zip")
     t.add_argument("--log", default="out/perch_ppo_log.csv")
     e = sub.add_parser("evaluate", help="evaluate a trained policy on randomised episodes")

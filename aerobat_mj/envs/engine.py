@@ -36,7 +36,7 @@ import numpy as np
 
 from .. import perturbation
 from ..constraint import GAIT_STATE_SIZE, gait_state, pd_gains, set_pd_gains
-from ..control import FLIP_AND_HOLD, tilt_from_inverted
+from ..control import FLIP_AND_HOLD, FlipAndHold, tilt_from_inverted
 from ..control.runs import QVEL_LIMIT
 from ..engine import initial_state, member_variants
 from ..engine.variants import plugin_state_offset
@@ -401,6 +401,14 @@ class PerchEngine:
             if key not in _BANKS:
                 _BANKS[key] = WarmStarts(m, cfg, self.gait, warm_starts, warm_start_seed, self.roll, self._datas)
             self.bank = _BANKS[key]
+
+    def set_criterion(self, criterion: FlipAndHold) -> None:
+        """Judge success (``terminated``, ``success``, the reward's reach and hold terms) by ``criterion``
+        from now on, in running episodes too: a training curriculum's relaxed thresholds
+        (scripts/train_perch_ppo.py).  The env's default is :data:`aerobat_mj.control.FLIP_AND_HOLD`."""
+        if not isinstance(criterion, FlipAndHold):
+            raise ValueError(f"criterion must be an aerobat_mj.control.FlipAndHold, got {type(criterion).__name__}")
+        self.tracker.criterion = criterion
 
     def close(self) -> None:
         """Stop the rollout's threads (a later step or reset starts them again)."""

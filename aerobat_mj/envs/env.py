@@ -52,6 +52,7 @@ from ..trajectory import Trajectory
 from .config import PerchConfig
 from .engine import PerchEngine
 from .observation import observation_space
+from .render_server import FrameServer
 
 __all__ = ["PerchEnv", "check_action", "action_space", "episode_trajectory"]
 
@@ -97,11 +98,6 @@ def episode_trajectory(time: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, div
 @functools.lru_cache(maxsize=1)
 def _plain_model() -> mujoco.MjModel:
     return load_model()
-
-
-@functools.lru_cache(maxsize=1)
-def _scene_model() -> mujoco.MjModel:
-    return load_model(scene=True)
 
 
 class PerchEnv(gym.Env):
@@ -161,6 +157,7 @@ class PerchEnv(gym.Env):
         self._ids = np.array([0])
         self._done = True
         self._rec: dict[str, list] = {}
+        self._frames: FrameServer | None = None
 
     @property
     def time(self) -> float:
@@ -250,17 +247,26 @@ class PerchEnv(gym.Env):
         return perching_outcome(traj, RollTarget(t0=self.config.t0, sign=-1.0))
 
     def render(self):
+        """The current frame (render_height, render_width, 3) uint8 in ``rgb_array`` mode, else None.
+
+        Rendered in a child process (:mod:`aerobat_mj.envs.render_server`): Mesa's software EGL loads its
+        own LLVM, which crashes a later ``import triton`` (torch building a model) in the same process,
+        so GL never loads into the env's process.  The child starts on the first call (≈ 1 s) and
+        ends with :meth:`close`.
+        """
         if self.render_mode != "rgb_array":
             return None
-        from ..render import render_frames  # lazy: EGL loads only when an env renders
-
+        if self._frames is None:
+            self._frames = FrameServer()
         w, h = self.render_size
-        return render_frames(self.engine.qpos[:1].copy(), model=_scene_model(), width=w, height=h,
-                             progress=False)[0]
+        return self._frames.frame(self.engine.qpos[0].copy(), w, h)
 
     def close(self) -> None:
         self._done = True
         self.engine.close()
+        if self._frames is not None:
+            self._frames.close()
+            self._frames = None
 
 
 def _count(name: str, v) -> int:

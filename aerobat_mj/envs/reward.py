@@ -19,8 +19,8 @@ body rate ω = |ω_B| (rad/s):
 * :func:`hold_reward`, after the band was reached, in each step that keeps the hold (no sample over
   the criterion's limits): ``T/hold·w.hold − T·(w.rate·(ω/2 rad/s)² + w.tilt·(tilt/15°)²)``, T the
   control period: w.hold over the whole 1-s hold for staying within the limits, minus a smooth
-  cost of the distance from still and inverted (at most w.rate + w.tilt over 1 s, since it is paid
-  only within the limits: the step that breaks the hold pays w.fail instead);
+  cost of the distance from still and inverted (each part capped at the limits: at most w.rate +
+  w.tilt over 1 s; the step that breaks the hold pays w.fail instead);
 * :func:`success_bonus`: ``w.success`` when the criterion is met (terminated);
 * :func:`fail_penalty`: ``w.fail`` when it can no longer be met (not reached within 0.4 s of t0,
   or the hold broken) and ``terminate_on_failure``;
@@ -75,12 +75,13 @@ def reach_bonus(newly_reached: np.ndarray, w: RewardWeights) -> np.ndarray:
 
 def hold_penalty(holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float, w: RewardWeights,
                  criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
-    """T·(w.rate·(|ω|/hold_rate)² + w.tilt·(tilt/hold_tilt)²) where ``holding`` (reached, not diverged), else 0.
+    """T·(w.rate·min((|ω|/hold_rate)², 1) + w.tilt·min((tilt/hold_tilt)², 1)) where ``holding``, else 0.
 
-    rate |ω_B| rad/s, tilt from inverted deg, period T s.
-    """
-    return np.where(holding, period * (w.rate * (rate / criterion.hold_rate) ** 2
-                                       + w.tilt * (tilt_deg / criterion.hold_tilt_deg) ** 2), 0.0)
+    rate |ω_B| rad/s, tilt from inverted deg, period T s.  Each part is capped at the criterion's
+    limit, which a kept hold never passes (its samples after t_reached are within them; the cap
+    matters only at the step the band is entered, whose last sample may still spin)."""
+    return np.where(holding, period * (w.rate * np.minimum((rate / criterion.hold_rate) ** 2, 1.0)
+                                       + w.tilt * np.minimum((tilt_deg / criterion.hold_tilt_deg) ** 2, 1.0)), 0.0)
 
 
 def hold_reward(keeping: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float,

@@ -22,8 +22,9 @@ bank's warm start (``warm_starts``).
 and ``mujoco_warning`` ("" unless the member diverged in this step), each with the gymnasium
 ``_key`` mask.  Rendering is not offered here (use a single env).
 
-Public methods beyond gymnasium's: :meth:`PerchVectorEnv.reset_members` (restart some members) and
-:meth:`PerchVectorEnv.observe` (the current observations).
+Public methods beyond gymnasium's: :meth:`PerchVectorEnv.reset_members` (restart some members),
+:meth:`PerchVectorEnv.observe` (the current observations) and :meth:`PerchVectorEnv.set_criterion`
+(judge success by other thresholds: a training curriculum).
 """
 
 from __future__ import annotations
@@ -128,6 +129,11 @@ class PerchVectorEnv(VectorEnv):
         cases = [self.engine.draw_case(self._rngs[i]) for i in ids]
         self.engine.reset(ids, cases)
         self._needs_reset[ids] = False
+
+    def set_criterion(self, criterion) -> None:
+        """Judge success by ``criterion`` (an :class:`aerobat_mj.control.FlipAndHold`) from now on
+        (:meth:`aerobat_mj.envs.engine.PerchEngine.set_criterion`: a training curriculum)."""
+        self.engine.set_criterion(criterion)
 
     def observe(self) -> np.ndarray:
         """The current observations of all members (N, OBS_DIM), float32 (fresh sensor noise)."""

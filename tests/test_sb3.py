@@ -1,0 +1,150 @@
+"""Stable-Baselines3 on aerobat_mj/Perch-v0: the VecEnv adapter's contract (no torch needed) and, with the
+optional extra ``rl`` (SB3 + torch), SB3 itself: its VecEnv class, PPO training a few steps, and
+rendering before building a model in the same process.
+
+The contract tests drive :class:`aerobat_mj.envs.sb3.PerchSB3Adapter` (what make_sb3_vec_env returns,
+minus SB3's base class) against single :class:`~aerobat_mj.envs.PerchEnv` episodes with the same seeds:
+SB3's auto-reset (the returned observation is the next episode's first, the last one is
+``terminal_observation``), ``TimeLimit.truncated``, ``is_success``, ``episode`` and the seeding rule.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import aerobat_mj.envs  # noqa: F401
+from aerobat_mj.envs import PerchEnv
+from aerobat_mj.envs.sb3 import SB3_MISSING, PerchSB3Adapter, make_sb3_vec_env
+from aerobat_mj.native import available
+
+pytestmark = pytest.mark.skipif(not available(), reason="the native plugins are not built")
+
+SHORT = {"t0": 0.2, "pre_t0": 0.02, "horizon": 0.01}   # 6 control steps an episode
+HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None and importlib.util.find_spec("torch") is not None
+needs_sb3 = pytest.mark.skipif(not HAS_SB3, reason="Stable-Baselines3/torch not installed (pip install -e '.[rl]')")
+
+
+def _singles(n, seed, **kw):
+    envs = [PerchEnv(**kw, record=False) for _ in range(n)]
+    return envs, [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
+
+
+def test_adapter_follows_sb3_semantics_against_single_envs():
+    """Auto-reset in the same step, terminal_observation, TimeLimit.truncated, is_success, episode stats and
+    seeding (member i of seed s is PerchEnv.reset(seed=s + i), later episodes continue its stream):
+    observations and rewards bit for bit against single envs."""
+    n, seed = 3, 21
+    ad = PerchSB3Adapter(n, seed=seed, **SHORT)
+    assert ad.num_envs == n and ad.observation_space.shape == (31,) and ad.action_space.shape == (8,)
+    obs = ad.reset()
+    envs, sobs = _singles(n, seed, **SHORT)
+    assert np.array_equal(obs, np.stack(sobs))
+    rng = np.random.default_rng(3)
+    ret = np.zeros(n)
+    length = np.zeros(n, dtype=int)
+    episodes = 0
+    for _ in range(14):
+        act = rng.uniform(-0.2, 0.2, (n, 8)).astype(np.float32)
+        obs, rew, dones, infos = ad.step(act)
+        assert rew.dtype == np.float32 and dones.dtype == bool and len(infos) == n
+        for i, e in enumerate(envs):
+            o, r, te, tr, info = e.step(act[i])
+            ret[i] += r
+            length[i] += 1
+            assert np.float32(r) == rew[i] and dones[i] == (te or tr)
+            if te or tr:
+                episodes += 1
+                d = infos[i]
+                assert np.array_equal(d["terminal_observation"], o)
+                assert d["TimeLimit.truncated"] == (tr and not te)
+                assert d["is_success"] == info["is_success"] == info["success"]
+                assert d["episode"]["l"] == length[i] and d["episode"]["r"] == pytest.approx(ret[i], abs=1e-12)
+                o, _ = e.reset()                         # the single env's next episode: its own stream
+                ret[i], length[i] = 0.0, 0
+            else:
+                assert "terminal_observation" not in infos[i] and "is_success" not in infos[i]
+            assert np.array_equal(obs[i], o), i
+    assert episodes >= 2 * n
+    # seeding: seed() sets the next reset's seeds (s + i), as SB3's VecEnv.seed
+    assert ad.seed(100) == [100, 101, 102]
+    obs = ad.reset()
+    assert np.array_equal(obs, np.stack(_singles(n, 100, **SHORT)[1]))
+    # a reset without seed() continues the streams (differs from the seeded start)
+    assert not np.array_equal(ad.reset(), obs)
+    ad.close()
+
+
+def test_adapter_reports_divergence_and_the_attribute_protocol():
+    ad = PerchSB3Adapter(2, seed=0, **SHORT, action_scale=60.0, randomize=False)
+    ad.reset()
+    obs, rew, dones, infos = ad.step(np.stack([np.ones(8), np.zeros(8)]))
+    assert dones.tolist() == [True, False] and infos[0]["diverged"] and infos[0]["mujoco_warning"]
+    assert infos[0]["is_success"] is False and not infos[0]["TimeLimit.truncated"]
+    assert ad.get_attr("config")[0] is ad.venv.config and ad.get_attr("render_mode") == [None, None]
+    assert ad.env_is_wrapped(object) == [False, False]
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        PerchSB3Adapter(1, autoreset_mode="NextStep")
+    ad.close()
+
+
+@pytest.mark.skipif(HAS_SB3, reason="SB3 is installed: the missing-SB3 message is not reachable")
+def test_make_sb3_vec_env_without_sb3_says_how_to_install():
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[rl\]'"):
+        make_sb3_vec_env(2)
+    assert "\n" not in SB3_MISSING
+
+
+@needs_sb3
+def test_make_sb3_vec_env_is_an_sb3_vecenv_and_ppo_trains_on_it():
+    """PPO("MlpPolicy", make_sb3_vec_env(n)) learns a few steps; the env passes SB3's own VecEnv checks, its
+    seeding equals the adapter's, and torch runs on one thread (the engine's threads use the cores)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+
+    venv = make_sb3_vec_env(4, seed=7, **SHORT)
+    assert isinstance(venv, VecEnv) and isinstance(venv, PerchSB3Adapter) and torch.get_num_threads() == 1
+    obs = venv.reset()
+    assert np.array_equal(obs, np.stack(_singles(4, 7, **SHORT)[1]))
+    model = PPO("MlpPolicy", VecMonitor(venv), n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    assert model.num_timesteps >= 128 and len(model.ep_info_buffer) > 0 and len(model.ep_success_buffer) > 0
+    venv.close()
+
+
+@needs_sb3
+def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
+    """Record a frame, then train: the env renders in a child process (its GL libraries, Mesa's LLVM
+    among them, never load into the training process), so importing torch/triton after it is safe.
+    Run in a fresh interpreter (a crash would be its exit status, not this test's)."""
+    code = textwrap.dedent(f"""
+        import numpy as np, gymnasium as gym, aerobat_mj.envs
+        from aerobat_mj.render import RenderUnavailableError
+        env = gym.make("aerobat_mj/Perch-v0", render_mode="rgb_array", render_width=64, render_height=48,
+                       t0=0.2, pre_t0=0.02, horizon=0.01, max_episode_steps=6)
+        env.reset(seed=0)
+        try:
+            frame = env.render()
+        except RenderUnavailableError:
+            print("NOEGL"); raise SystemExit(0)
+        assert frame.shape == (48, 64, 3) and frame.std() > 0
+        maps = open("/proc/self/maps").read()
+        assert "libLLVM" not in maps and "libEGL" not in maps, "GL loaded into the training process"
+        env.close()
+        from stable_baselines3 import PPO
+        from aerobat_mj.envs import make_sb3_vec_env
+        PPO("MlpPolicy", make_sb3_vec_env(2, t0=0.2, pre_t0=0.02, horizon=0.01), n_steps=8, batch_size=16,
+            device="cpu").learn(16)
+        print("OK")
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    if "NOEGL" in res.stdout:
+        pytest.skip("no EGL on this machine")
+    assert "OK" in res.stdout
