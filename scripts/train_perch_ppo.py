@@ -32,7 +32,11 @@ from pathlib import Path
 import numpy as np
 
 ENV_SETTINGS: dict = {}
-"""The env's keyword arguments for training and evaluation (the registered defaults)."""
+"""The env's keyword arguments for evaluation: the registered defaults."""
+
+TRAIN_ENV_SETTINGS: dict = {"terminate_on_failure": False}
+"""Training's: the defaults but an episode whose criterion failed runs on to its time limit (it still
+earns the stillness reward for stopping the rotation; success is the same either way)."""
 
 PPO_SETTINGS = dict(n_steps=256, batch_size=2048, n_epochs=10, gamma=0.995, gae_lambda=0.95, learning_rate=3e-4,
                     clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5)
@@ -98,7 +102,7 @@ def train(args) -> None:
     LearnerFeatures = _learner_features_wrapper()
     torch.manual_seed(args.seed)
     venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
-                            warm_start_seed=args.bank_seed, torch_threads=1, **ENV_SETTINGS)
+                            warm_start_seed=args.bank_seed, torch_threads=1, **TRAIN_ENV_SETTINGS)
     venv = LearnerFeatures(venv)
     venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=PPO_SETTINGS["gamma"])
     model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=POLICY_KWARGS, device="cpu",
@@ -167,7 +171,7 @@ def train(args) -> None:
     meta = {"settings": {"ppo": PPO_SETTINGS, "policy_kwargs": {**POLICY_KWARGS}, "num_envs": args.num_envs,
                          "curriculum_minutes": args.curriculum_minutes,
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
-                         "env": ENV_SETTINGS},
+                         "train_env": TRAIN_ENV_SETTINGS, "eval_env": ENV_SETTINGS},
             "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
             "best_training_success_rate": cb.best, "curve": cb.rows}
     _write_json(out.with_name(out.stem + "_training.json"), meta)

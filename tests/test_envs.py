@@ -587,12 +587,13 @@ def test_reward_terms_on_constructed_situations():
     assert phi.tolist() == [2.0 - 0.5 * 0.25, 2.0 - 0.5, 1.0 - 0.5 * 0.25, 0.0]
     assert reward.shaping(np.array([1.0, 0.25]), np.array([0.0, 0.75])).tolist() == [1.0, -0.5]
     assert reward.reach_bonus(np.array([True, False]), w).tolist() == [3.0, 0.0]
-    # the hold: T/hold·w.hold for a kept step, less the smooth cost T·(w.rate·(ω/2)² + w.tilt·(tilt/15)²);
-    # at the criterion's limits (2 rad/s, 15 deg) T·(w.rate + w.tilt); nothing outside a kept hold
+    # the hold: T/hold·w.hold for a kept step, less the smooth cost T·(w.rate·(ω/2)² + w.tilt·(tilt/15)²),
+    # each part capped at the criterion's limit (2 rad/s, 15 deg): there T·(w.rate + w.tilt); half the rate
+    # and twice the tilt: T·(w.rate/4 + w.tilt); nothing outside a kept hold
     T = 0.005
     pen = reward.hold_penalty(np.array([True, True, False]), np.array([2.0, 1.0, 2.0]), np.array([15.0, 30.0, 15.0]),
                               T, w)
-    assert pen == pytest.approx([T * 3.5, T * (0.125 + 12.0), 0.0], rel=4 * EPS)
+    assert pen == pytest.approx([T * 3.5, T * (0.125 + 3.0), 0.0], rel=4 * EPS)
     assert pen[2] == 0.0
     hr = reward.hold_reward(np.array([True, False]), np.array([2.0, 2.0]), np.array([15.0, 15.0]), T, w)
     assert hr == pytest.approx([T * 5.0 - T * 3.5, 0.0], rel=8 * EPS)
@@ -602,22 +603,33 @@ def test_reward_terms_on_constructed_situations():
     assert reward.fail_penalty(failed, div, True, w).tolist() == [4.0, 0.0, 0.0]
     assert reward.fail_penalty(failed, div, False, w).tolist() == [0.0, 0.0, 0.0]
     assert reward.diverge_penalty(div, w).tolist() == [0.0, 9.0, 0.0]
+    # stillness: T·w.still·(1 − (tilt/30°)²)·(1 − (ω/spin_rate)²): inverted at rest the full rate, 15° and
+    # half spin_rate 3/4·3/4 of it, beyond 30° or spin_rate nothing; nothing before t0 (inactive)
+    w2 = RewardWeights(still=2.0, still_tilt_deg=30.0, spin_rate=4.0)
+    st = reward.stillness(np.array([True, True, True, True, False]), np.array([0.0, 15.0, 40.0, 0.0, 0.0]),
+                          np.array([0.0, 2.0, 0.0, 5.0, 0.0]), T, w2)
+    assert st == pytest.approx([2.0 * T, 2.0 * T * 0.75 * 0.75, 0.0, 0.0, 0.0], rel=8 * EPS)
     # the sum, in order; a NaN (a diverged state's attitude) counts as −w.diverge
     f, t = np.array([False, False]), np.array([True, False])
-    r = reward.step_reward(np.array([1.0, np.nan]), np.array([0.5, 0.0]), t, f, np.zeros(2), np.zeros(2),
-                           t, np.array([False, True]), np.array([False, True]), T, w, True)
+    w0 = RewardWeights(**{**w.__dict__, "still": 0.0})
+    r = reward.step_reward(np.array([1.0, np.nan]), np.array([0.5, 0.0]), t, t, f, np.zeros(2), np.zeros(2),
+                           t, np.array([False, True]), np.array([False, True]), T, w0, True)
     assert r.tolist() == [0.5 + 3.0 + 7.0, -9.0]
+    r = reward.step_reward(np.array([1.0, 1.0]), np.array([0.5, 0.5]), t, f, f, np.zeros(2), np.zeros(2),
+                           f, f, f, T, w, True)
+    assert r.tolist() == [0.5 + T * w.still, 0.5]
     # the design's claim: a kept hold pays more than breaking it can save (w.hold + w.fail > w.rate + w.tilt)
     d = RewardWeights()
-    assert d.hold + d.fail > d.rate + d.tilt
+    assert d.hold + d.fail + d.success + d.reach > d.rate + d.tilt + d.still * PerchConfig().horizon
 
 
 def test_engine_feeds_each_reward_term_its_quantity():
     """PerchEngine's reward from a constructed state: R0 = I, the torso rolled π − 0.1 rad about x (tilt
     0.1 rad from inverted, u = (1 + cos 0.1)/2), ω_B = (1.2, −0.5, 0.3) rad/s, the band reached in this
-    step and the hold kept, Φ_prev = 0.3: reward = Φ − 0.3 + w.reach + T/1 s·w.hold − T·(w.rate·(|ω|/2)² +
-    w.tilt·(5.73°/15°)²), Φ = w.progress·u − w.spin·u²·(|ω|/w.spin_rate)², computed here from the
-    definitions (≤ 30 roundings of numbers ≤ 10: 300 eps)."""
+    step and the hold kept, Φ_prev = 0.3: reward = Φ − 0.3 + stillness + w.reach + T/1 s·w.hold −
+    T·(w.rate·(|ω|/2)² + w.tilt·(5.73°/15°)²), Φ = w.progress·u − w.spin·u²·(|ω|/w.spin_rate)², stillness =
+    w.still·T·(1 − (5.73°/30°)²)·(1 − |ω|²/spin_rate²), computed here from the definitions (≤ 40 roundings
+    of numbers ≤ 10: 300 eps)."""
     env = PerchEnv(**SHORT, randomize=False)
     env.reset(seed=0)
     eng, cfg, w = env.engine, env.config, env.config.reward
@@ -633,26 +645,30 @@ def test_engine_feeds_each_reward_term_its_quantity():
     rate2 = 1.2 ** 2 + 0.5 ** 2 + 0.3 ** 2
     phi = w.progress * u - w.spin * u * u * rate2 / w.spin_rate ** 2
     T = cfg.control_period
-    want = (phi - 0.3 + w.reach + T * w.hold
-            - T * (w.rate * rate2 / 4.0 + w.tilt * (np.rad2deg(0.1) / 15.0) ** 2))
+    tilt = np.rad2deg(0.1)
+    still = w.still * T * (1 - (tilt / w.still_tilt_deg) ** 2) * (1 - rate2 / w.spin_rate ** 2)
+    want = (phi - 0.3 + still + w.reach + T * w.hold
+            - T * (w.rate * rate2 / 4.0 + w.tilt * (tilt / 15.0) ** 2))
     assert got == pytest.approx(want, abs=300 * EPS)
     assert eng.phi_prev[0] == pytest.approx(phi, abs=30 * EPS)
     # reached before this step: no reach bonus again
     eng.phi_prev[0] = 0.3
     assert eng._reward(ids, R, out, np.array([False]), np.array([True]))[0] == pytest.approx(want - w.reach,
                                                                                                 abs=300 * EPS)
-    # diverged: no hold reward, the diverge penalty instead
+    # diverged: no hold or stillness reward, the diverge penalty instead
     eng.phi_prev[0] = 0.3
     got = eng._reward(ids, R, out, np.array([True]), np.array([False]))[0]
     assert got == pytest.approx(phi - 0.3 - w.diverge, abs=300 * EPS)
 
 
 def test_shaping_rewards_sum_to_the_final_potential():
-    """Without reach, hold, success or failure terms (zero policy: the flip is never reached; no termination
-    on failure), the return is Σ (Φ_k − Φ_{k−1}) = Φ at the end, Φ from the recorded episode's
-    R(t0)ᵀ·R(t_end) (MuJoCo's quat2Mat) and ω_B at the end.  Error model: a telescoping sum of n ≤ 300
-    terms of size ≤ 2, each rounded, plus the references' 20 roundings: 2·(n + 20)·eps."""
-    env = PerchEnv(t0=0.2, pre_t0=0.02, horizon=0.5, randomize=False, terminate_on_failure=False)
+    """Without stillness, reach, hold, success or failure terms (zero policy: the flip is never reached; no
+    termination on failure; w.still = 0), the return is Σ (Φ_k − Φ_{k−1}) = Φ at the end, Φ from the
+    recorded episode's R(t0)ᵀ·R(t_end) (MuJoCo's quat2Mat) and ω_B at the end.  Error model: a
+    telescoping sum of n ≤ 300 terms of size ≤ 2, each rounded, plus the references' 20 roundings:
+    2·(n + 20)·eps."""
+    env = PerchEnv(t0=0.2, pre_t0=0.02, horizon=0.5, randomize=False, terminate_on_failure=False,
+                   reward={"still": 0.0})
     obs, _ = env.reset(seed=0)
     total, n = 0.0, 0
     while True:

@@ -120,9 +120,11 @@ def test_make_sb3_vec_env_is_an_sb3_vecenv_and_ppo_trains_on_it():
 
 @needs_sb3
 def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
-    """Record a frame, then train: the env renders in a child process (its GL libraries, Mesa's LLVM
-    among them, never load into the training process), so importing torch/triton after it is safe.
-    Run in a fresh interpreter (a crash would be its exit status, not this test's)."""
+    """Record a frame, then train: the env renders in a child process, so Mesa's LLVM (which llvmpipe loads
+    when an EGL display starts, and whose symbols crashed triton's static initialisers: exit 139) never
+    loads into the training process, and importing triton (where installed) and building PPO after it is
+    safe.  Run in a fresh interpreter (a crash would be its exit status, not this test's).  Measured
+    without the fix: render, then ``import triton`` 3.9 segfaulted; with it both run."""
     code = textwrap.dedent(f"""
         import numpy as np, gymnasium as gym, aerobat_mj.envs
         from aerobat_mj.render import RenderUnavailableError
@@ -135,8 +137,11 @@ def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
             print("NOEGL"); raise SystemExit(0)
         assert frame.shape == (48, 64, 3) and frame.std() > 0
         maps = open("/proc/self/maps").read()
-        assert "libLLVM" not in maps and "libEGL" not in maps, "GL loaded into the training process"
+        assert "libLLVM" not in maps, "Mesa's LLVM loaded into the training process"
         env.close()
+        import importlib.util
+        if importlib.util.find_spec("triton") is not None:
+            import triton  # noqa: F401  (the import that crashed after an in-process render)
         from stable_baselines3 import PPO
         from aerobat_mj.envs import make_sb3_vec_env
         PPO("MlpPolicy", make_sb3_vec_env(2, t0=0.2, pre_t0=0.02, horizon=0.01), n_steps=8, batch_size=16,

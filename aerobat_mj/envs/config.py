@@ -16,6 +16,7 @@ Units: s, Hz, rad; the reward weights are dimensionless.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -115,6 +116,8 @@ class RewardWeights:
     """Weights of the reward terms (:mod:`aerobat_mj.envs.reward`), dimensionless but ``spin_rate`` (rad/s).
 
     progress, spin, spin_rate: the shaping potential Φ = progress·u − spin·u²·min((|ω|/spin_rate)², 1);
+    still, still_tilt_deg: the stillness rate, per second inverted and at rest (0 beyond still_tilt_deg
+    from inverted or spin_rate);
     reach: the bonus for entering the roll band; hold: paid over a kept 1-s hold; rate, tilt: the hold's
     smooth cost (per second at the criterion's limits); success, fail, diverge: the episode's end.
     """
@@ -122,6 +125,8 @@ class RewardWeights:
     progress: float = 1.0
     spin: float = 1.0
     spin_rate: float = 10.0
+    still: float = 2.0
+    still_tilt_deg: float = 30.0
     reach: float = 2.0
     hold: float = 4.0
     rate: float = 0.1
@@ -135,8 +140,9 @@ class RewardWeights:
             v = getattr(self, f.name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
-        if self.spin_rate <= 0:
-            raise ValueError(f"RewardWeights.spin_rate must be > 0 rad/s, got {self.spin_rate!r}")
+        for name in ("spin_rate", "still_tilt_deg"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"RewardWeights.{name} must be > 0, got {getattr(self, name)!r}")
 
 
 def _positive(name: str, v) -> float:
@@ -187,37 +193,37 @@ class PerchConfig:
         return PerchConfig(hz, t0, pre, horizon, after_t0, t_stop, scale,
                            _distribution(randomize, t0), _reward_weights(reward), bool(terminate_on_failure), dt)
 
-    @property
+    @functools.cached_property
     def action_bound(self) -> tuple:
         """The largest joint offset per joint, rad: :attr:`action_scale` (an action of ±1)."""
         return self.action_scale
 
-    @property
+    @functools.cached_property
     def nsub(self) -> int:
         """Physics steps per control step."""
         return round(1.0 / (self.control_hz * self.timestep))
 
-    @property
+    @functools.cached_property
     def control_period(self) -> float:
         """Control period T, s."""
         return self.nsub * self.timestep
 
-    @property
+    @functools.cached_property
     def n_t0(self) -> int:
         """Physics step index of t0 (nominal; the t0 sample is the first with time ≥ t0)."""
         return round(self.t0 / self.timestep)
 
-    @property
+    @functools.cached_property
     def n_pre(self) -> int:
         """Control steps before t0."""
         return round(self.pre_t0 / self.control_period)
 
-    @property
+    @functools.cached_property
     def n_start(self) -> int:
         """Physics step index at which an episode starts (after the warm-up)."""
         return max(self.n_t0 - self.n_pre * self.nsub, 0)
 
-    @property
+    @functools.cached_property
     def n_steps(self) -> int:
         """Control steps of a full episode."""
         return math.ceil((self.n_t0 + round(self.horizon / self.timestep) - self.n_start) / self.nsub)

@@ -373,6 +373,7 @@ class PerchEngine:
         self._q = slice(1, 1 + m.nq)
         self._v = slice(1 + m.nq, 1 + m.nq + m.nv)
         n_end = cfg.n_start + cfg.n_steps * cfg.nsub
+        self._k_end = n_end
         self.tgrid = time_grid(cfg.timestep, n_end + 1)
         self.models: list[mujoco.MjModel] = [m] * self.n
         """Each member's model (its case's masses and inertias)."""
@@ -567,8 +568,9 @@ class PerchEngine:
         rate = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + w[:, 2] * w[:, 2])
         phi = reward.potential(u, rate, cfg.reward)
         keeping = out["reached"] & ~diverged & ~out["failed"]
-        r = reward.step_reward(phi, self.phi_prev[ids], keeping & ~was_reached, keeping,
-                               rate, tilt_from_inverted(rel22), out["success"], out["failed"], diverged,
+        tilt = functools.cache(lambda: tilt_from_inverted(rel22))
+        r = reward.step_reward(phi, self.phi_prev[ids], tr.has_R0[ids] & ~diverged, keeping & ~was_reached, keeping,
+                               rate, tilt, out["success"], out["failed"], diverged,
                                cfg.control_period, cfg.reward, cfg.terminate_on_failure, tr.criterion)
         self.phi_prev[ids] = phi
         return r
@@ -588,7 +590,7 @@ class PerchEngine:
 
     def done_by_time(self, ids: np.ndarray) -> np.ndarray:
         """Members whose episode reached the time limit (``truncated``)."""
-        return self.k[ids] >= self.cfg.n_start + self.cfg.n_steps * self.cfg.nsub
+        return self.k[ids] >= self._k_end
 
 
 def reference_commands(cfg: PerchConfig, k: np.ndarray, shift: np.ndarray, prev: np.ndarray, new: np.ndarray,
@@ -612,10 +614,10 @@ def reference_commands(cfg: PerchConfig, k: np.ndarray, shift: np.ndarray, prev:
 
 
 def _out_of_bounds(qp: np.ndarray, qv: np.ndarray) -> np.ndarray:
-    """Members (axis 0) with a non-finite qpos or qvel, or |qvel| > QVEL_LIMIT (simulate_controlled's bound),
-    among their samples: NaN propagates through max/min, ±inf shows in one of them."""
+    """Members (axis 0) whose samples have |qvel| > QVEL_LIMIT (simulate_controlled's bound) or a non-finite
+    qvel (NaN propagates through the max), or whose last qpos is not finite (MuJoCo stops a member at a
+    bad qpos, so a NaN in qpos stays to the end)."""
     with np.errstate(invalid="ignore"):
-        axes = (1, 2)
-        ok = np.isfinite(qp.max(axis=axes)) & np.isfinite(qp.min(axis=axes))
-        ok &= (qv.max(axis=axes) <= QVEL_LIMIT) & (qv.min(axis=axes) >= -QVEL_LIMIT)
+        ok = np.abs(qv).max(axis=(1, 2)) <= QVEL_LIMIT
+        ok &= np.isfinite(qp[:, -1]).all(axis=1)
     return ~ok

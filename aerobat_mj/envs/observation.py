@@ -266,9 +266,9 @@ _BOUNDS: dict = {}
 
 
 def _bounds(cfg) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`observation_bounds` of cfg, as float32-representable values (cached per config)."""
-    key = (cfg.n_pre, cfg.control_period, cfg.horizon)
-    if key not in _BOUNDS:
+    """:func:`observation_bounds` of cfg, as float32-representable values (cached per config object)."""
+    hit = _BOUNDS.get(id(cfg))
+    if hit is None or hit[0] is not cfg:
         lo, hi = observation_bounds(cfg)
-        _BOUNDS[key] = (lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float))
-    return _BOUNDS[key]
+        hit = _BOUNDS[id(cfg)] = (cfg, lo.astype(np.float32).astype(float), hi.astype(np.float32).astype(float))
+    return hit[1], hit[2]

@@ -13,6 +13,12 @@ body rate ω = |ω_B| (rad/s):
   sample the roll band is entered, so the body must already spin at < 2 rad/s when it gets there.
   (Within 10° of inverted the roll band and |pitch| ≤ 10° hold whatever the axis of the turn:
   tilt ≤ θ from inverted gives |pitch| ≤ θ and |roll| ≥ 180° − θ.)
+* :func:`stillness`: after t0, w.still·T·g·s per step with g = max(0, 1 − (tilt/w.still_tilt_deg)²)
+  (1 inverted, 0 beyond 30° from it) and s = max(0, 1 − (ω/w.spin_rate)²) (1 at rest, 0 beyond
+  10 rad/s): a rate of reward for being inverted and still, whatever the criterion's state.  Not a
+  potential: it pays for time spent near the hold's state, which teaches stopping the rotation
+  (measured: without it PPO learned to avoid the roll band, whose entry while spinning ends the
+  episode, and never to stop);
 * :func:`reach_bonus`: w.reach once, at the step in which the roll band is first entered (within
   the reach window) and the hold is not broken by its end (entering the band spinning, which fails
   at once, earns nothing);
@@ -28,10 +34,12 @@ body rate ω = |ω_B| (rad/s):
   |qvel| beyond :data:`aerobat_mj.engine.QVEL_LIMIT`) (terminated).
 
 Why the optimum is the criterion's: apart from the shaping, which telescopes, the reward is positive
-only for reaching the band (w.reach), for each step of a kept hold (at most w.hold in all) and for
-success (w.success); failing early forfeits all of the hold's and the success's reward and costs
-w.fail, while keeping the hold costs at most w.rate + w.tilt in penalties, so with w.hold + w.fail
-> w.rate + w.tilt (the defaults: 6 > 1.1) no failing policy beats a succeeding one.
+only for being still near inverted (w.still per second at most), for reaching the band (w.reach),
+for each step of a kept hold (at most w.hold in all) and for success (w.success); failing forfeits
+the hold's and the success's reward and costs w.fail, while keeping the hold costs at most w.rate +
+w.tilt in penalties; a succeeding episode is still for its 1-s hold as well.  So with w.hold + w.fail
++ w.success + w.reach > w.rate + w.tilt + w.still·(horizon) (the defaults: 18 > 1.1 + 2.9) no
+failing policy beats a succeeding one.
 
 :func:`step_reward` sums the terms in that order, with a NaN (a diverged state) counted as
 −w.diverge.  Every function is elementwise over members (arrays).
@@ -44,7 +52,7 @@ import numpy as np
 from ..control import FLIP_AND_HOLD, FlipAndHold
 from .config import RewardWeights
 
-__all__ = ["inversion", "potential", "shaping", "reach_bonus", "hold_reward", "progress", "hold_penalty",
+__all__ = ["inversion", "potential", "shaping", "stillness", "reach_bonus", "hold_reward", "progress", "hold_penalty",
            "success_bonus", "fail_penalty", "diverge_penalty", "step_reward"]
 
 
@@ -66,6 +74,15 @@ def shaping(phi: np.ndarray, phi_prev: np.ndarray) -> np.ndarray:
 def progress(u: np.ndarray, u_prev: np.ndarray, w: RewardWeights) -> np.ndarray:
     """w.progress·(u − u_prev): the inversion part of the shaping alone."""
     return w.progress * (u - u_prev)
+
+
+def stillness(active: np.ndarray, tilt_deg: np.ndarray, rate: np.ndarray, period: float,
+              w: RewardWeights) -> np.ndarray:
+    """w.still·T·max(0, 1 − (tilt/w.still_tilt_deg)²)·max(0, 1 − (rate/w.spin_rate)²) where ``active``
+    (after t0, not diverged), else 0; tilt from inverted deg, rate |ω_B| rad/s, period T s."""
+    g = np.maximum(0.0, 1.0 - (tilt_deg / w.still_tilt_deg) ** 2)
+    s = np.maximum(0.0, 1.0 - (rate / w.spin_rate) ** 2)
+    return np.where(active, w.still * period * g * s, 0.0)
 
 
 def reach_bonus(newly_reached: np.ndarray, w: RewardWeights) -> np.ndarray:
@@ -108,19 +125,28 @@ def diverge_penalty(diverged: np.ndarray, w: RewardWeights) -> np.ndarray:
     return np.where(diverged, w.diverge, 0.0)
 
 
-def step_reward(phi: np.ndarray, phi_prev: np.ndarray, newly_reached: np.ndarray, keeping: np.ndarray,
-                rate: np.ndarray, tilt_deg: np.ndarray, success: np.ndarray,
+def step_reward(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly_reached: np.ndarray,
+                keeping: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, success: np.ndarray,
                 failed: np.ndarray, diverged: np.ndarray, period: float, w: RewardWeights,
                 terminate_on_failure: bool, criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
     """The reward of a control step: the terms above summed in order; NaN → −w.diverge.
 
-    phi, phi_prev: :func:`potential` now and a step ago; newly_reached: the band entered in this
-    step with the hold kept; keeping: reached and the hold not broken (nor diverged).
+    phi, phi_prev: :func:`potential` now and a step ago; active: after t0 and not diverged (the
+    stillness term's members); newly_reached: the band entered in this
+    step with the hold kept; keeping: reached and the hold not broken (nor diverged); tilt_deg the
+    tilt from inverted, deg, or a function returning it (evaluated only when a member is keeping).
     """
     reward = shaping(phi, phi_prev)
-    reward += reach_bonus(newly_reached, w)
-    reward += hold_reward(keeping, rate, tilt_deg, period, w, criterion)
-    reward += success_bonus(success, w)
-    reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
-    reward -= diverge_penalty(diverged, w)
-    return np.nan_to_num(reward, nan=-w.diverge)
+    if active.any() and w.still:
+        reward += stillness(active, tilt_deg() if callable(tilt_deg) else tilt_deg, rate, period, w)
+    if newly_reached.any():                 # (a term that is 0 for every member is skipped: the same sums)
+        reward += reach_bonus(newly_reached, w)
+    if keeping.any():
+        reward += hold_reward(keeping, rate, tilt_deg() if callable(tilt_deg) else tilt_deg, period, w, criterion)
+    if success.any():
+        reward += success_bonus(success, w)
+    if failed.any():
+        reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
+    if diverged.any():
+        reward -= diverge_penalty(diverged, w)
+    return np.where(reward == reward, reward, -w.diverge)  # NaN → −w.diverge
