@@ -14,6 +14,7 @@ printed before and after; ratios measured in one run are what to compare, not ab
   calls; and the same physics steps in one long call (the rollout's own best case);
 * the single env (one member) against bare single stepping the same way.
 
+Printed: the medians over ``--repeat`` alternating repetitions (rates and per-repetition ratios).
 Target (issue 23): vector env ≥ 0.6 of bare at N = 32, single env ≥ 0.5 of bare single stepping.
 """
 
@@ -93,7 +94,7 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=32)
     ap.add_argument("--nthread", type=int, default=min(32, os.cpu_count() or 1))
     ap.add_argument("--bank", type=int, default=32, help="warm starts in the bank")
-    ap.add_argument("--repeat", type=int, default=3, help="alternating repetitions; the best ratio of each")
+    ap.add_argument("--repeat", type=int, default=3, help="alternating repetitions; the medians are printed")
     ap.add_argument("--quick", action="store_true", help="30 steps, N = 8, once (a smoke test, not figures)")
     add_jsonl_arg(ap)
     args = ap.parse_args()
@@ -111,12 +112,14 @@ def main() -> None:
     print(f"load average before {load0[0]:.2f}, after {load1[0]:.2f} (on {os.cpu_count()} cores)")
     print(f"{'case':<34} {'env steps/s':>12} {'bare steps/s':>13} {'ratio':>6} {'bare long':>10} {'ratio':>6} {'resets':>7}")
     for name, rows in ((f"vector env, N = {args.num_envs}, {args.nthread} threads", vec), ("single env", single)):
-        best = max(rows, key=lambda r: r["env"] / r["bare"])
-        print(f"{name:<34} {best['env']:12.0f} {best['bare']:13.0f} {best['env'] / best['bare']:6.2f} "
-              f"{best['bare_long']:10.0f} {best['env'] / best['bare_long']:6.2f} {best['resets']:7d}", flush=True)
+        env, bare, long = (float(np.median([r[k] for r in rows])) for k in ("env", "bare", "bare_long"))
+        ratio = float(np.median([r["env"] / r["bare"] for r in rows]))
+        ratio_long = float(np.median([r["env"] / r["bare_long"] for r in rows]))
+        resets = int(np.median([r["resets"] for r in rows]))
+        print(f"{name:<34} {env:12.0f} {bare:13.0f} {ratio:6.2f} {long:10.0f} {ratio_long:6.2f} {resets:7d}", flush=True)
         target = 0.6 if "vector" in name else 0.5
-        out.add(name + " (with resets)", "bare mujoco.rollout, one call per control period", best["env"], best["bare"],
-                unit="member-steps/s", target_min=target, bare_long=best["bare_long"], resets=best["resets"],
+        out.add(name + " (with resets)", "bare mujoco.rollout, one call per control period", env, bare, ratio=ratio,
+                unit="member-steps/s", target_min=target, bare_long=long, ratio_long=ratio_long, resets=resets,
                 load_before=load0[0], load_after=load1[0])
 
 

@@ -95,9 +95,8 @@ def train(args) -> None:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from aerobat_mj.envs import make_sb3_vec_env
-
     from aerobat_mj.control import FLIP_AND_HOLD
+    from aerobat_mj.envs import make_sb3_vec_env
 
     LearnerFeatures = _learner_features_wrapper()
     torch.manual_seed(args.seed)

@@ -10,11 +10,12 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from _states import roundoff
 from gymnasium.utils.env_checker import check_env
 
 import aerobat_mj.envs  # noqa: F401  (registers aerobat_mj/Perch-v0)
-from aerobat_mj.control import simulate_controlled
 from aerobat_mj.constraint import gait_state
+from aerobat_mj.control import simulate_controlled
 from aerobat_mj.envs import (
     DEFAULT_ACTION_SCALE,
     ENV_ID,
@@ -40,15 +41,11 @@ from aerobat_mj.envs.engine import (
     warm_up,
 )
 from aerobat_mj.envs.observation import ENTRIES
-from aerobat_mj.gait import FlappingGait, PhaseShiftedGait
-from aerobat_mj.native import layout
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
-from aerobat_mj.gait import JOINT_ORDER
+from aerobat_mj.gait import JOINT_ORDER, FlappingGait, PhaseShiftedGait
 from aerobat_mj.model import BODY_NAMES, AerobatIndex, gait_instance, load_aero_model
-from aerobat_mj.native import available
+from aerobat_mj.native import available, layout
 from aerobat_mj.perturbation import Distribution
-
-from _states import roundoff
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 

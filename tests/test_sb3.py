@@ -125,7 +125,7 @@ def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
     loads into the training process, and importing triton (where installed) and building PPO after it is
     safe.  Run in a fresh interpreter (a crash would be its exit status, not this test's).  Measured
     without the fix: render, then ``import triton`` 3.9 segfaulted; with it both run."""
-    code = textwrap.dedent(f"""
+    code = textwrap.dedent("""
         import numpy as np, gymnasium as gym, aerobat_mj.envs
         from aerobat_mj.render import RenderUnavailableError
         env = gym.make("aerobat_mj/Perch-v0", render_mode="rgb_array", render_width=64, render_height=48,

@@ -82,7 +82,7 @@ class PerchSB3Adapter:
     def seed(self, seed: int | None = None) -> list[int | None]:
         """Seeds of the next ``reset()``: member i gets seed + i (a random seed when None, as SB3)."""
         if seed is None:
-            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
         self._seeds = [int(seed) + i for i in range(self.num_envs)]
         return list(self._seeds)
 
