@@ -40,7 +40,15 @@ earns the stillness reward for stopping the rotation; success is the same either
 
 PPO_SETTINGS = dict(n_steps=256, batch_size=2048, n_epochs=10, gamma=0.995, gae_lambda=0.95, learning_rate=3e-4,
                     clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5)
-POLICY_KWARGS = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-1.0)
+POLICY_KWARGS = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-4.0)
+SDE = dict(use_sde=True, sde_sample_freq=8)
+"""gSDE (state-dependent exploration, resampled every 8 steps): a single flip-and-hold breaks when a
+mediolateral offset changes by 0.005 rad within a 5-ms step during the hold (the arms' reaction spins the
+torso past 2 rad/s; measured), so white per-step Gaussian noise of any useful size never lets a
+training episode succeed; gSDE's noise is a function of the state, smooth in time and able to shrink
+where the state calls for stillness."""
+EVAL_EPISODES = 16
+"""Deterministic episodes of each periodic evaluation (model selection), on bank cases of their own seed."""
 
 
 def _learner_features_wrapper():
@@ -79,6 +87,46 @@ def curriculum(frac: float):
                    hold_tilt_deg=FLIP_AND_HOLD.hold_tilt_deg + 15.0 * r)
 
 
+RESIDUAL_SCALE = 0.2
+"""``--residual``: the policy's action times this is added to the attitude controller's (action units)."""
+
+
+def _residual_wrapper():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from aerobat_mj.envs.policies import AttitudeControllerPolicy
+
+    class ResidualOnController(VecEnvWrapper):
+        """NOT from scratch: the env's action is the hand-designed attitude controller's
+        (:class:`~aerobat_mj.envs.policies.AttitudeControllerPolicy`, per member) plus RESIDUAL_SCALE times
+        the policy's, clipped to [−1, 1]."""
+
+        def __init__(self, venv):
+            super().__init__(venv)
+            cfg = venv.get_attr("config")[0]
+            self.pols = [AttitudeControllerPolicy(cfg) for _ in range(venv.num_envs)]
+            self.obs = None
+
+        def reset(self):
+            for p in self.pols:
+                p.reset()
+            self.obs = self.venv.reset()
+            return self.obs
+
+        def step_async(self, actions):
+            base = np.stack([p(o) for p, o in zip(self.pols, self.obs, strict=True)])
+            self.venv.step_async(np.clip(base + RESIDUAL_SCALE * np.asarray(actions), -1.0, 1.0))
+
+        def step_wait(self):
+            obs, rew, done, infos = self.venv.step_wait()
+            for i in np.flatnonzero(done):
+                self.pols[i].reset()
+            self.obs = obs
+            return obs, rew, done, infos
+
+    return ResidualOnController
+
+
 def _vecnormalize_path(policy: Path) -> Path:
     return policy.with_name(policy.stem + "_vecnormalize.pkl")
 
@@ -102,10 +150,30 @@ def train(args) -> None:
     torch.manual_seed(args.seed)
     venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
                             warm_start_seed=args.bank_seed, torch_threads=1, **TRAIN_ENV_SETTINGS)
+    if args.residual:
+        venv = _residual_wrapper()(venv)
     venv = LearnerFeatures(venv)
     venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=PPO_SETTINGS["gamma"])
     model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=POLICY_KWARGS, device="cpu",
-                **PPO_SETTINGS)
+                **SDE, **PPO_SETTINGS)
+    from aerobat_mj.envs import PerchVectorEnv
+    from aerobat_mj.envs.observation import learner_features
+
+    ev = PerchVectorEnv(EVAL_EPISODES, nthread=args.nthread, warm_starts=args.warm_starts,
+                        warm_start_seed=args.bank_seed + 1, **ENV_SETTINGS)
+
+    def det_success(seed: int) -> float:
+        """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion)."""
+        obs, _ = ev.reset(seed=seed)
+        done = np.zeros(EVAL_EPISODES, bool)
+        succ = np.zeros(EVAL_EPISODES, bool)
+        while not done.all():
+            act, _ = model.predict(learner_features(obs), deterministic=True)
+            obs, _, te, tr, info = ev.step(act)
+            end = (te | tr) & ~done
+            succ |= end & info["success"]
+            done |= te | tr
+        return float(succ.mean())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     log = Path(args.log)
@@ -117,7 +185,7 @@ def train(args) -> None:
         def __init__(self):
             super().__init__()
             self.rows, self.best = [], -1.0
-            self.crit, self.final_seen = FLIP_AND_HOLD, False
+            self.crit = FLIP_AND_HOLD
             self.succ: list[float] = []
             self.rets: list[float] = []
             self.lens: list[int] = []
@@ -134,6 +202,13 @@ def train(args) -> None:
                     self.div.append(float(info.get("diverged", False)))
             return time.perf_counter() < deadline
 
+        def _write_log(self) -> None:
+            keys = list(dict.fromkeys(k for r in self.rows for k in r))
+            with log.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=keys)
+                w.writeheader()
+                w.writerows(self.rows)
+
         def _on_rollout_end(self) -> None:
             frac = (time.perf_counter() - wall0) / max(1e-9, 60.0 * args.curriculum_minutes)
             self.crit = curriculum(frac) if args.curriculum_minutes > 0 else FLIP_AND_HOLD
@@ -148,19 +223,16 @@ def train(args) -> None:
                    "diverged": round(float(np.mean(self.div[-k:])), 4), "hold_rate": self.crit.hold_rate,
                    "hold_tilt_deg": self.crit.hold_tilt_deg, "load1": round(os.getloadavg()[0], 2)}
             self.rows.append(row)
-            with log.open("w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(row))
-                w.writeheader()
-                w.writerows(self.rows)
             print(json.dumps(row), flush=True)
-            final = self.crit == FLIP_AND_HOLD
-            if final and not self.final_seen:  # the criterion is the real one: judge from here on
-                self.final_seen, self.succ, self.rets, self.lens, self.reach, self.div = True, [], [], [], [], []
-                return
-            if final and len(self.succ) >= k and sr > self.best:
-                self.best = float(sr)
-                self.model.save(out)
-                venv.save(str(_vecnormalize_path(out)))
+            if len(self.rows) % args.eval_every == 0:
+                ds = det_success(10_000 + len(self.rows))
+                row["deterministic_success"] = ds
+                print(json.dumps({"timesteps": self.num_timesteps, "deterministic_success": ds}), flush=True)
+                if ds >= self.best:
+                    self.best = ds
+                    self.model.save(out)
+                    venv.save(str(_vecnormalize_path(out)))
+            self._write_log()
 
     cb = Log()
     model.learn(total_timesteps=args.timesteps, callback=cb, progress_bar=False)
@@ -168,16 +240,18 @@ def train(args) -> None:
         model.save(out)
         venv.save(str(_vecnormalize_path(out)))
     meta = {"settings": {"ppo": PPO_SETTINGS, "policy_kwargs": {**POLICY_KWARGS}, "num_envs": args.num_envs,
-                         "curriculum_minutes": args.curriculum_minutes,
+                         "curriculum_minutes": args.curriculum_minutes, "residual": bool(args.residual),
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
                          "train_env": TRAIN_ENV_SETTINGS, "eval_env": ENV_SETTINGS},
             "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
-            "best_training_success_rate": cb.best, "curve": cb.rows}
+            "best_deterministic_success": cb.best, "sde": SDE,
+            "eval_episodes": EVAL_EPISODES, "curve": cb.rows}
     _write_json(out.with_name(out.stem + "_training.json"), meta)
     venv.close()
 
 
-def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: bool = True) -> dict:
+def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: bool = True,
+                         residual: bool = False) -> dict:
     """{"success_rate", "episodes": [{"seed", "success", "return", "steps", "t_reached"}]} of the policy on
     ``episodes`` randomised episodes ``reset(seed=seed + k)`` (fresh warm-ups)."""
     import pickle
@@ -194,16 +268,25 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
         with norm_path.open("rb") as f:
             norm = pickle.load(f)
     env = PerchEnv(record=False, **ENV_SETTINGS)
+    base = None
+    if residual:
+        from aerobat_mj.envs.policies import AttitudeControllerPolicy
+
+        base = AttitudeControllerPolicy(env.config)
     rows = []
     for k in range(episodes):
         s = seed + k
         obs, _ = env.reset(seed=s)
+        if base is not None:
+            base.reset()
         ret, n = 0.0, 0
         while True:
             o = learner_features(obs)
             if norm is not None and norm.norm_obs:
                 o = norm.normalize_obs(o[None])[0]
             act, _ = model.predict(o, deterministic=deterministic)
+            if base is not None:
+                act = np.clip(base(obs) + RESIDUAL_SCALE * act, -1.0, 1.0)
             obs, r, te, tr, info = env.step(act)
             ret, n = ret + r, n + 1
             if te or tr:
@@ -217,6 +300,40 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
             "success_rate": sum(r["success"] for r in rows) / max(1, len(rows))}
 
 
+def plot_curve(log: Path, out: Path, title: str) -> None:
+    """The learning curve of a training log (CSV): success rate, reached fraction and mean return against
+    environment steps and wall time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with log.open() as f:
+        rows = list(csv.DictReader(f))
+    t = np.array([float(r["timesteps"]) for r in rows]) / 1e6
+    wall = np.array([float(r["wall_s"]) for r in rows]) / 60
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    ax[0].plot(t, [float(r["success_rate"]) for r in rows], label="success (criterion of the moment)")
+    ax[0].plot(t, [float(r["reached"]) for r in rows], label="roll band reached", alpha=0.7)
+    ax[0].plot(t, [float(r["diverged"]) for r in rows], label="diverged", alpha=0.7)
+    if "hold_rate" in rows[0]:
+        ax0b = ax[0].twinx()
+        ax0b.plot(t, [float(r["hold_rate"]) for r in rows], "k:", label="curriculum: hold rate limit")
+        ax0b.set_ylabel("hold rate limit, rad/s")
+        ax0b.legend(loc="center right", fontsize=8)
+    ax[0].set_ylabel("fraction of the last 200 episodes")
+    ax[0].legend(loc="upper left", fontsize=8)
+    ax[0].set_title(title, fontsize=10)
+    ax[1].plot(t, [float(r["mean_return"]) for r in rows])
+    ax[1].set_ylabel("mean return")
+    ax[1].set_xlabel("environment steps, millions")
+    top = ax[1].secondary_xaxis("top", functions=(lambda x: np.interp(x, t, wall), lambda m: np.interp(m, wall, t)))
+    top.set_xlabel("wall time, min")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -228,9 +345,12 @@ def main(argv=None) -> int:
     t.add_argument("--warm-starts", type=int, default=256, help="size of the bank of warm starts")
     t.add_argument("--bank-seed", type=int, default=12345)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--eval-every", type=int, default=20, help="rollouts between deterministic evaluations")
     t.add_argument("--curriculum-minutes", type=float, default=25.0,
                    help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
     t.add_argument("--out", default="results/perch_ppo.zip")
+    t.add_argument("--residual", action="store_true",
+                   help="NOT from scratch: learn a residual on top of the attitude controller")
     t.add_argument("--log", default="out/perch_ppo_log.csv")
     e = sub.add_parser("evaluate", help="evaluate a trained policy on randomised episodes")
     e.add_argument("--policy", required=True)
@@ -238,7 +358,15 @@ def main(argv=None) -> int:
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--out", required=True)
     e.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    e.add_argument("--residual", action="store_true", help="the policy is a residual on the attitude controller")
+    pl = sub.add_parser("plot", help="plot a training log's learning curve")
+    pl.add_argument("--log", required=True)
+    pl.add_argument("--out", required=True)
+    pl.add_argument("--title", default="PPO from scratch on aerobat_mj/Perch-v0")
     args = ap.parse_args(argv)
+    if args.cmd == "plot":
+        plot_curve(Path(args.log), Path(args.out), args.title)
+        return 0
     try:
         import stable_baselines3  # noqa: F401
     except ImportError:
@@ -261,7 +389,9 @@ def main(argv=None) -> int:
     if not out.parent.is_dir():
         print(f"train_perch_ppo: --out {out}: the folder {out.parent} does not exist", file=sys.stderr)
         return 2
-    res = evaluate_policy_file(policy, args.seed, args.episodes, deterministic=not args.stochastic)
+    res = evaluate_policy_file(policy, args.seed, args.episodes, deterministic=not args.stochastic,
+                               residual=args.residual)
+    res["residual_on_attitude_controller"] = bool(args.residual)
     _write_json(out, res)
     print(f"success rate {res['success_rate']:.2f} over {args.episodes} episodes -> {out}")
     return 0
