@@ -374,6 +374,7 @@ class PerchEngine:
         self._v = slice(1 + m.nq, 1 + m.nq + m.nv)
         n_end = cfg.n_start + cfg.n_steps * cfg.nsub
         self._k_end = n_end
+        self._period = cfg.control_period
         self.tgrid = time_grid(cfg.timestep, n_end + 1)
         self.models: list[mujoco.MjModel] = [m] * self.n
         """Each member's model (its case's masses and inertias)."""
@@ -501,13 +502,14 @@ class PerchEngine:
         """One control period of members ``ids`` with the new offsets (m, 8) rad: their recorded
         states (m, nsub, nstate) after each physics step, and MuJoCo's warnings of the call."""
         m = len(ids)
-        x = self.x[ids]
-        x[:, self._prev] = self.offset[ids]
+        every = self._every(ids)
+        x = self.x if every else self.x[ids]        # (all members: the states themselves, overwritten after)
+        x[:, self._prev] = self.offset if every else self.offset[ids]
         x[:, self._next] = offsets
         x[:, self._ramp_t] = x[:, 0]                 # the ramp starts at the period's start ...
-        x[:, self._ramp_T] = self.cfg.control_period  # ... and lasts the period
+        x[:, self._ramp_T] = self._period            # ... and lasts the period
         out = self._out[:m]
-        models = self.models if m == self.n and (ids == np.arange(self.n)).all() else [self.models[i] for i in ids]
+        models = self.models if every else [self.models[i] for i in ids]
         with _WarningCapture() as msgs:
             self.roll.rollout(models, self._datas, x, nstep=self.cfg.nsub, state=out, sensordata=self._nosens[:m],
                                skip_checks=True)
@@ -543,6 +545,11 @@ class PerchEngine:
         res["diverged"] = diverged
         res["qpos"], res["qvel"], res["time"] = qp, qv, times  # views of the engine's buffer: copy to keep
         return res
+
+    def _every(self, ids: np.ndarray) -> bool:
+        """Whether ``ids`` is every member in order (then arrays are used whole, not gathered)."""
+        return len(ids) == self.n and ids[0] == 0 and ids[-1] == self.n - 1 and (self.n < 3 or
+                                                                                  (np.diff(ids) == 1).all())
 
     def _attribute(self, ids: np.ndarray, diverged: np.ndarray, t_end: np.ndarray, msgs: list[str]) -> None:
         """MuJoCo's warnings of a step to the members that diverged: by the time the message names
@@ -583,8 +590,12 @@ class PerchEngine:
     def observe(self, ids: np.ndarray) -> np.ndarray:
         """Observations (len(ids), OBS_DIM), float32 (:func:`aerobat_mj.envs.observation.observation`)."""
         ids = np.asarray(ids, dtype=int)
+        tr = self.tracker
+        if self._every(ids):                         # the same numbers, without gathering copies
+            return observation(self.qpos, self.qvel, tr.R0, tr.has_R0, self.tgrid[self.k], self.shift, self.cfg,
+                               self.gait, self.ix, self.noise, self.noise_sigma, R=self.R)
         rngs = [self.noise[i] for i in ids]
-        return observation(self.qpos[ids], self.qvel[ids], self.tracker.R0[ids], self.tracker.has_R0[ids],
+        return observation(self.qpos[ids], self.qvel[ids], tr.R0[ids], tr.has_R0[ids],
                            self.time(ids), self.shift[ids], self.cfg, self.gait, self.ix, rngs,
                            self.noise_sigma[ids], R=self.R[ids])
 
