@@ -34,15 +34,19 @@ import numpy as np
 ENV_SETTINGS: dict = {}
 """The env's keyword arguments for evaluation: the registered defaults."""
 
-TRAIN_ENV_SETTINGS: dict = {"terminate_on_failure": False}
+TRAIN_ENV_SETTINGS: dict = {"terminate_on_failure": False, "reward": {"still_tilt_deg": 90.0}}
 """Training's: the defaults but an episode whose criterion failed runs on to its time limit (it still
-earns the stillness reward for stopping the rotation; success is the same either way)."""
+earns the stillness reward for stopping the rotation; success is the same either way), and the
+stillness term's tilt range widened to 90° (a gradient towards inverted from half-way: the run with
+30° settled at half a turn, return 0.22 for 20 minutes)."""
 
 PPO_SETTINGS = dict(n_steps=256, batch_size=2048, n_epochs=10, gamma=0.995, gae_lambda=0.95, learning_rate=3e-4,
                     clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5)
-POLICY_KWARGS = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-4.0)
-SDE = dict(use_sde=True, sde_sample_freq=8)
-"""gSDE (state-dependent exploration, resampled every 8 steps): a single flip-and-hold breaks when a
+POLICY_KWARGS = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-3.0)
+SDE = dict(use_sde=True, sde_sample_freq=-1)
+"""gSDE (state-dependent exploration, its noise matrix drawn once per rollout of n_steps, so within an
+episode the exploration is a fixed smooth function of the state, a perturbed policy rather than
+noise on each action): a single flip-and-hold breaks when a
 mediolateral offset changes by 0.005 rad within a 5-ms step during the hold (the arms' reaction spins the
 torso past 2 rad/s; measured), so white per-step Gaussian noise of any useful size never lets a
 training episode succeed; gSDE's noise is a function of the state, smooth in time and able to shrink
@@ -346,7 +350,7 @@ def main(argv=None) -> int:
     t.add_argument("--bank-seed", type=int, default=12345)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--eval-every", type=int, default=20, help="rollouts between deterministic evaluations")
-    t.add_argument("--curriculum-minutes", type=float, default=25.0,
+    t.add_argument("--curriculum-minutes", type=float, default=15.0,
                    help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
     t.add_argument("--out", default="results/perch_ppo.zip")
     t.add_argument("--residual", action="store_true",

@@ -628,7 +628,8 @@ def _out_of_bounds(qp: np.ndarray, qv: np.ndarray) -> np.ndarray:
     """Members (axis 0) whose samples have |qvel| > QVEL_LIMIT (simulate_controlled's bound) or a non-finite
     qvel (NaN propagates through the max), or whose last qpos is not finite (MuJoCo stops a member at a
     bad qpos, so a NaN in qpos stays to the end)."""
+    m = qv.shape[0]
     with np.errstate(invalid="ignore"):
-        ok = np.abs(qv).max(axis=(1, 2)) <= QVEL_LIMIT
-        ok &= np.isfinite(qp[:, -1]).all(axis=1)
+        big = np.abs(qv.reshape(m, -1)).max(axis=1)
+        ok = (big <= QVEL_LIMIT) & np.isfinite(qp[:, -1].sum(axis=1))
     return ~ok

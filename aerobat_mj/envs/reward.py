@@ -80,9 +80,9 @@ def stillness(active: np.ndarray, tilt_deg: np.ndarray, rate: np.ndarray, period
               w: RewardWeights) -> np.ndarray:
     """w.still·T·max(0, 1 − (tilt/w.still_tilt_deg)²)·max(0, 1 − (rate/w.spin_rate)²) where ``active``
     (after t0, not diverged), else 0; tilt from inverted deg, rate |ω_B| rad/s, period T s."""
-    g = np.maximum(0.0, 1.0 - (tilt_deg / w.still_tilt_deg) ** 2)
-    s = np.maximum(0.0, 1.0 - (rate / w.spin_rate) ** 2)
-    return np.where(active, w.still * period * g * s, 0.0)
+    g = 1.0 - (tilt_deg / w.still_tilt_deg) ** 2
+    s = 1.0 - (rate / w.spin_rate) ** 2
+    return np.where(active & (g > 0.0) & (s > 0.0), (w.still * period) * g * s, 0.0)
 
 
 def reach_bonus(newly_reached: np.ndarray, w: RewardWeights) -> np.ndarray:
