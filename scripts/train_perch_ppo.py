@@ -158,8 +158,9 @@ def train(args) -> None:
         venv = _residual_wrapper()(venv)
     venv = LearnerFeatures(venv)
     venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=PPO_SETTINGS["gamma"])
-    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=POLICY_KWARGS, device="cpu",
-                **SDE, **PPO_SETTINGS)
+    sde = SDE if args.exploration == "gsde" else {"use_sde": False}
+    pk = POLICY_KWARGS if args.log_std_init is None else {**POLICY_KWARGS, "log_std_init": args.log_std_init}
+    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **PPO_SETTINGS)
     from aerobat_mj.envs import PerchVectorEnv
     from aerobat_mj.envs.observation import learner_features
 
@@ -248,7 +249,7 @@ def train(args) -> None:
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
                          "train_env": TRAIN_ENV_SETTINGS, "eval_env": ENV_SETTINGS},
             "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
-            "best_deterministic_success": cb.best, "sde": SDE,
+            "best_deterministic_success": cb.best, "sde": sde, "log_std_init": pk["log_std_init"],
             "eval_episodes": EVAL_EPISODES, "curve": cb.rows}
     _write_json(out.with_name(out.stem + "_training.json"), meta)
     venv.close()
@@ -350,6 +351,9 @@ def main(argv=None) -> int:
     t.add_argument("--bank-seed", type=int, default=12345)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--eval-every", type=int, default=20, help="rollouts between deterministic evaluations")
+    t.add_argument("--exploration", choices=("gsde", "gaussian"), default="gsde",
+                   help="gSDE (SDE settings) or white Gaussian noise on each action")
+    t.add_argument("--log-std-init", type=float, default=None, help="instead of POLICY_KWARGS' log_std_init")
     t.add_argument("--curriculum-minutes", type=float, default=15.0,
                    help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
     t.add_argument("--out", default="results/perch_ppo.zip")
