@@ -1,23 +1,48 @@
 """The reward of ``aerobat_mj/Perch-v0``, term by term (dimensionless, per control step).
 
-With the weights w of :class:`~aerobat_mj.envs.RewardWeights` and the flip-and-hold criterion's
-thresholds (:data:`aerobat_mj.control.FLIP_AND_HOLD`: hold rate 2 rad/s, tilt 15°):
+Designed so that its optimum is the flip-and-hold of :data:`aerobat_mj.control.FLIP_AND_HOLD` (roll
+180° ± 10° relative to t0 within 0.4 s with |pitch| ≤ 10°, then 1 s with |ω_B| < 2 rad/s and a
+tilt from inverted ≤ 15°).  With the weights w of :class:`~aerobat_mj.envs.RewardWeights`, u =
+:func:`inversion` = (1 − R_rel[2, 2])/2 ∈ [0, 1] (0 upright relative to t0, 1 inverted) and the
+body rate ω = |ω_B| (rad/s):
 
-* :func:`progress`: ``w.progress·(u_k − u_{k−1})`` with u = :func:`inversion` = (1 − R_rel[2, 2])/2
-  ∈ [0, 1] (0 upright relative to t0, 1 inverted), a potential difference: its sum over an episode
-  is u at the end;
-* :func:`hold_penalty`, after the criterion's roll band was reached:
-  ``T·(w.rate·(|ω_B|/2 rad/s)² + w.tilt·(tilt/15°)²)``, T the control period (so 1 s at the
-  criterion's limits costs w.rate + w.tilt);
+* :func:`shaping`: the potential Φ = w.progress·u − w.spin·u²·min((ω/w.spin_rate)², 1), paid as its
+  change over the step, Φ_k − Φ_{k−1} (potential-based shaping: its sum over an episode is Φ at the
+  end minus Φ at the start, 0 before t0, so it cannot change which behaviour is optimal).  The first
+  part pays for turning over, the second for arriving there slowly: the hold starts at the very
+  sample the roll band is entered, so the body must already spin at < 2 rad/s when it gets there.
+  (Within 10° of inverted the roll band and |pitch| ≤ 10° hold whatever the axis of the turn:
+  tilt ≤ θ from inverted gives |pitch| ≤ θ and |roll| ≥ 180° − θ.)
+* :func:`stillness`: after t0, w.still·T·g·s per step with g = max(0, 1 − (tilt/w.still_tilt_deg)²)
+  (1 inverted, 0 beyond 30° from it) and s = max(0, 1 − (ω/w.spin_rate)²) (1 at rest, 0 beyond
+  10 rad/s): a rate of reward for being inverted and still, whatever the criterion's state.  Not a
+  potential: it pays for time spent near the hold's state, which teaches stopping the rotation
+  (measured: without it PPO learned to avoid the roll band, whose entry while spinning ends the
+  episode, and never to stop);
+* :func:`reach_bonus`: w.reach once, at the step in which the roll band is first entered (within
+  the reach window) and the hold is not broken by its end (entering the band spinning, which fails
+  at once, earns nothing);
+* :func:`hold_reward`, after the band was reached, in each step that keeps the hold (no sample over
+  the criterion's limits): ``T/hold·w.hold − T·(w.rate·(ω/2 rad/s)² + w.tilt·(tilt/15°)²)``, T the
+  control period: w.hold over the whole 1-s hold for staying within the limits, minus a smooth
+  cost of the distance from still and inverted (each part capped at the limits: at most w.rate +
+  w.tilt over 1 s; the step that breaks the hold pays w.fail instead);
 * :func:`success_bonus`: ``w.success`` when the criterion is met (terminated);
 * :func:`fail_penalty`: ``w.fail`` when it can no longer be met (not reached within 0.4 s of t0,
-  or the hold broken) and ``terminate_on_failure`` (default 2 > w.rate + w.tilt = 1.1, so failing
-  early never pays better than holding within the band);
-* :func:`diverge_penalty`: ``w.diverge`` when the simulation diverges (NaN/inf, a MuJoCo error, or
-  |qvel| beyond :data:`aerobat_mj.control.runs.QVEL_LIMIT`) (terminated).
+  or the hold broken) and ``terminate_on_failure``;
+* :func:`diverge_penalty`: ``w.diverge`` when the simulation diverges (NaN/inf, a MuJoCo warning, or
+  |qvel| beyond :data:`aerobat_mj.engine.QVEL_LIMIT`) (terminated).
 
-:func:`step_reward` is progress − hold penalty + success − fail − diverge, in that order, with a
-NaN (a diverged state) counted as −w.diverge.  Every function is elementwise over members (arrays).
+Why the optimum is the criterion's: apart from the shaping, which telescopes, the reward is positive
+only for being still near inverted (w.still per second at most), for reaching the band (w.reach),
+for each step of a kept hold (at most w.hold in all) and for success (w.success); failing forfeits
+the hold's and the success's reward and costs w.fail, while keeping the hold costs at most w.rate +
+w.tilt in penalties; a succeeding episode is still for its 1-s hold as well.  So with w.hold + w.fail
++ w.success + w.reach > w.rate + w.tilt + w.still·(horizon) (the defaults: 18 > 1.1 + 2.9) no
+failing policy beats a succeeding one.
+
+:func:`step_reward` sums the terms in that order, with a NaN (a diverged state) counted as
+−w.diverge.  Every function is elementwise over members (arrays).
 """
 
 from __future__ import annotations
@@ -27,28 +52,61 @@ import numpy as np
 from ..control import FLIP_AND_HOLD, FlipAndHold
 from .config import RewardWeights
 
-__all__ = ["inversion", "progress", "hold_penalty", "success_bonus", "fail_penalty", "diverge_penalty",
-           "step_reward"]
+__all__ = ["inversion", "potential", "shaping", "stillness", "reach_bonus", "hold_reward", "progress", "hold_penalty",
+           "success_bonus", "fail_penalty", "diverge_penalty", "step_reward"]
 
 
 def inversion(rel22: np.ndarray) -> np.ndarray:
-    """u = (1 − R_rel[2, 2])/2 ∈ [0, 1]: 0 upright relative to t0, 1 inverted (the progress potential)."""
+    """u = (1 − R_rel[2, 2])/2 ∈ [0, 1]: 0 upright relative to t0, 1 inverted."""
     return (1.0 - rel22) / 2.0
 
 
+def potential(u: np.ndarray, rate: np.ndarray, w: RewardWeights) -> np.ndarray:
+    """Φ = w.progress·u − w.spin·u²·min((rate/w.spin_rate)², 1), rate |ω_B| rad/s."""
+    return w.progress * u - w.spin * (u * u) * np.minimum((rate / w.spin_rate) ** 2, 1.0)
+
+
+def shaping(phi: np.ndarray, phi_prev: np.ndarray) -> np.ndarray:
+    """Φ_k − Φ_{k−1}: the potential's change over the control step."""
+    return phi - phi_prev
+
+
 def progress(u: np.ndarray, u_prev: np.ndarray, w: RewardWeights) -> np.ndarray:
-    """w.progress·(u − u_prev): the potential's change over the control step."""
+    """w.progress·(u − u_prev): the inversion part of the shaping alone."""
     return w.progress * (u - u_prev)
+
+
+def stillness(active: np.ndarray, tilt_deg: np.ndarray, rate: np.ndarray, period: float,
+              w: RewardWeights) -> np.ndarray:
+    """w.still·T·max(0, 1 − (tilt/w.still_tilt_deg)²)·max(0, 1 − (rate/w.spin_rate)²) where ``active``
+    (after t0, not diverged), else 0; tilt from inverted deg, rate |ω_B| rad/s, period T s."""
+    g = 1.0 - (tilt_deg / w.still_tilt_deg) ** 2
+    s = 1.0 - (rate / w.spin_rate) ** 2
+    return np.where(active & (g > 0.0) & (s > 0.0), (w.still * period) * g * s, 0.0)
+
+
+def reach_bonus(newly_reached: np.ndarray, w: RewardWeights) -> np.ndarray:
+    """w.reach where the roll band was first entered in this step, else 0."""
+    return np.where(newly_reached, w.reach, 0.0)
 
 
 def hold_penalty(holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float, w: RewardWeights,
                  criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
-    """T·(w.rate·(|ω|/hold_rate)² + w.tilt·(tilt/hold_tilt)²) where ``holding`` (reached, not diverged), else 0.
+    """T·(w.rate·min((|ω|/hold_rate)², 1) + w.tilt·min((tilt/hold_tilt)², 1)) where ``holding``, else 0.
 
-    rate |ω_B| rad/s, tilt from inverted deg, period T s.
-    """
-    return np.where(holding, period * (w.rate * (rate / criterion.hold_rate) ** 2
-                                       + w.tilt * (tilt_deg / criterion.hold_tilt_deg) ** 2), 0.0)
+    rate |ω_B| rad/s, tilt from inverted deg, period T s.  Each part is capped at the criterion's
+    limit, which a kept hold never passes (its samples after t_reached are within them; the cap
+    matters only at the step the band is entered, whose last sample may still spin)."""
+    return np.where(holding, period * (w.rate * np.minimum((rate / criterion.hold_rate) ** 2, 1.0)
+                                       + w.tilt * np.minimum((tilt_deg / criterion.hold_tilt_deg) ** 2, 1.0)), 0.0)
+
+
+def hold_reward(keeping: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, period: float,
+                w: RewardWeights, criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
+    """T/hold·w.hold − :func:`hold_penalty` where ``keeping`` (reached, the hold not broken, not
+    diverged), else 0."""
+    return np.where(keeping, period / criterion.hold * w.hold, 0.0) \
+        - hold_penalty(keeping, rate, tilt_deg, period, w, criterion)
 
 
 def success_bonus(success: np.ndarray, w: RewardWeights) -> np.ndarray:
@@ -67,13 +125,28 @@ def diverge_penalty(diverged: np.ndarray, w: RewardWeights) -> np.ndarray:
     return np.where(diverged, w.diverge, 0.0)
 
 
-def step_reward(u: np.ndarray, u_prev: np.ndarray, holding: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray,
-                success: np.ndarray, failed: np.ndarray, diverged: np.ndarray, period: float, w: RewardWeights,
+def step_reward(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly_reached: np.ndarray,
+                keeping: np.ndarray, rate: np.ndarray, tilt_deg: np.ndarray, success: np.ndarray,
+                failed: np.ndarray, diverged: np.ndarray, period: float, w: RewardWeights,
                 terminate_on_failure: bool, criterion: FlipAndHold = FLIP_AND_HOLD) -> np.ndarray:
-    """The reward of a control step: the terms above summed in order; NaN → −w.diverge."""
-    reward = progress(u, u_prev, w)
-    reward -= hold_penalty(holding, rate, tilt_deg, period, w, criterion)
-    reward += success_bonus(success, w)
-    reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
-    reward -= diverge_penalty(diverged, w)
-    return np.nan_to_num(reward, nan=-w.diverge)
+    """The reward of a control step: the terms above summed in order; NaN → −w.diverge.
+
+    phi, phi_prev: :func:`potential` now and a step ago; active: after t0 and not diverged (the
+    stillness term's members); newly_reached: the band entered in this
+    step with the hold kept; keeping: reached and the hold not broken (nor diverged); tilt_deg the
+    tilt from inverted, deg, or a function returning it (evaluated only when a member is keeping).
+    """
+    reward = shaping(phi, phi_prev)
+    if active.any() and w.still:
+        reward += stillness(active, tilt_deg() if callable(tilt_deg) else tilt_deg, rate, period, w)
+    if newly_reached.any():                 # (a term that is 0 for every member is skipped: the same sums)
+        reward += reach_bonus(newly_reached, w)
+    if keeping.any():
+        reward += hold_reward(keeping, rate, tilt_deg() if callable(tilt_deg) else tilt_deg, period, w, criterion)
+    if success.any():
+        reward += success_bonus(success, w)
+    if failed.any():
+        reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
+    if diverged.any():
+        reward -= diverge_penalty(diverged, w)
+    return np.where(reward == reward, reward, -w.diverge)  # NaN → −w.diverge
