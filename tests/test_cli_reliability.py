@@ -245,7 +245,8 @@ def test_unknown_keys_are_refused_naming_the_key_and_the_known_ones(tmp_path):
 
 
 def test_every_committed_result_and_checkpoint_still_loads():
-    files = sorted(p for p in RESULTS.glob("*.json") if p.name.startswith(("gait_", "perch_")))
+    files = sorted(p for p in RESULTS.glob("*.json") if p.name.startswith(("gait_", "perch_"))
+                   and not p.name.startswith("perch_ppo"))  # the PPO policy's files are no perching k2
     assert len(files) >= 10
     for p in files:
         doc = json.loads(p.read_text())

@@ -43,7 +43,7 @@ EVALUATORS = {
 
 def _optima() -> list[Path]:
     return sorted(p for p in RESULTS.glob("*_*.json") if p.stem.split("_")[0] in ("gait", "perch")
-                  and not p.name.endswith(".checkpoint.json"))
+                  and not p.name.endswith(".checkpoint.json") and not p.name.startswith("perch_ppo"))
 
 
 def _problem(settings: dict):
