@@ -141,6 +141,41 @@ static int config_read_name(const mjModel* m, int instance, const char* plugin, 
   return config_fail(plugin, instance, key, v, expected);
 }
 
+// ---------------------------------------------------------------------------------------------
+// plugin_data blocks.  Each plugin keeps one self-contained block per mjData (its config struct, whose
+// first member is the block's size in bytes, then the arrays its pointers address), made in init.
+
+// Store ``block`` (NULL: init failed) as the instance's plugin_data; the init callback's return value.
+static int config_store_block(mjData* d, int instance, void* block) {
+  if (!block) return -1;
+  d->plugin_data[instance] = (uintptr_t)block;
+  return 0;
+}
+
+// The destroy callback: free the instance's block.
+static void config_free_block(mjData* d, int instance) {
+  free((void*)d->plugin_data[instance]);
+  d->plugin_data[instance] = 0;
+}
+
+// For the copy callback (MuJoCo calls it after mj_copyData has given dest back its own plugin_data, made
+// by its init): dest's block to copy src's into, dest's own when it has src's size, else a new one (the
+// old one freed), or NULL when dest already holds src's block.  A source without data or an allocation
+// failure is an error (mju_error), never an instance left without its data.
+static void* config_copy_target(mjData* dest, const mjData* src, int instance, const char* plugin) {
+  const size_t* from = (const size_t*)src->plugin_data[instance];
+  size_t* to = (size_t*)dest->plugin_data[instance];
+  if (!from) mju_error("%s (instance %d): copying an mjData that has no plugin data", plugin, instance);
+  if (to == from) return NULL;
+  if (!to || *to != *from) {
+    free(to);
+    dest->plugin_data[instance] = 0;
+    to = (size_t*)malloc(*from);
+    if (!to) mju_error("%s (instance %d): out of memory copying the plugin data", plugin, instance);
+  }
+  return to;
+}
+
 // the name of an integrator, as MJCF writes it
 static const char* config_integrator_name(int integrator) {
   switch (integrator) {

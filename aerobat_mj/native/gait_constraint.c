@@ -473,16 +473,10 @@ static int gait_nstate(const mjModel* m, int instance) {
 }
 
 static int gait_init(const mjModel* m, mjData* d, int instance) {
-  GaitConfig* cfg = make_config(m, instance);
-  if (!cfg) return -1;
-  d->plugin_data[instance] = (uintptr_t)cfg;
-  return 0;
+  return config_store_block(d, instance, make_config(m, instance));
 }
 
-static void gait_destroy(mjData* d, int instance) {
-  free((GaitConfig*)d->plugin_data[instance]);
-  d->plugin_data[instance] = 0;
-}
+static void gait_destroy(mjData* d, int instance) { config_free_block(d, instance); }
 
 // MuJoCo calls copy after mj_copyData has given dest back its own plugin_data (made by its init):
 // make its configuration a copy of src's (the work space is not copied: compute overwrites it),
@@ -490,15 +484,8 @@ static void gait_destroy(mjData* d, int instance) {
 // never an instance left without its data.
 static void gait_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
   const GaitConfig* from = (const GaitConfig*)src->plugin_data[instance];
-  GaitConfig* to = (GaitConfig*)dest->plugin_data[instance];
-  if (!from) mju_error("%s (instance %d): copying an mjData that has no plugin data", kName, instance);
-  if (to == from) return;
-  if (!to || to->nbytes != from->nbytes) {
-    free(to);
-    dest->plugin_data[instance] = 0;
-    to = malloc(from->nbytes);
-    if (!to) mju_error("%s (instance %d): out of memory copying the plugin data", kName, instance);
-  }
+  GaitConfig* to = (GaitConfig*)config_copy_target(dest, src, instance, kName);
+  if (!to) return;
   memcpy(to, from, sizeof(GaitConfig));
   rebase(to, m->nv);
   memcpy(to->other, from->other, sizeof(int) * m->nv);

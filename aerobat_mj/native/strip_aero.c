@@ -488,31 +488,18 @@ static int aero_nstate(const mjModel* m, int instance) {
 }
 
 static int aero_init(const mjModel* m, mjData* d, int instance) {
-  AeroConfig* cfg = make_config(m, instance);
-  if (!cfg) return -1;
-  d->plugin_data[instance] = (uintptr_t)cfg;
-  return 0;
+  return config_store_block(d, instance, make_config(m, instance));
 }
 
-static void aero_destroy(mjData* d, int instance) {
-  free((AeroConfig*)d->plugin_data[instance]);
-  d->plugin_data[instance] = 0;
-}
+static void aero_destroy(mjData* d, int instance) { config_free_block(d, instance); }
 
 // MuJoCo calls copy after mj_copyData has given dest back its own plugin_data (made by its init):
 // make it a copy of src's, reusing dest's block when it has the same size.  Allocation failure is
 // an error (mju_error), never an instance left without its data.
 static void aero_copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
   const AeroConfig* from = (const AeroConfig*)src->plugin_data[instance];
-  AeroConfig* to = (AeroConfig*)dest->plugin_data[instance];
-  if (!from) mju_error("%s (instance %d): copying an mjData that has no plugin data", kName, instance);
-  if (to == from) return;
-  if (!to || to->nbytes != from->nbytes) {
-    free(to);
-    dest->plugin_data[instance] = 0;
-    to = malloc(from->nbytes);
-    if (!to) mju_error("%s (instance %d): out of memory copying the plugin data", kName, instance);
-  }
+  AeroConfig* to = (AeroConfig*)config_copy_target(dest, src, instance, kName);
+  if (!to) return;
   memcpy(to, from, from->nbytes);
   rebase(to, m->nv);
   dest->plugin_data[instance] = (uintptr_t)to;
