@@ -55,13 +55,50 @@ EVAL_EPISODES = 16
 """Deterministic episodes of each periodic evaluation (model selection), on bank cases of their own seed."""
 
 
-def _learner_features_wrapper():
-    from stable_baselines3.common.vec_env import VecEnvWrapper
+def open_loop_features(obs: np.ndarray) -> np.ndarray:
+    """The manoeuvre features of observations (…, OBS_DIM), float32 (…, 3): (t − t0)/0.5 s and the sine
+    and cosine of the wingbeat phase at t0, φ0 = φ − ω·(t − t0) (φ, t − t0 from the observation; ω the
+    gait's angular frequency).  Both are exact (no sensor noise): a policy of these is a function of time
+    within the episode and of the episode's phase, i.e. an open-loop manoeuvre; whatever the masses and
+    wind, it cannot react to them.  Why offered (docs/LEARNING.md): the hold breaks on a 0.005-rad arm
+    step, and the attitude's sensor noise (1°, 0.1 rad/s) passed through a learnt feedback gain jitters
+    the arms; the hand-designed controller without its feedback still succeeds in 11 of 20 episodes."""
+    from aerobat_mj.envs.observation import OBS_LAYOUT
+    from aerobat_mj.gait import FlappingGait
 
+    x = np.asarray(obs, dtype=float)
+    tau = x[..., OBS_LAYOUT["time_since_t0"]][..., 0]
+    s, c = x[..., OBS_LAYOUT["phase_sin_cos"]][..., 0], x[..., OBS_LAYOUT["phase_sin_cos"]][..., 1]
+    phi0 = np.arctan2(s, c) - FlappingGait.paper().omega * tau
+    return np.stack([tau / 0.5, np.sin(phi0), np.cos(phi0)], axis=-1).astype(np.float32)
+
+
+FEATURES = ("full", "open-loop")
+"""``--features``: the whole observation through ``learner_features``, or :func:`open_loop_features`."""
+
+
+def feature_function(name: str):
+    """The observation → policy input map of ``--features`` ``name``."""
     from aerobat_mj.envs.observation import learner_features
 
+    return learner_features if name == "full" else open_loop_features
+
+
+def _learner_features_wrapper(features: str = "full"):
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    learner_features = feature_function(features)
+    n_in = 3 if features == "open-loop" else None
+
     class LearnerFeatures(VecEnvWrapper):
-        """The observations through :func:`aerobat_mj.envs.observation.learner_features` (terminal ones too)."""
+        """The observations through the ``--features`` map (terminal ones too)."""
+
+        def __init__(self, venv):
+            space = None
+            if n_in is not None:
+                space = gym.spaces.Box(-np.inf, np.inf, (n_in,), np.float32)
+            super().__init__(venv, observation_space=space)
 
         def reset(self):
             return learner_features(self.venv.reset())
@@ -76,19 +113,31 @@ def _learner_features_wrapper():
     return LearnerFeatures
 
 
-def curriculum(frac: float):
-    """The training criterion at fraction ``frac`` of the curriculum (0 → 1, then the real one): the
-    flip-and-hold thresholds relaxed, the hold's rate limit 10 → 2 rad/s and its tilt 30° → 15°, linearly;
-    the roll band, the reach window and the hold's length are the real ones throughout."""
+CURRICULA = ("hold", "wide")
+"""``--curriculum``: which thresholds start relaxed (:func:`curriculum`)."""
+
+
+def curriculum(frac: float, kind: str = "hold"):
+    """The training criterion at fraction ``frac`` of the curriculum (0 → 1, then the real one), linearly.
+
+    ``"hold"``: the hold's rate limit 10 → 2 rad/s and its tilt 30° → 15°; the roll band, the reach
+    window and the hold's length are the real ones throughout.  ``"wide"``: besides those (tilt from
+    40°), the reach window 1.0 → 0.4 s, the roll band 150° → 170° with |pitch| 30° → 10° (from within
+    30° of inverted to within 10°) and the hold 0.5 → 1 s, so that a policy that turns over too slowly
+    or arrives a little off still meets a criterion and earns its reach, hold and success rewards.
+    """
     from dataclasses import replace
 
-    from aerobat_mj.control import FLIP_AND_HOLD
+    from aerobat_mj.control import FLIP_AND_HOLD as C
 
     r = max(0.0, 1.0 - float(frac))
     if r == 0.0:
-        return FLIP_AND_HOLD
-    return replace(FLIP_AND_HOLD, hold_rate=FLIP_AND_HOLD.hold_rate + 8.0 * r,
-                   hold_tilt_deg=FLIP_AND_HOLD.hold_tilt_deg + 15.0 * r)
+        return C
+    if kind == "hold":
+        return replace(C, hold_rate=C.hold_rate + 8.0 * r, hold_tilt_deg=C.hold_tilt_deg + 15.0 * r)
+    return replace(C, reach_window=C.reach_window + 0.6 * r, roll_band_deg=C.roll_band_deg - 20.0 * r,
+                   pitch_band_deg=C.pitch_band_deg + 20.0 * r, hold=C.hold - 0.5 * r,
+                   hold_rate=C.hold_rate + 8.0 * r, hold_tilt_deg=C.hold_tilt_deg + 25.0 * r)
 
 
 RESIDUAL_SCALE = 0.2
@@ -150,22 +199,30 @@ def train(args) -> None:
     from aerobat_mj.control import FLIP_AND_HOLD
     from aerobat_mj.envs import make_sb3_vec_env
 
-    LearnerFeatures = _learner_features_wrapper()
+    LearnerFeatures = _learner_features_wrapper(args.features)
+    learner_features = feature_function(args.features)
+    env_settings = {**ENV_SETTINGS, "control_hz": args.control_hz}
     torch.manual_seed(args.seed)
     venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
-                            warm_start_seed=args.bank_seed, torch_threads=1, **TRAIN_ENV_SETTINGS)
+                            warm_start_seed=args.bank_seed, torch_threads=1, control_hz=args.control_hz,
+                            **TRAIN_ENV_SETTINGS)
     if args.residual:
         venv = _residual_wrapper()(venv)
     venv = LearnerFeatures(venv)
-    venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=PPO_SETTINGS["gamma"])
+    ppo = {**PPO_SETTINGS, **{k: v for k, v in (("n_steps", args.n_steps), ("batch_size", args.batch_size),
+                                                ("gamma", args.gamma)) if v is not None}}
+    venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo["gamma"])
     sde = SDE if args.exploration == "gsde" else {"use_sde": False}
+    if args.sde_sample_freq is not None and args.exploration == "gsde":
+        sde = {**sde, "sde_sample_freq": args.sde_sample_freq}
     pk = POLICY_KWARGS if args.log_std_init is None else {**POLICY_KWARGS, "log_std_init": args.log_std_init}
-    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **PPO_SETTINGS)
+    if args.net is not None:
+        pk = {**pk, "net_arch": dict(pi=list(args.net), vf=list(args.net))}
+    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **ppo)
     from aerobat_mj.envs import PerchVectorEnv
-    from aerobat_mj.envs.observation import learner_features
 
     ev = PerchVectorEnv(EVAL_EPISODES, nthread=args.nthread, warm_starts=args.warm_starts,
-                        warm_start_seed=args.bank_seed + 1, **ENV_SETTINGS)
+                        warm_start_seed=args.bank_seed + 1, **env_settings)
 
     def det_success(seed: int) -> float:
         """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion)."""
@@ -216,7 +273,7 @@ def train(args) -> None:
 
         def _on_rollout_end(self) -> None:
             frac = (time.perf_counter() - wall0) / max(1e-9, 60.0 * args.curriculum_minutes)
-            self.crit = curriculum(frac) if args.curriculum_minutes > 0 else FLIP_AND_HOLD
+            self.crit = curriculum(frac, args.curriculum) if args.curriculum_minutes > 0 else FLIP_AND_HOLD
             venv.env_method("set_criterion", self.crit)
             if not self.succ:
                 return
@@ -226,7 +283,8 @@ def train(args) -> None:
                    "episodes": len(self.succ), "success_rate": round(float(sr), 4), "mean_return": round(float(ret), 4),
                    "mean_length": round(float(ln), 1), "reached": round(float(np.mean(self.reach[-k:])), 4),
                    "diverged": round(float(np.mean(self.div[-k:])), 4), "hold_rate": self.crit.hold_rate,
-                   "hold_tilt_deg": self.crit.hold_tilt_deg, "load1": round(os.getloadavg()[0], 2)}
+                   "hold_tilt_deg": self.crit.hold_tilt_deg, "reach_window": self.crit.reach_window,
+                   "roll_band_deg": self.crit.roll_band_deg, "hold_s": self.crit.hold, "load1": round(os.getloadavg()[0], 2)}
             self.rows.append(row)
             print(json.dumps(row), flush=True)
             if len(self.rows) % args.eval_every == 0:
@@ -244,15 +302,25 @@ def train(args) -> None:
     if cb.best < 0:  # never had a full window: keep the last
         model.save(out)
         venv.save(str(_vecnormalize_path(out)))
-    meta = {"settings": {"ppo": PPO_SETTINGS, "policy_kwargs": {**POLICY_KWARGS}, "num_envs": args.num_envs,
-                         "curriculum_minutes": args.curriculum_minutes, "residual": bool(args.residual),
+    meta = {"settings": {"ppo": ppo, "policy_kwargs": pk, "num_envs": args.num_envs,
+                         "curriculum_minutes": args.curriculum_minutes,
+                         "curriculum": args.curriculum, "residual": bool(args.residual),
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
-                         "train_env": TRAIN_ENV_SETTINGS, "eval_env": ENV_SETTINGS},
+                         "features": args.features, "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz},
+                         "eval_env": env_settings},
             "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
             "best_deterministic_success": cb.best, "sde": sde, "log_std_init": pk["log_std_init"],
             "eval_episodes": EVAL_EPISODES, "curve": cb.rows}
     _write_json(out.with_name(out.stem + "_training.json"), meta)
     venv.close()
+
+
+def policy_settings(policy: Path) -> dict:
+    """The features and evaluation env of a trained policy, from its ``<stem>_training.json`` (the
+    defaults, full features at 200 Hz, for a policy without one)."""
+    meta = policy.with_name(policy.stem + "_training.json")
+    st = json.loads(meta.read_text()).get("settings", {}) if meta.exists() else {}
+    return {"features": st.get("features", "full"), "eval_env": st.get("eval_env", ENV_SETTINGS)}
 
 
 def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: bool = True,
@@ -264,15 +332,16 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
     from stable_baselines3 import PPO
 
     from aerobat_mj.envs import PerchEnv
-    from aerobat_mj.envs.observation import learner_features
 
     model = PPO.load(policy, device="cpu")
+    settings = policy_settings(policy)
+    learner_features = feature_function(settings["features"])
     norm_path = _vecnormalize_path(policy)
     norm = None
     if norm_path.exists():
         with norm_path.open("rb") as f:
             norm = pickle.load(f)
-    env = PerchEnv(record=False, **ENV_SETTINGS)
+    env = PerchEnv(record=False, **settings["eval_env"])
     base = None
     if residual:
         from aerobat_mj.envs.policies import AttitudeControllerPolicy
@@ -354,8 +423,17 @@ def main(argv=None) -> int:
     t.add_argument("--exploration", choices=("gsde", "gaussian"), default="gsde",
                    help="gSDE (SDE settings) or white Gaussian noise on each action")
     t.add_argument("--log-std-init", type=float, default=None, help="instead of POLICY_KWARGS' log_std_init")
+    t.add_argument("--curriculum", choices=CURRICULA, default="hold", help="which thresholds start relaxed")
     t.add_argument("--curriculum-minutes", type=float, default=15.0,
                    help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
+    t.add_argument("--features", choices=FEATURES, default="full",
+                   help="policy input: the observation (learner_features) or the open-loop manoeuvre features")
+    t.add_argument("--control-hz", type=float, default=200.0, help="the env's control rate, Hz (training and evaluation)")
+    t.add_argument("--sde-sample-freq", type=int, default=None, help="gSDE: steps between noise draws (-1: per rollout)")
+    t.add_argument("--net", type=int, nargs="+", default=None, help="hidden layer sizes of both networks")
+    t.add_argument("--n-steps", type=int, default=None, help="PPO n_steps (per member and update)")
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--gamma", type=float, default=None)
     t.add_argument("--out", default="results/perch_ppo.zip")
     t.add_argument("--residual", action="store_true",
                    help="NOT from scratch: learn a residual on top of the attitude controller")

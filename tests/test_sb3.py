@@ -153,3 +153,61 @@ def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
     if "NOEGL" in res.stdout:
         pytest.skip("no EGL on this machine")
     assert "OK" in res.stdout
+
+
+def _train_script():
+    import importlib.util as iu
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "train_perch_ppo.py"
+    spec = iu.spec_from_file_location("train_perch_ppo", path)
+    mod = iu.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_open_loop_features_are_time_and_the_phase_at_t0():
+    """scripts/train_perch_ppo.py's open-loop features of real observations: (t − t0)/0.5 s and the wingbeat
+    phase at t0, constant over an episode and equal to the gait's phase at t0 with this episode's shift.
+    Error model: the observation is float32, so t − t0 carries ≤ 2⁻²⁴·|t − t0| and sin/cos φ ≤ 2⁻²⁴ each;
+    φ0 = atan2(s, c) − ω·(t − t0) then errs by ≤ 2·2⁻²⁴ + ω·2⁻²⁴·0.2 s (≈ 9e-7 rad at ω = 2π·10 Hz over
+    the 0.2-s window below), and its sine/cosine by as much: bound 4e-6."""
+    from aerobat_mj.gait import FlappingGait
+
+    mod = _train_script()
+    env = PerchEnv(record=False, t0=0.2, pre_t0=0.05, horizon=0.15)
+    obs, _ = env.reset(seed=3)
+    feats = [mod.open_loop_features(obs)]
+    for _ in range(20):
+        obs, *_ = env.step(np.zeros(8))
+        feats.append(mod.open_loop_features(obs))
+    f = np.array(feats, dtype=float)
+    w = FlappingGait.paper().omega
+    phi0 = w * (0.2 + env.engine.shift[0])
+    assert f.shape == (21, 3)
+    assert np.allclose(f[:, 1], np.sin(phi0), rtol=0, atol=4e-6) and np.allclose(f[:, 2], np.cos(phi0), rtol=0, atol=4e-6)
+    T = env.config.control_period
+    tau = -env.config.n_pre * T + T * np.arange(21)
+    assert np.allclose(f[:, 0], tau / 0.5, rtol=0, atol=1e-6)   # float32 of ≤ 0.4: ≤ 2.4e-8
+    assert mod.feature_function("full") is aerobat_mj.envs.observation.learner_features
+
+
+@needs_sb3
+def test_the_committed_policy_reproduces_its_evaluation():
+    """results/perch_ppo.zip evaluated again on the first two held-out episodes of results/perch_ppo_eval.json
+    gives the committed rows: the same outcome, length and reach time, the return to the file's 6 decimals.
+    Error model: the env is deterministic given the seed (tested above and in test_envs.py) and torch's float32
+    forward pass of the MLP is deterministic for a given torch build and CPU kernel family, so the episode is
+    reproduced bit for bit; the only tolerance is the file's rounding (≤ 5e-7).  A CPU whose kernels round
+    the policy's outputs differently may change a chaotic episode's digits: then this test names it."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    mod = _train_script()
+    committed = json.loads((root / "results" / "perch_ppo_eval.json").read_text())
+    res = mod.evaluate_policy_file(root / "results" / "perch_ppo.zip", committed["seed"], 2)
+    for got, want in zip(res["episodes"], committed["episodes"][:2], strict=True):
+        assert (got["seed"], got["success"], got["steps"], got["t_reached"], got["diverged"]) == \
+            (want["seed"], want["success"], want["steps"], want["t_reached"], want["diverged"])
+        assert abs(got["return"] - want["return"]) <= 5e-7 + 1e-12
