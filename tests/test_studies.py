@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _signals import interruptible
 
 from aerobat_mj import studies as st
 
@@ -439,7 +440,7 @@ SHORT_CLI = ["--t0", "0.02", "--horizon", "0.06", "--hold", "0.02", "--no-progre
 def _cli(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "aerobat_mj.cli", "study", "control", *args, *SHORT_CLI],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=interruptible)
 
 
 def _wait_rows(path: Path, n: int, proc: subprocess.Popen) -> None:

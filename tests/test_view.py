@@ -22,6 +22,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from _signals import interruptible
 
 from aerobat_mj import studio_plugin, view
 from aerobat_mj.cli import main
@@ -444,7 +445,7 @@ def test_web_viewer_draws_the_flying_robot_in_a_browser(scene):
     server listens on 127.0.0.1 only; Ctrl-C ends it with status 0 and no traceback."""
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     proc = subprocess.Popen([*AEROBAT, "view", str(MODEL_DIR / scene), "--web"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=interruptible)
     browser = None
     try:
         url, lines, deadline = None, [], time.monotonic() + 120
@@ -506,7 +507,8 @@ def _desktop_run(cmd: list[str], display: str, screen: Path, times: tuple[float,
     exit status, output)."""
     env = dict(os.environ, DISPLAY=display)
     env.pop("WAYLAND_DISPLAY", None)
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=interruptible)
     counts = []
     try:
         deadline = time.monotonic() + 60
