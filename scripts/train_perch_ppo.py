@@ -211,14 +211,20 @@ def train(args) -> None:
     venv = LearnerFeatures(venv)
     ppo = {**PPO_SETTINGS, **{k: v for k, v in (("n_steps", args.n_steps), ("batch_size", args.batch_size),
                                                 ("gamma", args.gamma)) if v is not None}}
-    venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo["gamma"])
+    if args.init_policy is not None:  # its reward statistics continue with it
+        venv = VecNormalize.load(str(_vecnormalize_path(Path(args.init_policy))), venv)
+    else:
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo["gamma"])
     sde = SDE if args.exploration == "gsde" else {"use_sde": False}
     if args.sde_sample_freq is not None and args.exploration == "gsde":
         sde = {**sde, "sde_sample_freq": args.sde_sample_freq}
     pk = POLICY_KWARGS if args.log_std_init is None else {**POLICY_KWARGS, "log_std_init": args.log_std_init}
     if args.net is not None:
         pk = {**pk, "net_arch": dict(pi=list(args.net), vf=list(args.net))}
-    model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **ppo)
+    if args.init_policy is not None:
+        model = PPO.load(args.init_policy, env=venv, device="cpu", seed=args.seed)
+    else:
+        model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **ppo)
     from aerobat_mj.envs import PerchVectorEnv
 
     ev = PerchVectorEnv(EVAL_EPISODES, nthread=args.nthread, warm_starts=args.warm_starts,
@@ -304,7 +310,7 @@ def train(args) -> None:
         venv.save(str(_vecnormalize_path(out)))
     meta = {"settings": {"ppo": ppo, "policy_kwargs": pk, "num_envs": args.num_envs,
                          "curriculum_minutes": args.curriculum_minutes,
-                         "curriculum": args.curriculum, "residual": bool(args.residual),
+                         "curriculum": args.curriculum, "init_policy": args.init_policy, "residual": bool(args.residual),
                          "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
                          "features": args.features, "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz},
                          "eval_env": env_settings},
@@ -434,6 +440,9 @@ def main(argv=None) -> int:
     t.add_argument("--n-steps", type=int, default=None, help="PPO n_steps (per member and update)")
     t.add_argument("--batch-size", type=int, default=None)
     t.add_argument("--gamma", type=float, default=None)
+    t.add_argument("--init-policy", default=None,
+                   help="continue training this saved policy (its VecNormalize beside it) instead of a fresh one; "
+                        "its PPO settings are its own, and its earlier training time counts towards any budget")
     t.add_argument("--out", default="results/perch_ppo.zip")
     t.add_argument("--residual", action="store_true",
                    help="NOT from scratch: learn a residual on top of the attitude controller")
