@@ -1,12 +1,12 @@
-"""The physics of ``aerobat_mj/Perch-v0``: :class:`PerchEngine`, n episodes on one :class:`mujoco.batch.Batch`.
+"""The physics of ``aerobat_mj/Perch-v0``: :class:`PerchEngine`, n episodes in one ``mujoco.rollout`` call a step.
 
 The physics is that of :func:`aerobat_mj.control.simulate_controlled` (the package's controlled
-runs): the bundled robot with the native aerodynamics plugin ``aerobat.strip_aero`` (quasi-steady,
-16 strips), ``implicitfast`` at :data:`aerobat_mj.sim.DEFAULT_PD_TIMESTEP` (0.1 ms), the eight
-position servos with the package's PD gains (:func:`aerobat_mj.constraint.pd_gains` on the nominal
-model, 320 Hz, set by :func:`~aerobat_mj.constraint.set_pd_gains`), a servo command
-``pd_command(θ_r, θ̇_r, θ̈_r) + a`` recomputed at the middle of every physics step, and the initial
-state of :func:`aerobat_mj.sim.initial_state` (``"momentum"``) at t = 0.  Every episode is simulated
+runs), computed natively: the robot with the aerodynamics plugin ``aerobat.strip_aero``
+(quasi-steady, 16 strips) and the gait plugin's servo law (``aerobat.gait_constraint``,
+``law="servo"``: eight position servos with the package's PD gains, :func:`nominal_gains`, 320 Hz,
+and the command ``pd_command(θ_r, θ̇_r, θ̈_r) + a`` at the middle of every physics step, :func:`env_model`),
+``implicitfast`` at :data:`aerobat_mj.sim.DEFAULT_PD_TIMESTEP` (0.1 ms), and the initial state of
+:func:`aerobat_mj.sim.initial_state` (``"momentum"``) at t = 0.  Every episode is simulated
 from t = 0: the gait is flown open loop up to ``t0 − pre_t0`` (the warm-up, part of ``reset``).
 
 The control law (:func:`base_target`, :func:`ramp_command`): the action, joint offsets (rad), is
@@ -358,10 +358,9 @@ class PerchEngine:
         self.model = env_model(cfg.timestep)
         self.ix = AerobatIndex(self.model)
         self.gait = FlappingGait.paper()
-        self.kp, self.kv, self.inertia = nominal_gains()
         nth = max(1, min(int(nthread), self.n))
         self.nthread = nth
-        self._roll = mujoco.rollout.Rollout(nthread=0 if nth == 1 else nth)
+        self._roll: mujoco.rollout.Rollout | None = None   # started on first use (:attr:`roll`)
         self._datas = [mujoco.MjData(self.model) for _ in range(nth)]
         m = self.model
         self.nstate = mujoco.mj_stateSize(m, FULL_STATE)

@@ -132,9 +132,7 @@ class PerchSB3Adapter:
 
     def get_attr(self, attr_name: str, indices=None) -> list:
         """The vector env's attribute (or the adapter's, e.g. ``render_mode``), once per index."""
-        obj = self if attr_name in ("render_mode",) else self.venv
-        if attr_name == "config":
-            obj = self.venv
+        obj = self if attr_name == "render_mode" else self.venv
         value = getattr(obj, attr_name)
         return [value for _ in _indices(self.num_envs, indices)]
 
