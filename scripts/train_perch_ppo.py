@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import os
@@ -64,13 +65,20 @@ def open_loop_features(obs: np.ndarray) -> np.ndarray:
     step, and the attitude's sensor noise (1°, 0.1 rad/s) passed through a learnt feedback gain jitters
     the arms; the hand-designed controller without its feedback still succeeds in 11 of 20 episodes."""
     from aerobat_mj.envs.observation import OBS_LAYOUT
-    from aerobat_mj.gait import FlappingGait
 
     x = np.asarray(obs, dtype=float)
     tau = x[..., OBS_LAYOUT["time_since_t0"]][..., 0]
     s, c = x[..., OBS_LAYOUT["phase_sin_cos"]][..., 0], x[..., OBS_LAYOUT["phase_sin_cos"]][..., 1]
-    phi0 = np.arctan2(s, c) - FlappingGait.paper().omega * tau
+    phi0 = np.arctan2(s, c) - _wingbeat_omega() * tau
     return np.stack([tau / 0.5, np.sin(phi0), np.cos(phi0)], axis=-1).astype(np.float32)
+
+
+@functools.cache
+def _wingbeat_omega() -> float:
+    """The paper gait's angular frequency, rad/s (built once, not at every step)."""
+    from aerobat_mj.gait import FlappingGait
+
+    return FlappingGait.paper().omega
 
 
 FEATURES = ("full", "open-loop")
@@ -89,15 +97,16 @@ def _learner_features_wrapper(features: str = "full"):
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     learner_features = feature_function(features)
-    n_in = 3 if features == "open-loop" else None
 
     class LearnerFeatures(VecEnvWrapper):
-        """The observations through the ``--features`` map (terminal ones too)."""
+        """The observations through the ``--features`` map (terminal ones too); with the open-loop
+        features, an unbounded Box of their size."""
 
         def __init__(self, venv):
             space = None
-            if n_in is not None:
-                space = gym.spaces.Box(-np.inf, np.inf, (n_in,), np.float32)
+            if features == "open-loop":
+                shape = learner_features(np.zeros(venv.observation_space.shape, np.float32)).shape
+                space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
             super().__init__(venv, observation_space=space)
 
         def reset(self):
