@@ -115,6 +115,7 @@ typedef struct {
   mjtNum* scratch;       // (2 nv^2 + 3 nv,) work space of compute: this mjData's own
   int* other;            // (nv,) the addresses of the other dofs (nother used)
 } GaitConfig;
+_Static_assert(offsetof(GaitConfig, nbytes) == 0, "config.h's block helpers read the size first");
 
 static size_t scratch_size(int nv) { return (size_t)(2 * nv * nv + 3 * nv); }
 

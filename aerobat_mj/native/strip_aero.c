@@ -113,6 +113,7 @@ typedef struct {
   int* chain;         // (nwing * (nv + 1),) each wing's dofs, from the body up to its root (-1 ended)
   int* sensor_adr;    // (nsensor,) sensordata addresses of this instance's sensors
 } AeroConfig;
+_Static_assert(offsetof(AeroConfig, nbytes) == 0, "config.h's block helpers read the size first");
 
 // point the arrays into the block that follows the struct (mjtNum arrays first, for alignment)
 static void rebase(AeroConfig* cfg, int nv) {
