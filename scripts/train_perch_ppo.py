@@ -423,6 +423,22 @@ def plot_curve(log: Path, out: Path, title: str) -> None:
     fig.savefig(out, dpi=110)
 
 
+def _train_input_problem(args) -> str | None:
+    """One line naming a bad ``train`` option and its fix, or None (checked before anything is built)."""
+    from aerobat_mj.envs import PerchConfig
+
+    try:
+        PerchConfig.make(control_hz=args.control_hz)
+    except ValueError as e:
+        return f"--control-hz: {e}"
+    if args.init_policy is not None:
+        init = Path(args.init_policy)
+        for f in (init, _vecnormalize_path(init)):
+            if not f.is_file():
+                return f"--init-policy {init}: {f} does not exist (a policy saved by train, with its VecNormalize beside it)"
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -479,6 +495,10 @@ def main(argv=None) -> int:
     if args.cmd == "train":
         if args.num_envs < 1 or args.timesteps < 1 or not (math.isfinite(args.minutes) and args.minutes > 0):
             print("train_perch_ppo: --num-envs, --timesteps and --minutes must be positive", file=sys.stderr)
+            return 2
+        problem = _train_input_problem(args)
+        if problem:
+            print(f"train_perch_ppo: {problem}", file=sys.stderr)
             return 2
         train(args)
         return 0
