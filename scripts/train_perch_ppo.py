@@ -81,45 +81,202 @@ def _wingbeat_omega() -> float:
     return FlappingGait.paper().omega
 
 
-FEATURES = ("full", "open-loop")
-"""``--features``: the whole observation through ``learner_features``, or :func:`open_loop_features`."""
+FEATURES = ("full", "open-loop", "smooth")
+"""``--features``: the whole observation through ``learner_features``, :func:`open_loop_features`, or
+:class:`SmoothFeatures` (exact signals and low-pass-filtered sensors)."""
+
+SMOOTH_TAU = 0.05
+"""Time constant of :class:`SmoothFeatures`' first-order low-pass filter of the noisy sensors, s."""
 
 
 def feature_function(name: str):
-    """The observation → policy input map of ``--features`` ``name``."""
+    """The stateless observation → policy input map of ``--features`` ``name`` ("full" or "open-loop")."""
     from aerobat_mj.envs.observation import learner_features
 
+    if name == "smooth":
+        raise ValueError("the smooth features are stateful: use featurizer()")
     return learner_features if name == "full" else open_loop_features
+
+
+class SmoothFeatures:
+    """The ``--features smooth`` policy input of n members, float32 (…, 31): exact signals, and the noisy
+    sensors through a first-order low-pass filter (time constant :data:`SMOOTH_TAU`).
+
+    Entries: (t − t0)/0.5 s; sin, cos of the phase at t0 (as :func:`open_loop_features`); the hinge angles
+    θ/π and rates asinh(θ̇/20 rad/s) (exact readings); the filtered attitude relative to t0 (9 entries of
+    R_rel, filtered entry by entry) and asinh(filtered ω_B / 2 rad/s).  Why (docs/LEARNING.md §4): a
+    memoryless policy passes the sensor noise (1°, 0.1 rad/s, fresh at every observation) through its gain
+    straight to the arms, and white action jitter of 3·10⁻⁴ (action units, 200 Hz) already breaks the
+    hold of the hand-designed controller; the filter is the policy's state estimate, not a controller.
+    The filter of a member starts at its episode's first observation (:meth:`reset`).
+
+    Args:
+        n: members; period: the env's control period, s.
+    """
+
+    def __init__(self, n: int, period: float) -> None:
+        self.alpha = float(period) / (SMOOTH_TAU + float(period))
+        self.att = np.zeros((n, 9))
+        self.rate = np.zeros((n, 3))
+
+    def reset(self, obs: np.ndarray, ids=None) -> np.ndarray:
+        """Start the filters of members ``ids`` (all: None) at ``obs`` (len(ids), OBS_DIM); their features."""
+        from aerobat_mj.envs.observation import OBS_LAYOUT
+
+        ids = np.arange(len(self.att)) if ids is None else np.asarray(ids, dtype=int)
+        x = np.asarray(obs, dtype=float)
+        self.att[ids] = x[:, OBS_LAYOUT["attitude"]]
+        self.rate[ids] = x[:, OBS_LAYOUT["body_rate"]]
+        return self._features(x, self.att[ids], self.rate[ids])
+
+    def __call__(self, obs: np.ndarray, ids=None, keep: bool = True) -> np.ndarray:
+        """Filter the next observations of members ``ids`` (all: None); their features (``keep=False``:
+        without storing the filters' new state, for a terminal observation)."""
+        from aerobat_mj.envs.observation import OBS_LAYOUT
+
+        ids = np.arange(len(self.att)) if ids is None else np.asarray(ids, dtype=int)
+        x = np.asarray(obs, dtype=float)
+        att = self.att[ids] + self.alpha * (x[:, OBS_LAYOUT["attitude"]] - self.att[ids])
+        rate = self.rate[ids] + self.alpha * (x[:, OBS_LAYOUT["body_rate"]] - self.rate[ids])
+        if keep:
+            self.att[ids], self.rate[ids] = att, rate
+        return self._features(x, att, rate)
+
+    @staticmethod
+    def _features(x: np.ndarray, att: np.ndarray, rate: np.ndarray) -> np.ndarray:
+        from aerobat_mj.envs.observation import LEARNER_SCALES, OBS_LAYOUT
+
+        sc = LEARNER_SCALES
+        clock = open_loop_features(x).astype(float)
+        joints = x[:, OBS_LAYOUT["joints"]] / sc["joints"]
+        jrates = np.arcsinh(x[:, OBS_LAYOUT["joint_rates"]] / sc["joint_rates"])
+        return np.concatenate([clock, joints, jrates, att, np.arcsinh(rate / sc["body_rate"])],
+                              axis=1).astype(np.float32)
+
+
+class _Stateless:
+    """A stateless feature map with :class:`SmoothFeatures`' interface."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+
+    def reset(self, obs, ids=None):
+        return self.fn(obs)
+
+    def __call__(self, obs, ids=None, keep: bool = True):
+        return self.fn(obs)
+
+
+def featurizer(name: str, n: int, period: float):
+    """The ``--features`` map for n members: ``reset(obs, ids)`` at episode starts, ``__call__(obs, ids)``."""
+    return SmoothFeatures(n, period) if name == "smooth" else _Stateless(feature_function(name))
 
 
 def _learner_features_wrapper(features: str = "full"):
     import gymnasium as gym
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    learner_features = feature_function(features)
-
     class LearnerFeatures(VecEnvWrapper):
-        """The observations through the ``--features`` map (terminal ones too); with the open-loop
-        features, an unbounded Box of their size."""
+        """The observations through the ``--features`` map (terminal ones too; a stateful map restarts
+        for the members whose episode ended), an unbounded Box of its size."""
 
         def __init__(self, venv):
-            space = None
-            if features == "open-loop":
-                shape = learner_features(np.zeros(venv.observation_space.shape, np.float32)).shape
-                space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
+            period = venv.get_attr("config")[0].control_period
+            self.feat = featurizer(features, venv.num_envs, period)
+            shape = featurizer(features, 1, period).reset(np.zeros((1,) + venv.observation_space.shape))[0].shape
+            space = None if features == "full" else gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
             super().__init__(venv, observation_space=space)
 
         def reset(self):
-            return learner_features(self.venv.reset())
+            return self.feat.reset(self.venv.reset())
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
-            for info in infos:
+            for i, info in enumerate(infos):
                 if "terminal_observation" in info:
-                    info["terminal_observation"] = learner_features(info["terminal_observation"])
-            return learner_features(obs), rew, done, infos
+                    term = np.asarray(info["terminal_observation"])[None]
+                    info["terminal_observation"] = self.feat(term, [i], keep=False)[0]
+            out = self.feat(obs)
+            ended = np.flatnonzero(done)
+            if ended.size:
+                out[ended] = self.feat.reset(obs[ended], ended)
+            return out, rew, done, infos
 
     return LearnerFeatures
+
+
+CLOCK_CENTRES = np.linspace(-0.05, 1.45, 16)
+"""Centres of the clock features of ``--exploration clock-sde``, s after t0."""
+CLOCK_WIDTH = 0.1
+"""Their width (the Gaussian's σ), s."""
+
+
+def clock_features(tau):
+    """Gaussian bumps exp(−½((τ − c)/w)²) of the time since t0 τ (s), (…,) → (…, 16): smooth in time and
+    free of sensor noise."""
+    return np.exp(-0.5 * ((np.asarray(tau)[..., None] - CLOCK_CENTRES) / CLOCK_WIDTH) ** 2)
+
+
+@functools.cache
+def clock_sde_policy():
+    """The ``--exploration clock-sde`` policy class: SB3's ``ActorCriticPolicy`` with gSDE whose noise is a
+    function of the clock alone, drawn once per episode.
+
+    The mean is the MLP of the features, as usual.  The exploration is gSDE's, noise = φ(τ)ᵀ·E with φ the
+    :func:`clock_features` of τ (the features' first entry, (t − t0)/0.5 s) instead of the network's last
+    layer, and E (16 × 8, entries N(0, σ²), σ learnt) drawn per member at the start of each of its episodes
+    (:meth:`resample`), not per rollout: so an episode's exploration is a smooth random function of time,
+    never a jump.  Measured on the hand-designed controller (docs/LEARNING.md §4): such noise of 0.01
+    keeps 59 % of its successes (0.003: all), where white noise of 3·10⁻⁴ keeps none.
+    """
+    import torch as th
+    from stable_baselines3.common.distributions import StateDependentNoiseDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    centres = th.as_tensor(CLOCK_CENTRES, dtype=th.float32)
+
+    class ClockSDEPolicy(ActorCriticPolicy):
+        def _build(self, lr_schedule) -> None:
+            super()._build(lr_schedule)
+            assert isinstance(self.action_dist, StateDependentNoiseDistribution), "clock-sde needs use_sde=True"
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(
+                latent_dim=self.mlp_extractor.latent_dim_pi, latent_sde_dim=len(CLOCK_CENTRES),
+                log_std_init=self.log_std_init)
+            self.action_net.apply(functools.partial(self.init_weights, gain=0.01))
+            self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+            self._clock = None
+            self._rows = 0
+
+        def _set_clock(self, obs) -> None:
+            tau = 0.5 * obs[:, 0].float()
+            self._clock = th.exp(-0.5 * ((tau[:, None] - centres) / CLOCK_WIDTH) ** 2)
+
+        def extract_features(self, obs, features_extractor=None):  # forward, evaluate_actions
+            self._set_clock(obs)
+            return super().extract_features(obs, features_extractor)
+
+        def get_distribution(self, obs):  # predict (it calls BasePolicy.extract_features directly)
+            self._set_clock(obs)
+            return super().get_distribution(obs)
+
+        def _get_action_dist_from_latent(self, latent_pi):
+            return self.action_dist.proba_distribution(self.action_net(latent_pi), self.log_std, self._clock)
+
+        def reset_noise(self, n_envs: int = 1) -> None:
+            if self._rows != n_envs:  # the first rollout: every member; later ones keep their episodes' draws
+                self.action_dist.sample_weights(self.log_std, batch_size=n_envs)
+                self._rows = n_envs
+
+        def resample(self, ids) -> None:
+            """New exploration matrices for members ``ids`` (their episodes start), with the current σ."""
+            if len(ids) == 0 or not self._rows:
+                return
+            std = self.action_dist.get_std(self.log_std).detach()
+            with th.no_grad():
+                self.action_dist.exploration_matrices[th.as_tensor(ids)] = th.randn(
+                    (len(ids),) + tuple(std.shape)) * std
+
+    return ClockSDEPolicy
 
 
 CURRICULA = ("hold", "wide")
@@ -189,6 +346,14 @@ def _residual_wrapper():
     return ResidualOnController
 
 
+def _custom_objects(policy: Path) -> dict | None:
+    """PPO.load's replacement of the policy class for a policy trained with ``--exploration clock-sde``
+    (the class is built at run time), read from its ``_training.json``; None for any other."""
+    meta = policy.with_name(policy.stem + "_training.json")
+    st = json.loads(meta.read_text()).get("settings", {}) if meta.exists() else {}
+    return {"policy_class": clock_sde_policy()} if st.get("exploration") == "clock-sde" else None
+
+
 def _vecnormalize_path(policy: Path) -> Path:
     return policy.with_name(policy.stem + "_vecnormalize.pkl")
 
@@ -209,7 +374,6 @@ def train(args) -> None:
     from aerobat_mj.envs import make_sb3_vec_env
 
     LearnerFeatures = _learner_features_wrapper(args.features)
-    learner_features = feature_function(args.features)
     env_settings = {**ENV_SETTINGS, "control_hz": args.control_hz}
     torch.manual_seed(args.seed)
     venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
@@ -224,16 +388,18 @@ def train(args) -> None:
         venv = VecNormalize.load(str(_vecnormalize_path(Path(args.init_policy))), venv)
     else:
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=ppo["gamma"])
-    sde = SDE if args.exploration == "gsde" else {"use_sde": False}
+    sde = SDE if args.exploration in ("gsde", "clock-sde") else {"use_sde": False}
     if args.sde_sample_freq is not None and args.exploration == "gsde":
         sde = {**sde, "sde_sample_freq": args.sde_sample_freq}
     pk = POLICY_KWARGS if args.log_std_init is None else {**POLICY_KWARGS, "log_std_init": args.log_std_init}
     if args.net is not None:
         pk = {**pk, "net_arch": dict(pi=list(args.net), vf=list(args.net))}
     if args.init_policy is not None:
-        model = PPO.load(args.init_policy, env=venv, device="cpu", seed=args.seed)
+        model = PPO.load(args.init_policy, env=venv, device="cpu", seed=args.seed, custom_objects=_custom_objects(Path(args.init_policy)))
     else:
-        model = PPO("MlpPolicy", venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **ppo)
+        policy = clock_sde_policy() if args.exploration == "clock-sde" else "MlpPolicy"
+        model = PPO(policy, venv, seed=args.seed, verbose=0, policy_kwargs=pk, device="cpu", **sde, **ppo)
+    resample = getattr(model.policy, "resample", None)
     from aerobat_mj.envs import PerchVectorEnv
 
     ev = PerchVectorEnv(EVAL_EPISODES, nthread=args.nthread, warm_starts=args.warm_starts,
@@ -242,14 +408,17 @@ def train(args) -> None:
     def det_success(seed: int) -> float:
         """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion)."""
         obs, _ = ev.reset(seed=seed)
+        feat = featurizer(args.features, EVAL_EPISODES, ev.config.control_period)
+        x = feat.reset(obs)
         done = np.zeros(EVAL_EPISODES, bool)
         succ = np.zeros(EVAL_EPISODES, bool)
         while not done.all():
-            act, _ = model.predict(learner_features(obs), deterministic=True)
+            act, _ = model.predict(x, deterministic=True)
             obs, _, te, tr, info = ev.step(act)
             end = (te | tr) & ~done
             succ |= end & info["success"]
             done |= te | tr
+            x = feat(obs)  # members already done are ignored (their next episodes are not counted)
         return float(succ.mean())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -270,6 +439,8 @@ def train(args) -> None:
             self.div: list[float] = []
 
         def _on_step(self) -> bool:
+            if resample is not None:
+                resample(np.flatnonzero(self.locals["dones"]))
             for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
                 if done:
                     self.succ.append(float(info["is_success"]))
@@ -310,23 +481,30 @@ def train(args) -> None:
                     self.best = ds
                     self.model.save(out)
                     venv.save(str(_vecnormalize_path(out)))
+                    write_meta(complete=False)
             self._write_log()
 
     cb = Log()
+
+    def write_meta(complete: bool) -> None:
+        """The run's settings and curve beside the policy (also at every save, so that a run stopped early
+        has them: evaluate reads its features, control rate and policy class from them)."""
+        settings = {"ppo": ppo, "policy_kwargs": pk, "num_envs": args.num_envs,
+                    "curriculum_minutes": args.curriculum_minutes, "curriculum": args.curriculum,
+                    "init_policy": args.init_policy, "residual": bool(args.residual), "warm_starts": args.warm_starts,
+                    "bank_seed": args.bank_seed, "seed": args.seed, "features": args.features,
+                    "exploration": args.exploration,
+                    "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz}, "eval_env": env_settings}
+        meta = {"settings": settings, "complete": complete, "wall_s": round(time.perf_counter() - wall0, 1),
+                "timesteps": model.num_timesteps, "best_deterministic_success": cb.best, "sde": sde,
+                "log_std_init": pk["log_std_init"], "eval_episodes": EVAL_EPISODES, "curve": cb.rows}
+        _write_json(out.with_name(out.stem + "_training.json"), meta)
+
     model.learn(total_timesteps=args.timesteps, callback=cb, progress_bar=False)
     if cb.best < 0:  # never had a full window: keep the last
         model.save(out)
         venv.save(str(_vecnormalize_path(out)))
-    meta = {"settings": {"ppo": ppo, "policy_kwargs": pk, "num_envs": args.num_envs,
-                         "curriculum_minutes": args.curriculum_minutes,
-                         "curriculum": args.curriculum, "init_policy": args.init_policy, "residual": bool(args.residual),
-                         "warm_starts": args.warm_starts, "bank_seed": args.bank_seed, "seed": args.seed,
-                         "features": args.features, "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz},
-                         "eval_env": env_settings},
-            "wall_s": round(time.perf_counter() - wall0, 1), "timesteps": model.num_timesteps,
-            "best_deterministic_success": cb.best, "sde": sde, "log_std_init": pk["log_std_init"],
-            "eval_episodes": EVAL_EPISODES, "curve": cb.rows}
-    _write_json(out.with_name(out.stem + "_training.json"), meta)
+    write_meta(complete=True)
     venv.close()
 
 
@@ -348,9 +526,8 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
 
     from aerobat_mj.envs import PerchEnv
 
-    model = PPO.load(policy, device="cpu")
+    model = PPO.load(policy, device="cpu", custom_objects=_custom_objects(policy))
     settings = policy_settings(policy)
-    learner_features = feature_function(settings["features"])
     norm_path = _vecnormalize_path(policy)
     norm = None
     if norm_path.exists():
@@ -363,14 +540,15 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
 
         base = AttitudeControllerPolicy(env.config)
     rows = []
+    feat = featurizer(settings["features"], 1, env.config.control_period)
     for k in range(episodes):
         s = seed + k
         obs, _ = env.reset(seed=s)
         if base is not None:
             base.reset()
         ret, n = 0.0, 0
+        o = feat.reset(obs[None])[0]
         while True:
-            o = learner_features(obs)
             if norm is not None and norm.norm_obs:
                 o = norm.normalize_obs(o[None])[0]
             act, _ = model.predict(o, deterministic=deterministic)
@@ -380,6 +558,7 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
             ret, n = ret + r, n + 1
             if te or tr:
                 break
+            o = feat(obs[None])[0]
         rows.append({"seed": s, "success": bool(info["is_success"]), "return": round(float(ret), 6), "steps": n,
                      "t_reached": None if not info["reached"] else round(float(info["t_reached"]) - env.config.t0, 4),
                      "diverged": bool(info["diverged"])})
@@ -451,14 +630,16 @@ def main(argv=None) -> int:
     t.add_argument("--bank-seed", type=int, default=12345)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--eval-every", type=int, default=20, help="rollouts between deterministic evaluations")
-    t.add_argument("--exploration", choices=("gsde", "gaussian"), default="gsde",
-                   help="gSDE (SDE settings) or white Gaussian noise on each action")
+    t.add_argument("--exploration", choices=("gsde", "gaussian", "clock-sde"), default="gsde",
+                   help="gSDE (SDE settings), white Gaussian noise on each action, or gSDE on clock features "
+                        "drawn once per episode (clock_sde_policy)")
     t.add_argument("--log-std-init", type=float, default=None, help="instead of POLICY_KWARGS' log_std_init")
     t.add_argument("--curriculum", choices=CURRICULA, default="hold", help="which thresholds start relaxed")
     t.add_argument("--curriculum-minutes", type=float, default=15.0,
                    help="wall minutes over which the hold's thresholds tighten to the real ones (0: none)")
     t.add_argument("--features", choices=FEATURES, default="full",
-                   help="policy input: the observation (learner_features) or the open-loop manoeuvre features")
+                   help="policy input: the observation (learner_features), the open-loop manoeuvre features, "
+                        "or exact signals with the sensors low-pass filtered (SmoothFeatures)")
     t.add_argument("--control-hz", type=float, default=200.0, help="the env's control rate, Hz (training and evaluation)")
     t.add_argument("--sde-sample-freq", type=int, default=None, help="gSDE: steps between noise draws (-1: per rollout)")
     t.add_argument("--net", type=int, nargs="+", default=None, help="hidden layer sizes of both networks")

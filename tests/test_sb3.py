@@ -211,3 +211,93 @@ def test_the_committed_policy_reproduces_its_evaluation():
         assert (got["seed"], got["success"], got["steps"], got["t_reached"], got["diverged"]) == \
             (want["seed"], want["success"], want["steps"], want["t_reached"], want["diverged"])
         assert abs(got["return"] - want["return"]) <= 5e-7 + 1e-12
+
+
+def test_smooth_features_filter_the_sensors_and_restart_per_episode():
+    """scripts/train_perch_ppo.py's ``--features smooth``: exact entries passed through, the noisy sensors
+    through y ← y + α(x − y), α = T/(τ_f + T), started at the episode's first observation.
+    Oracles: (1) on real observations, entry by entry, the same formula computed here (float64, then the
+    class's float32 cast: equal bits); (2) on synthetic white noise of σ, the filter's stationary standard
+    deviation σ·√(α/(2 − α)); the estimate from m = 20 000 samples of an AR(1) with pole 1 − α has a relative
+    standard error ≈ √((1 + ρ²)/(2·m·(1 − ρ²))) with ρ = (1 − α)² for the variance, < 2 % here; bound 6 %."""
+    from aerobat_mj.envs.observation import LEARNER_SCALES, OBS_LAYOUT
+
+    mod = _train_script()
+    env = PerchEnv(record=False, t0=0.2, pre_t0=0.05, horizon=0.15)
+    T = env.config.control_period
+    feat = mod.featurizer("smooth", 1, T)
+    obs, _ = env.reset(seed=4)
+    f = feat.reset(obs[None])[0]
+    att, rate = obs[OBS_LAYOUT["attitude"]].astype(float), obs[OBS_LAYOUT["body_rate"]].astype(float)
+    a = T / (mod.SMOOTH_TAU + T)
+    for _ in range(12):
+        assert f.shape == (31,) and f.dtype == np.float32
+        assert np.array_equal(f[:3], mod.open_loop_features(obs[None])[0])
+        assert np.array_equal(f[3:11], (obs[OBS_LAYOUT["joints"]].astype(float) / LEARNER_SCALES["joints"]).astype(np.float32))
+        jr = np.arcsinh(obs[OBS_LAYOUT["joint_rates"]].astype(float) / LEARNER_SCALES["joint_rates"])
+        assert np.array_equal(f[11:19], jr.astype(np.float32))
+        assert np.array_equal(f[19:28], att.astype(np.float32))
+        assert np.array_equal(f[28:31], np.arcsinh(rate / LEARNER_SCALES["body_rate"]).astype(np.float32))
+        obs, *_ = env.step(np.zeros(8))
+        att = att + a * (obs[OBS_LAYOUT["attitude"]].astype(float) - att)
+        rate = rate + a * (obs[OBS_LAYOUT["body_rate"]].astype(float) - rate)
+        f = feat(obs[None])[0]
+    # the stationary noise reduction, and a second member restarting while the first goes on
+    two = mod.SmoothFeatures(2, T)
+    rng = np.random.default_rng(0)
+    x = np.zeros((2, 31))
+    two.reset(x)
+    ys = []
+    for k in range(20_200):
+        x[:, OBS_LAYOUT["body_rate"]] = rng.normal(0.0, 0.1, (2, 3))
+        two(x)
+        if k >= 200:
+            ys.append(two.rate[0].copy())
+    want = 0.1 * np.sqrt(a / (2 - a))
+    assert np.all(np.abs(np.std(ys, axis=0) / want - 1) < 0.06)
+    before = two.rate[0].copy()
+    two.reset(x[1:], [1])
+    assert np.array_equal(two.rate[1], x[1, OBS_LAYOUT["body_rate"]]) and np.array_equal(two.rate[0], before)
+    with pytest.raises(ValueError, match="stateful"):
+        mod.feature_function("smooth")
+
+
+@needs_sb3
+def test_clock_sde_noise_is_a_smooth_function_of_time_drawn_per_episode():
+    """``--exploration clock-sde``: the sampled action minus the mean is φ(τ)ᵀ·E_i with φ the clock features
+    of the member's own τ and E_i its exploration matrix, the same matrix at every step of an episode
+    (through rollout starts), a new one only for members whose episode ended (``resample``); the
+    deterministic action is the mean.  The log-probability's variance is φ²·σ² + ε (gSDE's rule).  Error
+    model: torch float32 throughout (one matmul of 16 terms): 1e-6 relative to the noise's size."""
+    import torch as th
+    from stable_baselines3 import PPO
+
+    mod = _train_script()
+    venv = mod._learner_features_wrapper("smooth")(make_sb3_vec_env(2, seed=0, **SHORT))
+    model = PPO(mod.clock_sde_policy(), venv, use_sde=True, n_steps=8, batch_size=8, seed=0, device="cpu",
+                policy_kwargs={"log_std_init": -2.0, "net_arch": [16]})
+    pol = model.policy
+    pol.reset_noise(2)
+    E = pol.action_dist.exploration_matrices.detach().clone()
+    pol.reset_noise(2)   # a later rollout start keeps the draws
+    assert th.equal(E, pol.action_dist.exploration_matrices)
+    obs = venv.reset()
+    for _ in range(5):
+        o = th.as_tensor(obs)
+        with th.no_grad():
+            act, _, _ = pol(o)
+            mean = pol.get_distribution(o).get_actions(deterministic=True)
+        tau = 0.5 * obs[:, 0].astype(float)
+        want = np.einsum("nk,nka->na", mod.clock_features(tau), E.numpy().astype(float))
+        got = (act - mean).numpy()
+        assert np.allclose(got, want, rtol=0, atol=1e-6 * (1 + np.abs(want).max()))
+        obs, *_ = venv.step(np.clip(act.numpy(), -1, 1))
+    pol.resample(np.array([1]))
+    E2 = pol.action_dist.exploration_matrices
+    assert th.equal(E2[0], E[0]) and not th.equal(E2[1], E[1])
+    d = pol.get_distribution(th.as_tensor(obs))
+    phi = mod.clock_features(0.5 * obs[:, 0].astype(float))
+    sd = np.sqrt(phi ** 2 @ (pol.action_dist.get_std(pol.log_std).detach().numpy().astype(float) ** 2)
+                 + pol.action_dist.epsilon)   # gSDE adds epsilon to the variance
+    assert np.allclose(d.distribution.stddev.detach().numpy(), sd, rtol=1e-5, atol=1e-7)
+    venv.close()
