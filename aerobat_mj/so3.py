@@ -23,6 +23,7 @@ import numpy as np
 
 __all__ = [
     "quat_to_mat",
+    "quat_to_z_axis",
     "rotvec_to_mat",
     "relative",
     "relative_row",
@@ -38,9 +39,10 @@ SMALL_ANGLE = 1e-12
 
 def _sumsq(v: np.ndarray) -> np.ndarray:
     """Σ_i v[…, i]² over the last axis (3 or 4 terms), summed left to right."""
-    out = v[..., 0] * v[..., 0]
+    sq = v * v
+    out = sq[..., 0]
     for i in range(1, v.shape[-1]):
-        out = out + v[..., i] * v[..., i]
+        out = out + sq[..., i]
     return out
 
 
@@ -50,13 +52,11 @@ def quat_to_mat(q) -> np.ndarray:
     q/‖q‖, then each entry 1 − 2(y² + z²), 2(xy − wz), … (the standard formula; a product used
     by two entries is computed once, which changes no bit: IEEE products are commutative).
     """
-    q = np.asarray(q, dtype=float)
-    q = q / np.sqrt(_sumsq(q))[..., None]
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    w, x, y, z = _unit_quat(q)
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
-    R = np.empty(q.shape[:-1] + (3, 3))
+    R = np.empty(w.shape + (3, 3))
     R[..., 0, 0] = 1 - 2 * (yy + zz)
     R[..., 0, 1] = 2 * (xy - wz)
     R[..., 0, 2] = 2 * (xz + wy)
@@ -67,6 +67,20 @@ def quat_to_mat(q) -> np.ndarray:
     R[..., 2, 1] = 2 * (yz + wx)
     R[..., 2, 2] = 1 - 2 * (xx + yy)
     return R
+
+
+def _unit_quat(q) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The components w, x, y, z (…) of q/‖q‖ for quaternions q (…, 4)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.sqrt(_sumsq(q))[..., None]
+    return q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+
+
+def quat_to_z_axis(q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column 2 of :func:`quat_to_mat` (the body z axis in world coordinates), as three arrays (…):
+    R[…, 0, 2], R[…, 1, 2], R[…, 2, 2], bit for bit those of ``quat_to_mat(q)`` (the same operations)."""
+    w, x, y, z = _unit_quat(q)
+    return 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
 
 
 def rotvec_to_mat(v) -> np.ndarray:

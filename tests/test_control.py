@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 import pytest
 
-from aerobat_mj import control
+from aerobat_mj import control, so3
 from aerobat_mj.cli.control import CONTROLLERS, make_controller
 from aerobat_mj.constraint import pd_gains
 from aerobat_mj.control import (
@@ -394,6 +394,106 @@ def test_tracker_fails_a_diverged_run_at_once():
     out = trk.update(np.array([0, 1]), np.repeat(tr.time[None, sl], 2, 0), np.repeat(tr.qpos[None, sl, 3:7], 2, 0),
                      np.repeat(tr.qvel[None, sl, 3:6], 2, 0), np.array([False, True]))
     assert out["failed"].tolist() == [False, True] and not out["success"].any()
+
+
+# the tracker's pre-filter (FlipAndHold.band_rel22_bound) and its one-run path, at the band's edge
+EDGE_CRITERIA = [criterion.FLIP_AND_HOLD, criterion.FlipAndHold(roll_band_deg=150.0, pitch_band_deg=30.0),
+                 criterion.FlipAndHold(roll_band_deg=179.0, pitch_band_deg=1.0)]
+
+
+@pytest.mark.parametrize("crit", EDGE_CRITERIA, ids=lambda c: f"{c.roll_band_deg:g}-{c.pitch_band_deg:g}")
+def test_band_bound_is_above_every_attitude_in_the_band_and_tight(crit):
+    """Every relative attitude in the roll band has R_rel[2, 2] ≤ band_rel22_bound(), on attitudes sampled
+    at and around the band's corner (|roll| = band, |pitch| = band, any yaw); and the bound is tight there
+    (within 1e-5 of the band's largest R_rel[2, 2]): a bound without the pitch factor, cos(roll band),
+    would be below in-band attitudes."""
+    rng = np.random.default_rng(3)
+    n = 200_000
+    rb, pb = np.deg2rad(crit.roll_band_deg), np.deg2rad(crit.pitch_band_deg)
+    d = np.deg2rad(0.02)
+    roll = rng.choice([-1.0, 1.0], n) * np.where(rng.random(n) < 0.5, rng.uniform(rb - d, rb + d, n),
+                                                 rng.uniform(rb - d, np.pi, n))
+    pitch = rng.choice([-1.0, 1.0], n) * np.where(rng.random(n) < 0.5, rng.uniform(pb - d, pb + d, n),
+                                                  rng.uniform(0.0, pb + d, n))
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    (cr, sr), (cp, sp), (cy, sy) = ((np.cos(a / 2), np.sin(a / 2)) for a in (roll, pitch, yaw))
+    rel = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,     # Rz(yaw)·Ry(pitch)·Rx(roll)
+                    cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=-1)
+    q0 = _mat_to_quat(TILTED)
+    q = np.stack([q0[0] * rel[:, 0] - q0[1:] @ rel[:, 1:].T,                    # the world attitude q0 ⊗ rel,
+                  *(q0[0] * rel[:, 1:] + rel[:, :1] * q0[1:] + np.cross(q0[1:], rel[:, 1:])).T], axis=-1)
+    R = so3.quat_to_mat(q)                                                       # as the tracker sees it
+    r20, r21, r22 = so3.relative_row(so3.quat_to_mat(q0), R, 2)
+    inb = crit.in_band(*so3.roll_pitch(r20, r21, r22))
+    assert 0.2 * n < inb.sum() < 0.9 * n
+    bound = crit.band_rel22_bound()
+    assert r22[inb].max() <= bound
+    assert r22[inb].max() > bound - 1e-5 > np.cos(rb)
+    assert criterion.FlipAndHold(roll_band_deg=90.0).band_rel22_bound() == np.inf  # no pre-filter then
+
+
+def _edge_roll(roll_deg: float, pitch_deg: float, wobble_deg: float):
+    """An attitude (relative to t0) that settles at ``roll_deg`` and ``pitch_deg`` with a wobble of
+    ±``wobble_deg`` in each (13 and 17 Hz): its samples cross the band's edges (and the bound's) back and forth."""
+    def f(t):
+        s = _smooth_angle(t, T0, 0.15, 1.0)
+        roll = s * np.deg2rad(roll_deg + wobble_deg * np.sin(2 * np.pi * 13.0 * (t - T0)))
+        pitch = s * np.deg2rad(pitch_deg + wobble_deg * np.sin(2 * np.pi * 17.0 * (t - T0)))
+        return _rot("y", pitch) @ _rot("x", -roll)
+    return f
+
+
+EDGE_CASES = {"crosses the corner": (170.0, 10.0, 0.3), "roll just short": (169.95, 9.0, 0.04),
+              "pitch just over": (171.0, 10.05, 0.04), "deep in the band": (175.0, 2.0, 0.3)}
+
+
+@pytest.mark.parametrize("name", list(EDGE_CASES))
+@pytest.mark.parametrize("chunk", [1, 50])
+def test_prefiltered_tracker_decides_as_the_judge_at_the_band_edge(name, chunk):
+    """The tracker (with its pre-filter, one run and a batch) against the judge (the unfiltered rule) on
+    trajectories whose samples cross the roll band's edges: the same reached, t_reached bit for bit, verdict."""
+    crit = criterion.FLIP_AND_HOLD
+    tr = synthetic(TIME, _edge_roll(*EDGE_CASES[name]), R0=TILTED)
+    want = crit.judge(tr, TARGET)
+    got = _track(tr, crit, chunk)
+    assert got["reached"] == want.reached
+    assert (got["t_reached"] == want.t_reached) if want.reached else np.isnan(got["t_reached"])
+    assert got["success"] == want.success
+    trk = crit.tracker(2, T0)
+    both = np.array([0, 1])
+    for k in range(0, len(TIME), chunk):
+        sl = slice(k, k + chunk)
+        trk.update(both, np.repeat(tr.time[None, sl], 2, 0), np.repeat(tr.qpos[None, sl, 3:7], 2, 0),
+                   np.repeat(tr.qvel[None, sl, 3:6], 2, 0), np.array([False, False]))
+    assert trk.reached.tolist() == [want.reached] * 2 and trk.success.tolist() == [want.success] * 2
+    assert np.array_equal(trk.t_reached, np.full(2, got["t_reached"]), equal_nan=True)
+
+
+def test_one_run_tracker_is_a_row_of_a_batch():
+    """The tracker's one-run path (n = 1) and its batch path give the same bits: every case of the
+    criterion's tests and the band-edge ones tracked together (members starting at different chunks, one
+    diverging) and one by one: R0, reached, t_reached, the running maxima, success and failed."""
+    trajs = [synthetic(TIME, f, R0=TILTED) for f in CASES.values()]
+    trajs += [synthetic(TIME, _edge_roll(*a), R0=TILTED) for a in EDGE_CASES.values()]
+    m, chunk = len(trajs), 50
+    batch = criterion.FLIP_AND_HOLD.tracker(m, T0)
+    ones = [criterion.FLIP_AND_HOLD.tracker(1, T0) for _ in trajs]
+    t = np.stack([tr.time for tr in trajs])
+    q = np.stack([tr.qpos[:, 3:7] for tr in trajs])
+    w = np.stack([tr.qvel[:, 3:6] for tr in trajs])
+    for c, k in enumerate(range(0, len(TIME), chunk)):
+        sl = slice(k, k + chunk)
+        ids = np.arange(m) if c % 3 else np.arange(0, m, 2)        # some chunks: every other member only
+        div = (ids == 3) & (k >= 1500)                               # member 3 diverges from sample 1500
+        out = batch.update(ids, t[ids, sl], q[ids, sl], w[ids, sl], div)
+        for r, i in enumerate(ids):
+            one = ones[i].update(np.array([0]), t[i:i + 1, sl], q[i:i + 1, sl], w[i:i + 1, sl], div[r:r + 1])
+            for key in ("success", "failed", "reached", "t_reached"):
+                assert np.array_equal(out[key][r:r + 1], one[key], equal_nan=True), (i, k, key)
+    for i, one in enumerate(ones):
+        for key in ("R0", "has_R0", "reached", "t_reached", "max_rate", "max_tilt", "success", "failed"):
+            assert np.array_equal(getattr(batch, key)[i:i + 1], getattr(one, key), equal_nan=True), (i, key)
+    assert batch.success.any() and batch.failed.any() and batch.failed[3]
 
 
 def test_cli_controllers_are_the_study_registry():

@@ -17,11 +17,12 @@ Pure numpy (no simulator import).  Units: s, rad, rad/s; angles named ``_deg`` a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..so3 import quat_to_mat, relative_row, roll_pitch
+from ..so3 import quat_to_mat, quat_to_z_axis, relative_row, roll_pitch
 from ..trajectory import Trajectory
 
 __all__ = ["FlipAndHold", "FLIP_AND_HOLD", "FlipAndHoldTracker", "PerchingOutcome", "perching_outcome",
@@ -29,6 +30,10 @@ __all__ = ["FlipAndHold", "FLIP_AND_HOLD", "FlipAndHoldTracker", "PerchingOutcom
 
 _COVER_TOL = 1e-9
 """s: a run covers the hold if its last sample is at ≥ t_reached + hold − this (sample-time round-off)."""
+
+_BAND_MARGIN = 1e-6
+"""Margin added to the exact bound of :meth:`FlipAndHold.band_rel22_bound` (dimensionless): far above
+the round-off of R_rel's entries and of atan2/asin (≲ 1e-14), so no attitude in the band is above it."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +101,23 @@ class FlipAndHold:
     def in_band(self, roll, pitch):
         """Whether attitudes relative to t0 (roll, pitch, rad) are flipped: |roll| ≥ band, |pitch| ≤ band."""
         return (np.abs(roll) >= np.deg2rad(self.roll_band_deg)) & (np.abs(pitch) <= np.deg2rad(self.pitch_band_deg))
+
+    def band_rel22_bound(self) -> float:
+        """A bound b on R_rel[2, 2] (dimensionless) with R_rel[2, 2] ≤ b at every attitude in the roll band
+        (:meth:`in_band`): rows with all samples above it cannot be in the band (the tracker's pre-filter).
+
+        Derivation (exact math, R_rel's last row (r20, r21, r22) of norm 1): roll = atan2(r21, r22) gives
+        r22 = ρ·cos(roll) with ρ = √(r21² + r22²) ≥ 0, and pitch = −asin(r20) gives ρ = √(1 − r20²) =
+        cos(pitch).  In the band |roll| ≥ roll_band, so cos(roll) ≤ cos(roll_band) < 0 when roll_band
+        > 90°, and |pitch| ≤ pitch_band < 90°, so ρ ≥ cos(pitch_band); hence r22 ≤ cos(roll_band)·
+        cos(pitch_band).  :data:`_BAND_MARGIN` is added for the round-off (the row's norm is 1 to
+        ~1e-15, atan2 and asin are within a few ulps).  +inf (no pre-filter) unless roll_band > 90° and
+        pitch_band < 90°.
+        """
+        if not (self.roll_band_deg > 90.0 and self.pitch_band_deg < 90.0):
+            return math.inf
+        return math.cos(math.radians(self.roll_band_deg)) * math.cos(math.radians(self.pitch_band_deg)) \
+            + _BAND_MARGIN
 
     def in_reach_window(self, t, t0):
         """Whether sample times t (s) lie in [t0, t0 + reach_window]."""
@@ -249,9 +271,12 @@ class FlipAndHoldTracker:
         times (m, k) s, torso quaternions quat (m, k, 4) (w, x, y, z), body rates omega (m, k, 3)
         rad/s, diverged (m,) bool.  All runs at once: every quantity is computed row by row with
         elementwise operations (the same numbers as run by run), and the decisions follow the
-        rules of the class docstring in order (R0, reached, then the hold).
+        rules of the class docstring in order (R0, reached, then the hold).  One run (m = 1) takes
+        the same operations without gathering its rows.
         """
         ids = np.asarray(ids, dtype=int)
+        if len(ids) == 1:
+            return self._update_one(ids, times, quat, omega, bool(diverged[0]))
         live = ~(self.success[ids] | self.failed[ids])
         self.failed[ids[live & diverged]] = True
         after0 = times >= self.t0
@@ -261,6 +286,21 @@ class FlipAndHoldTracker:
         return {"success": self.success[ids].copy(), "failed": self.failed[ids].copy(),
                 "reached": self.reached[ids].copy(), "t_reached": self.t_reached[ids].copy()}
 
+    def _update_one(self, ids: np.ndarray, times: np.ndarray, quat: np.ndarray, omega: np.ndarray,
+                    diverged: bool) -> dict:
+        """:meth:`update` of one run ``ids`` (1,): its arrays used whole (the rows ``sel`` would gather)."""
+        i = int(ids[0])
+        if not (self.success[i] or self.failed[i]):
+            if diverged:
+                self.failed[i] = True
+            else:
+                after0 = times[0] >= self.t0
+                if after0[-1] or after0.any():
+                    self._update_single(i, times[0], after0, quat[0], omega[0])
+        j = slice(i, i + 1)
+        return {"success": self.success[j].copy(), "failed": self.failed[j].copy(),
+                "reached": self.reached[j].copy(), "t_reached": self.t_reached[j].copy()}
+
     def relative_row2(self, ids: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Row 2 of R0ᵀ·R for runs ``ids`` and their attitudes R (m, …, 3, 3)."""
         R0 = self.R0[ids].reshape((len(ids),) + (1,) * (R.ndim - 3) + (3, 3))
@@ -268,49 +308,109 @@ class FlipAndHoldTracker:
 
     def _update_rows(self, mem: np.ndarray, t: np.ndarray, after0: np.ndarray, quat: np.ndarray,
                      omega: np.ndarray) -> None:
-        """The rules on runs ``mem`` (live, finite, with samples at ≥ t0): t (m, k) s."""
-        R = quat_to_mat(quat)
+        """The rules on runs ``mem`` (live, finite, with samples at ≥ t0): t (m, k) s.
+
+        R_rel[2, 2] = Σ_j R0[j, 2]·R[j, 2] needs R's last column only (:func:`quat_to_z_axis`, the
+        numbers of ``quat_to_mat``); the whole attitude is computed where it is needed: R0's sample,
+        and the rows the reach rule evaluates (:meth:`_reach`).
+        """
         new = ~self.has_R0[mem]
         if new.any():
             rows = np.flatnonzero(new)
-            self.R0[mem[rows]] = R[rows, np.argmax(after0[rows], axis=1)]
+            self.R0[mem[rows]] = quat_to_mat(quat[rows, np.argmax(after0[rows], axis=1)])
             self.has_R0[mem[rows]] = True
-        rel20, rel21, rel22 = self.relative_row2(mem, R)
+        c0, c1, c2 = quat_to_z_axis(quat)
+        R0 = self.R0[mem]
+        rel22 = R0[:, None, 0, 2] * c0 + R0[:, None, 1, 2] * c1 + R0[:, None, 2, 2] * c2  # relative_row's sum
         todo = ~self.reached[mem]
         if todo.any():
-            self._reach(mem, np.flatnonzero(todo), t, after0, rel20, rel21, rel22)
-        rows = np.flatnonzero(self.reached[mem])
-        if rows.size:
-            self._hold(mem, rows, t, omega, tilt_from_inverted(rel22))
+            self._reach(mem, np.flatnonzero(todo), t, after0, quat, rel22)
+        reached = self.reached[mem]
+        if reached.all():
+            self._hold(mem, None, t, omega, tilt_from_inverted(rel22))
+        elif reached.any():
+            self._hold(mem, np.flatnonzero(reached), t, omega, tilt_from_inverted(rel22))
 
-    def _reach(self, mem, rows, t, after0, rel20, rel21, rel22) -> None:
-        """Rows not reached yet: the first sample in the window and the band, or failure once it has passed."""
+    def _update_single(self, i: int, t: np.ndarray, after0: np.ndarray, quat: np.ndarray,
+                       omega: np.ndarray) -> None:
+        """:meth:`_update_rows` of the one run i: t (k,) s, after0 (k,), quat (k, 4), omega (k, 3) rad/s.
+
+        The same array operations on its samples in the same order (so the same numbers), with the
+        decisions taken on scalars instead of gathered rows; tests/test_control.py holds it to the
+        rows of a batch.
+        """
         crit = self.criterion
-        roll, pitch = roll_pitch(rel20[rows], rel21[rows], rel22[rows])
+        if not self.has_R0[i]:
+            self.R0[i] = quat_to_mat(quat[np.argmax(after0)])
+            self.has_R0[i] = True
+        R0 = self.R0[i]
+        c0, c1, c2 = quat_to_z_axis(quat)
+        rel22 = R0[0, 2] * c0 + R0[1, 2] * c1 + R0[2, 2] * c2
+        if not self.reached[i]:
+            if (rel22 <= crit.band_rel22_bound()).any():            # the pre-filter of _reach
+                rel20, rel21, _ = relative_row(R0, quat_to_mat(quat), 2)
+                roll, pitch = roll_pitch(rel20, rel21, rel22)
+                ok = after0 & crit.in_reach_window(t, self.t0) & crit.in_band(roll, pitch)
+                if ok.any():
+                    self.reached[i] = True
+                    self.t_reached[i] = t[np.argmax(ok)]
+            if not self.reached[i] and crit.reach_expired(t[-1], self.t0):
+                self.failed[i] = True
+        if self.reached[i]:
+            t_r = self.t_reached[i]
+            after = crit.in_hold(t, t_r)
+            if after.any():
+                rate = np.linalg.norm(omega, axis=-1)
+                r_new = np.where(after, rate, -np.inf).max()
+                g_new = np.where(after, tilt_from_inverted(rel22), -np.inf).max()
+                if r_new > self.max_rate[i]:
+                    self.max_rate[i] = r_new
+                if g_new > self.max_tilt[i]:
+                    self.max_tilt[i] = g_new
+            if not crit.holds(self.max_rate[i], self.max_tilt[i]):
+                self.failed[i] = True
+            elif crit.hold_covered(t[-1], t_r):
+                self.success[i] = True
+
+    def _reach(self, mem, rows, t, after0, quat, rel22) -> None:
+        """Rows not reached yet: the first sample in the window and the band, or failure once it has passed.
+
+        Pre-filter: only rows with a sample at R_rel[2, 2] ≤ :meth:`FlipAndHold.band_rel22_bound` can
+        be in the band; the others are not reached in these samples (the same verdict, without their
+        roll and pitch).
+        """
+        crit = self.criterion
         tr = t[rows]
-        ok = after0[rows] & crit.in_reach_window(tr, self.t0) & crit.in_band(roll, pitch)
-        hit = ok.any(axis=1)
-        if hit.any():
-            h = rows[hit]
-            self.reached[mem[h]] = True
-            self.t_reached[mem[h]] = tr[hit, np.argmax(ok[hit], axis=1)]
+        cand = (rel22[rows] <= crit.band_rel22_bound()).any(axis=1)
+        hit = np.zeros(len(rows), dtype=bool)
+        if cand.any():
+            c = rows[cand]
+            rel20, rel21, _ = self.relative_row2(mem[c], quat_to_mat(quat[c]))
+            roll, pitch = roll_pitch(rel20, rel21, rel22[c])
+            ok = after0[c] & crit.in_reach_window(t[c], self.t0) & crit.in_band(roll, pitch)
+            hit_c = ok.any(axis=1)
+            if hit_c.any():
+                h = c[hit_c]
+                self.reached[mem[h]] = True
+                self.t_reached[mem[h]] = t[h, np.argmax(ok[hit_c], axis=1)]
+            hit[cand] = hit_c
         self.failed[mem[rows[~hit & crit.reach_expired(tr[:, -1], self.t0)]]] = True
 
     def _hold(self, mem, rows, t, omega, tilt) -> None:
-        """Reached rows: the running maxima over their hold window, then broken or covered."""
+        """Reached rows (None: all of ``mem``): the running maxima over their hold window, then broken or covered."""
         crit = self.criterion
-        m = mem[rows]
-        t_r = self.t_reached[m]
-        th = t[rows]
-        after = crit.in_hold(th, t_r[:, None])
+        if rows is not None:
+            mem, t, omega, tilt = mem[rows], t[rows], omega[rows], tilt[rows]
+        t_r = self.t_reached[mem]
+        after = crit.in_hold(t, t_r[:, None])
         if after.any():
-            rate = np.linalg.norm(omega[rows], axis=-1)
+            rate = np.linalg.norm(omega, axis=-1)
             # max over the samples in the window, then Python's max(old, new): new only if new > old
             r_new = np.where(after, rate, -np.inf).max(axis=1)
-            g_new = np.where(after, tilt[rows], -np.inf).max(axis=1)
-            r_old, g_old = self.max_rate[m], self.max_tilt[m]
-            self.max_rate[m] = np.where(r_new > r_old, r_new, r_old)
-            self.max_tilt[m] = np.where(g_new > g_old, g_new, g_old)
-        broke = ~crit.holds(self.max_rate[m], self.max_tilt[m])
-        self.failed[m[broke]] = True
-        self.success[m[~broke & crit.hold_covered(th[:, -1], t_r)]] = True
+            g_new = np.where(after, tilt, -np.inf).max(axis=1)
+            r_old, g_old = self.max_rate[mem], self.max_tilt[mem]
+            self.max_rate[mem] = np.where(r_new > r_old, r_new, r_old)
+            self.max_tilt[mem] = np.where(g_new > g_old, g_new, g_old)
+        broke = ~crit.holds(self.max_rate[mem], self.max_tilt[mem])
+        self.failed[mem[broke]] = True
+        self.success[mem[~broke & crit.hold_covered(t[:, -1], t_r)]] = True

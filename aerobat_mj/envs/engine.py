@@ -394,6 +394,8 @@ class PerchEngine:
         self.warnings: list[str] = [""] * self.n
         """Per member: MuJoCo's warning of its last step ("" if none)."""
         self._sub = np.arange(cfg.nsub)
+        self._sub1 = 1 + self._sub                   # a period's samples: physics steps k + 1 … k + nsub
+        self._suspect = np.zeros(self.n, dtype=bool)  # qpos/qvel may be non-finite (diverged in the last step)
         self._out = np.empty((self.n, cfg.nsub, self.nstate))
         self._nosens = np.empty((self.n, cfg.nsub, 0))
         self.bank: WarmStarts | None = None
@@ -482,6 +484,7 @@ class PerchEngine:
         self.qvel[ids] = self.x[ids][:, self._v]
         self.R[ids] = attitude_matrices(self.qpos[ids, 3:7])
         self.tracker.reset(ids)
+        self._suspect[ids] = False                   # (warm-up states are finite: warm_up checks them)
         self.phi_prev[ids] = 0.0
         self.offset[ids] = 0.0
         for i in ids:
@@ -497,11 +500,11 @@ class PerchEngine:
                                case.get("noise_rate", rnd.noise_rate))
 
     # -- step ------------------------------------------------------------------
-    def _rollout(self, ids: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        """One control period of members ``ids`` with the new offsets (m, 8) rad: their recorded
-        states (m, nsub, nstate) after each physics step, and MuJoCo's warnings of the call."""
+    def _rollout(self, ids: np.ndarray, offsets: np.ndarray, every: bool) -> tuple[np.ndarray, list[str]]:
+        """One control period of members ``ids`` (``every``: all members in order, :meth:`_every`) with
+        the new offsets (m, 8) rad: their recorded states (m, nsub, nstate) after each physics step, and
+        MuJoCo's warnings of the call."""
         m = len(ids)
-        every = self._every(ids)
         x = self.x if every else self.x[ids]        # (all members: the states themselves, overwritten after)
         x[:, self._prev] = self.offset if every else self.offset[ids]
         x[:, self._next] = offsets
@@ -525,20 +528,23 @@ class PerchEngine:
         """
         cfg = self.cfg
         ids = np.asarray(ids, dtype=int)
-        out, msgs = self._rollout(ids, offsets)
-        times = self.tgrid[self.k[ids][:, None] + 1 + self._sub[None, :]]
+        every = self._every(ids)
+        sel = slice(None) if every else ids          # (all members: the arrays whole, not gathered)
+        out, msgs = self._rollout(ids, offsets, every)
+        times = self.tgrid[self.k[sel][:, None] + self._sub1]
         qp, qv = out[:, :, self._q], out[:, :, self._v]
         stalled = (out[:, :, 0] != times).any(axis=1)
         diverged = stalled | _out_of_bounds(qp, qv)
-        if msgs or diverged.any():
+        if msgs or any(diverged.tolist()):
             self._attribute(ids, diverged, out[:, -1, 0], msgs)
-        self.offset[ids] = offsets
-        self.k[ids] += cfg.nsub
-        self.x[ids] = out[:, -1]
-        self.qpos[ids], self.qvel[ids] = qp[:, -1], qv[:, -1]
-        R = attitude_matrices(self.qpos[ids, 3:7])
-        self.R[ids] = R
-        was = self.tracker.reached[ids]
+        self.offset[sel] = offsets
+        self.k[sel] += cfg.nsub
+        self.x[sel] = out[:, -1]
+        self.qpos[sel], self.qvel[sel] = qp[:, -1], qv[:, -1]
+        self._suspect[sel] = diverged                # not diverged: its qvel and last qpos are finite
+        R = attitude_matrices(self.qpos[sel, 3:7])
+        self.R[sel] = R
+        was = self.tracker.reached[ids]              # (a copy: the tracker updates reached in place)
         res = self.tracker.update(ids, times, qp[:, :, 3:7], qv[:, :, 3:6], diverged)
         res["reward"] = self._reward(ids, R, res, diverged, was)
         res["diverged"] = diverged
@@ -564,21 +570,32 @@ class PerchEngine:
     def _reward(self, ids: np.ndarray, R: np.ndarray, out: dict, diverged: np.ndarray,
                 was_reached: np.ndarray) -> np.ndarray:
         """The step's reward (:func:`aerobat_mj.envs.reward.step_reward`) of members ``ids`` at their
-        attitudes R, the tracker's verdicts ``out`` and the band's state before the step."""
+        attitudes R, the tracker's verdicts ``out`` and the band's state before the step.  A member
+        that did not diverge has a finite qvel (:meth:`step`'s check), so :func:`finite` is applied
+        only when one did (it returns finite arrays as they are)."""
         cfg, tr = self.cfg, self.tracker
-        R0 = tr.R0[ids]
-        rel22 = np.where(tr.has_R0[ids], R0[:, 0, 2] * R[:, 0, 2] + R0[:, 1, 2] * R[:, 1, 2] + R0[:, 2, 2] * R[:, 2, 2],
-                         1.0)
+        sel = slice(None) if self._every(ids) else ids  # (all members: the arrays whole, not gathered)
+        R0, has = tr.R0[sel], tr.has_R0[sel]
+        rel22 = R0[:, 0, 2] * R[:, 0, 2] + R0[:, 1, 2] * R[:, 1, 2] + R0[:, 2, 2] * R[:, 2, 2]
+        if not all(has.tolist()):                    # (where every member has R0 the np.where selects rel22)
+            rel22 = np.where(has, rel22, 1.0)
         u = reward.inversion(rel22)
-        w = finite(self.qvel[ids, 3:6])
+        w = self.qvel[sel, 3:6]
+        if any(diverged.tolist()):
+            w = finite(w)
         rate = np.sqrt(w[:, 0] * w[:, 0] + w[:, 1] * w[:, 1] + w[:, 2] * w[:, 2])
         phi = reward.potential(u, rate, cfg.reward)
         keeping = out["reached"] & ~diverged & ~out["failed"]
-        tilt = functools.cache(lambda: tilt_from_inverted(rel22))
-        r = reward.step_reward(phi, self.phi_prev[ids], tr.has_R0[ids] & ~diverged, keeping & ~was_reached, keeping,
+        memo: list[np.ndarray] = []
+
+        def tilt() -> np.ndarray:                    # tilt from inverted, deg: computed once, if needed
+            if not memo:
+                memo.append(tilt_from_inverted(rel22))
+            return memo[0]
+        r = reward.step_reward(phi, self.phi_prev[sel], has & ~diverged, keeping & ~was_reached, keeping,
                                rate, tilt, out["success"], out["failed"], diverged,
                                cfg.control_period, cfg.reward, cfg.terminate_on_failure, tr.criterion)
-        self.phi_prev[ids] = phi
+        self.phi_prev[sel] = phi
         return r
 
     # -- observation -----------------------------------------------------------
@@ -592,11 +609,12 @@ class PerchEngine:
         tr = self.tracker
         if self._every(ids):                         # the same numbers, without gathering copies
             return observation(self.qpos, self.qvel, tr.R0, tr.has_R0, self.tgrid[self.k], self.shift, self.cfg,
-                               self.gait, self.ix, self.noise, self.noise_sigma, R=self.R)
+                               self.gait, self.ix, self.noise, self.noise_sigma, R=self.R,
+                               finite_state=not any(self._suspect.tolist()))
         rngs = [self.noise[i] for i in ids]
         return observation(self.qpos[ids], self.qvel[ids], tr.R0[ids], tr.has_R0[ids],
                            self.time(ids), self.shift[ids], self.cfg, self.gait, self.ix, rngs,
-                           self.noise_sigma[ids], R=self.R[ids])
+                           self.noise_sigma[ids], R=self.R[ids], finite_state=not any(self._suspect[ids].tolist()))
 
     def done_by_time(self, ids: np.ndarray) -> np.ndarray:
         """Members whose episode reached the time limit (``truncated``)."""

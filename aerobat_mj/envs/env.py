@@ -69,9 +69,13 @@ def check_action(action, bound, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
             from None
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape} (joint offsets / action_scale, paper order), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         bad = np.argwhere(~np.isfinite(a))[0].tolist()
         raise ValueError(f"action contains NaN or inf at index {bad}; pass finite actions in [-1, 1]")
+    if a.ndim == 1:                                 # one action: its few numbers checked as Python floats
+        v = a.tolist()
+        if not (min(v) < -bound or max(v) > bound):  # within the bounds np.clip returns the numbers as they are
+            return a.copy(), np.array([False])
     c = np.clip(a, -bound, bound)
     return c, (c != a).reshape(a.shape[0], -1).any(axis=1) if a.ndim == 2 else np.array([(c != a).any()])
 
@@ -197,8 +201,9 @@ class PerchEnv(gym.Env):
 
     def _info(self, out: dict) -> dict:
         tr = self.engine.tracker
-        info = {"success": bool(tr.success[0]), "reached": bool(tr.reached[0]), "time": self.time,
-                "time_since_t0": self.time - self.config.t0, **out}
+        t = self.time
+        info = {"success": bool(tr.success[0]), "reached": bool(tr.reached[0]), "time": t,
+                "time_since_t0": t - self.config.t0, **out}
         if tr.reached[0]:
             info["t_reached"] = float(tr.t_reached[0])
         return info

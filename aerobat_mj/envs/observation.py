@@ -34,6 +34,7 @@ and the observation space follow.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -86,7 +87,9 @@ class Entry:
 
 def _phase(s: Sensed) -> np.ndarray:
     phi = s.gait.omega * (s.t + s.shift)
-    return np.stack([np.sin(phi), np.cos(phi)], axis=1)
+    out = np.empty((len(phi), 2))
+    out[:, 0], out[:, 1] = np.sin(phi), np.cos(phi)
+    return out
 
 
 RATE_BOUND = float(QVEL_LIMIT)
@@ -164,7 +167,7 @@ def attitude_matrices(quat: np.ndarray) -> np.ndarray:
     out = np.empty((len(q), 9))
     for j in range(len(q)):
         qj = q[j]
-        if np.isfinite(qj).all() and mujoco.mju_normalize4(qj) > 0:
+        if all(map(math.isfinite, qj.tolist())) and mujoco.mju_normalize4(qj) > 0:
             mujoco.mju_quat2Mat(out[j], qj)
         else:
             out[j] = _EYE9
@@ -176,7 +179,8 @@ _EYE9 = np.eye(3).ravel()
 
 def _rotate_by(rel: np.ndarray, v: np.ndarray) -> None:
     """rel ← rel·exp([v]×) in place, rel (3, 3), v (3,) rad (MuJoCo's axis-angle quaternion and 3×3 product)."""
-    a = float(np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    v0, v1, v2 = v.tolist()                      # Python floats: the same IEEE products, sums and sqrt
+    a = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if a < SMALL_ANGLE:
         return
     q, Rn, out = np.empty(4), np.empty(9), np.empty((3, 3))
@@ -193,8 +197,8 @@ def _add_noise(rel: np.ndarray, w: np.ndarray, rngs: list, sigma: np.ndarray) ->
     6 numbers, attitude then rate, or 3 where only one σ is on).  σ_att (deg) is taken in rad as
     σ·π/180; the rotation exp([v]×) is MuJoCo's (axis-angle quaternion: :func:`_rotate_by`).
     """
-    for j, g in enumerate(rngs):
-        sa, sr = float(sigma[j, 0]) * _DEG, float(sigma[j, 1])
+    for j, (g, (s_att, sr)) in enumerate(zip(rngs, np.asarray(sigma, dtype=float).tolist(), strict=True)):
+        sa = s_att * _DEG
         if sa > 0.0 and sr > 0.0:
             z = g.standard_normal(6)
             _rotate_by(rel[j], sa * z[:3])
@@ -208,9 +212,24 @@ def _add_noise(rel: np.ndarray, w: np.ndarray, rngs: list, sigma: np.ndarray) ->
 _DEG = float(np.pi / 180.0)
 
 
+def _relative_or_identity(R0: np.ndarray, has_R0: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """R0ᵀ·R (n, 3, 3) where ``has_R0``, the identity elsewhere: a new array (the noise rotates it in place).
+
+    The rows' selection of ``np.where(has_R0, R0ᵀ·R, I)``, skipped when every row (or none) has R0:
+    the same numbers.
+    """
+    has = has_R0.tolist()
+    if all(has):
+        return (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1)
+    if not any(has):
+        return np.tile(np.eye(3), (len(has), 1, 1))
+    return np.where(has_R0[:, None, None], (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1), np.eye(3))
+
+
 def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.ndarray, t: np.ndarray,
                 shift: np.ndarray, cfg, gait: FlappingGait, ix: AerobatIndex,
-                rngs: list | None = None, sigma: np.ndarray | None = None, R: np.ndarray | None = None) -> np.ndarray:
+                rngs: list | None = None, sigma: np.ndarray | None = None, R: np.ndarray | None = None,
+                finite_state: bool = False) -> np.ndarray:
     """Observations (n, :data:`OBS_DIM`), float32, of states qpos (n, nq), qvel (n, nv) at times t (n,) s.
 
     R0 (n, 3, 3) is the torso attitude at the t0 sample where ``has_R0`` (identity attitude
@@ -219,13 +238,15 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
     (None: no noise), whose σ per row are ``sigma`` (n, 2): attitude deg, body rate rad/s (None:
     those of ``cfg.randomization`` for every row).  ``R`` (n, 3, 3), optional, is the torso
     attitude of qpos when the caller has it (:func:`attitude_matrices`).  R_rel = R0ᵀ·R is summed over
-    j = 0, 1, 2 in order (Σ_j R0[j, i]·R[j, k]).
+    j = 0, 1, 2 in order (Σ_j R0[j, i]·R[j, k]).  ``finite_state``: the caller knows qpos and qvel are
+    finite (the engine after a step that did not diverge), so :func:`finite`'s check is skipped (it
+    would return them as they are).
     All rows at once, with row-wise numpy operations (the same numbers as row by row).
     """
-    qp, qv = finite(qpos), finite(qvel)
+    qp, qv = (qpos, qvel) if finite_state else (finite(qpos), finite(qvel))
     if R is None:
         R = attitude_matrices(qp[:, 3:7])
-    rel = np.where(has_R0[:, None, None], (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1), np.eye(3))
+    rel = _relative_or_identity(R0, has_R0, R)
     w = qv[:, 3:6].copy()
     if sigma is None:
         rnd = cfg.randomization

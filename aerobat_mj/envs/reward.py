@@ -56,6 +56,11 @@ __all__ = ["inversion", "potential", "shaping", "stillness", "reach_bonus", "hol
            "success_bonus", "fail_penalty", "diverge_penalty", "step_reward"]
 
 
+def _any(a: np.ndarray) -> bool:
+    """Whether any member of the bool array ``a`` is set (one member: read as a Python bool, ~20× faster)."""
+    return bool(a.item()) if a.size == 1 else bool(a.any())
+
+
 def inversion(rel22: np.ndarray) -> np.ndarray:
     """u = (1 − R_rel[2, 2])/2 ∈ [0, 1]: 0 upright relative to t0, 1 inverted."""
     return (1.0 - rel22) / 2.0
@@ -137,16 +142,18 @@ def step_reward(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly
     tilt from inverted, deg, or a function returning it (evaluated only when a member is keeping).
     """
     reward = shaping(phi, phi_prev)
-    if active.any() and w.still:
+    if _any(active) and w.still:
         reward += stillness(active, tilt_deg() if callable(tilt_deg) else tilt_deg, rate, period, w)
-    if newly_reached.any():                 # (a term that is 0 for every member is skipped: the same sums)
+    if _any(newly_reached):                 # (a term that is 0 for every member is skipped: the same sums)
         reward += reach_bonus(newly_reached, w)
-    if keeping.any():
+    if _any(keeping):
         reward += hold_reward(keeping, rate, tilt_deg() if callable(tilt_deg) else tilt_deg, period, w, criterion)
-    if success.any():
+    if _any(success):
         reward += success_bonus(success, w)
-    if failed.any():
+    if _any(failed):
         reward -= fail_penalty(failed, diverged, terminate_on_failure, w)
-    if diverged.any():
+    if _any(diverged):
         reward -= diverge_penalty(diverged, w)
+    if not _any(reward != reward):          # no NaN: the np.where below would copy reward as it is
+        return reward
     return np.where(reward == reward, reward, -w.diverge)  # NaN → −w.diverge
