@@ -40,12 +40,14 @@ from aerobat_mj.envs.engine import (
     time_grid,
     warm_up,
 )
+from aerobat_mj.envs.env import check_action
 from aerobat_mj.envs.observation import ENTRIES
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.gait import JOINT_ORDER, FlappingGait, PhaseShiftedGait
 from aerobat_mj.model import BODY_NAMES, AerobatIndex, gait_instance, load_aero_model
 from aerobat_mj.native import available, layout
 from aerobat_mj.perturbation import Distribution
+from aerobat_mj.so3 import quat_to_mat
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
@@ -283,6 +285,52 @@ def test_clipped_action_equals_the_bound_and_scales_per_joint():
     c.reset(seed=2)
     d.reset(seed=2)
     assert np.array_equal(c.step(np.full(8, 0.25))[0], d.step(np.full(8, 0.5))[0])  # 0.125 rad both (exact)
+
+
+def test_check_action_fast_path_is_the_clip():
+    """One action within the bounds takes check_action's Python-float path: the numbers np.clip returns (a
+    new array), not flagged; at or beyond a bound (and for batches) the clip itself."""
+    rng = np.random.default_rng(0)
+    for a in [rng.uniform(-1, 1, 8), np.array([1.0, -1.0, -0.0, 0, 0, 0, 0, 0]), rng.uniform(-3, 3, 8),
+              np.array([1.0 + 1e-16, 0, 0, 0, 0, 0, 0, 2e-300]), np.array([0.5, 1.5, 0, 0, 0, 0, 0, 0]),
+              np.array([0.5, -1.0 - 2e-16, 0, 0, 0, 0, 0, 0])]:
+        got, flag = check_action(a, 1.0, (8,))
+        assert np.array_equal(got, np.clip(a, -1.0, 1.0)) and got is not a
+        assert np.signbit(got).tolist() == np.signbit(np.clip(a, -1.0, 1.0)).tolist()
+        assert flag.tolist() == [bool((np.abs(a) > 1.0).any())]
+    b = rng.uniform(-1.5, 1.5, (3, 8))
+    got, flag = check_action(b, 1.0, (3, 8))
+    assert np.array_equal(got, np.clip(b, -1, 1)) and flag.tolist() == (np.abs(b) > 1).any(axis=1).tolist()
+
+
+def test_observation_fast_paths_give_the_same_bits():
+    """observation's shortcuts: the relative attitude without np.where when every row (or none) has R0,
+    and ``finite_state`` skipping the finite check: bit for bit the general path, with every, no and some
+    rows having R0."""
+    from aerobat_mj.envs import observation as obs_mod
+
+    rng = np.random.default_rng(4)
+    n = 5
+    R0 = np.stack([_random_rotation(rng) for _ in range(n)])
+    R = np.stack([_random_rotation(rng) for _ in range(n)])
+    for has in (np.ones(n, bool), np.zeros(n, bool), np.array([True, False, True, True, False])):
+        want = np.where(has[:, None, None], (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1), np.eye(3))
+        got = obs_mod._relative_or_identity(R0, has, R)
+        assert np.array_equal(got, want) and got.flags.writeable and not np.shares_memory(got, R0)
+    env = PerchEnv(**SHORT)
+    env.reset(seed=3)
+    eng = env.engine
+    args = (eng.qpos, eng.qvel, R0[:1], np.array([True]), eng.time(np.array([0])), eng.shift, eng.cfg, eng.gait,
+            eng.ix)
+    a = obs_mod.observation(*args, [np.random.default_rng(1)], eng.noise_sigma, finite_state=True)
+    b = obs_mod.observation(*args, [np.random.default_rng(1)], eng.noise_sigma)
+    assert np.array_equal(a, b)
+    env.close()
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_to_mat(q / np.linalg.norm(q))
 
 
 def test_env_randomization_is_the_study_distribution():
@@ -656,6 +704,26 @@ def test_engine_feeds_each_reward_term_its_quantity():
     eng.phi_prev[0] = 0.3
     got = eng._reward(ids, R, out, np.array([True]), np.array([False]))[0]
     assert got == pytest.approx(phi - 0.3 - w.diverge, abs=300 * EPS)
+
+
+def test_step_reward_of_one_member_is_its_row_of_a_batch():
+    """step_reward's one-member shortcuts (the flags read as Python bools, the NaN check before np.where):
+    each member alone gets the bits of its row in a batch, through every term and a NaN (→ −w.diverge)."""
+    rng = np.random.default_rng(5)
+    w = RewardWeights()
+    n = 64
+    flags = [rng.random(n) < p for p in (0.7, 0.2, 0.4, 0.1, 0.2, 0.1)]
+    phi, phi_prev, rate, tilt = rng.normal(size=n), rng.normal(size=n), rng.uniform(0, 12, n), rng.uniform(0, 40, n)
+    phi[7] = np.nan
+
+    def args(sl: slice) -> tuple:
+        return (phi[sl], phi_prev[sl], flags[0][sl], flags[1][sl], flags[2][sl], rate[sl], tilt[sl],
+                flags[3][sl], flags[4][sl], flags[5][sl], 0.005, w, True)
+
+    batch = reward.step_reward(*args(slice(None)))
+    assert batch[7] == -w.diverge and len(set(batch.tolist())) > n // 2
+    for i in range(n):
+        assert reward.step_reward(*args(slice(i, i + 1))).tobytes() == batch[i:i + 1].tobytes(), i
 
 
 def test_shaping_rewards_sum_to_the_final_potential():

@@ -114,6 +114,16 @@ def test_quat_to_mat_is_every_former_form_bit_for_bit(rng):
         assert np.array_equal(so3.quat_to_mat(qi), old_controller_quat_to_mat1(qi))
 
 
+def test_quat_to_z_axis_is_quat_to_mat_column_2_bit_for_bit(rng):
+    """The tracker's R_rel[2, 2] reads R's last column from quat_to_z_axis: the numbers of quat_to_mat, for
+    the env's (m, nsub, 4) batches and for one run's (nsub, 4) samples."""
+    for shape in ((N // 20, 5), (1, 50), (50,), ()):
+        q = _quats(rng, shape)
+        R = so3.quat_to_mat(q)
+        for k, col in enumerate(so3.quat_to_z_axis(q)):
+            assert np.array_equal(col, R[..., k, 2]), (shape, k)
+
+
 def test_rotvec_to_mat_is_the_controller_and_env_forms_bit_for_bit(rng):
     # the callers' inputs: N(0, σ²) noise rotations, σ from 1e-6 rad to 1 rad
     v = rng.normal(size=(N, 3)) * 10.0 ** rng.uniform(-6, 0, (N, 1))
