@@ -716,14 +716,17 @@ def test_step_reward_of_one_member_is_its_row_of_a_batch():
     phi, phi_prev, rate, tilt = rng.normal(size=n), rng.normal(size=n), rng.uniform(0, 12, n), rng.uniform(0, 40, n)
     phi[7] = np.nan
 
-    def args(sl: slice) -> tuple:
-        return (phi[sl], phi_prev[sl], flags[0][sl], flags[1][sl], flags[2][sl], rate[sl], tilt[sl],
-                flags[3][sl], flags[4][sl], flags[5][sl], 0.005, w, True)
+    def args(sl: slice, terminate: bool, lazy: bool) -> tuple:
+        tl = (lambda: tilt[sl]) if lazy else tilt[sl]
+        return (phi[sl], phi_prev[sl], flags[0][sl], flags[1][sl], flags[2][sl], rate[sl], tl,
+                flags[3][sl], flags[4][sl], flags[5][sl], 0.005, w, terminate)
 
-    batch = reward.step_reward(*args(slice(None)))
-    assert batch[7] == -w.diverge and len(set(batch.tolist())) > n // 2
-    for i in range(n):
-        assert reward.step_reward(*args(slice(i, i + 1))).tobytes() == batch[i:i + 1].tobytes(), i
+    for terminate, lazy in ((True, False), (False, True)):
+        batch = reward.step_reward(*args(slice(None), terminate, lazy))
+        assert batch[7] == -w.diverge and len(set(batch.tolist())) > n // 2
+        for i in range(n):
+            one = reward.step_reward(*args(slice(i, i + 1), terminate, lazy))
+            assert one.dtype == batch.dtype and one.tobytes() == batch[i:i + 1].tobytes(), (i, terminate)
 
 
 def test_shaping_rewards_sum_to_the_final_potential():
