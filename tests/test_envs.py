@@ -711,8 +711,8 @@ def test_step_reward_of_one_member_is_its_row_of_a_batch():
     each member alone gets the bits of its row in a batch, through every term and a NaN (→ −w.diverge)."""
     rng = np.random.default_rng(5)
     w = RewardWeights()
-    n = 64
-    flags = [rng.random(n) < p for p in (0.7, 0.2, 0.4, 0.1, 0.2, 0.1)]
+    n = 2000
+    flags = [rng.random(n) < p for p in (0.8, 0.2, 0.6, 0.1, 0.2, 0.1)]
     phi, phi_prev, rate, tilt = rng.normal(size=n), rng.normal(size=n), rng.uniform(0, 12, n), rng.uniform(0, 40, n)
     phi[7] = np.nan
 
