@@ -729,6 +729,54 @@ def test_step_reward_of_one_member_is_its_row_of_a_batch():
             assert one.dtype == batch.dtype and one.tobytes() == batch[i:i + 1].tobytes(), (i, terminate)
 
 
+def test_engine_reward_of_one_member_is_its_row_of_a_batch():
+    """PerchEngine._reward's one-member path (Python floats) gives each member the bits of its row in a batch
+    (all members, and a gathered subset), on constructed situations: attitudes around inverted relative to
+    R0 or no R0 yet, rates across the stillness, hold and spin limits, every flag, diverged members with a
+    non-finite rate."""
+    cfg = PerchEnv(**SHORT).config
+    m = 300
+    rng = np.random.default_rng(8)
+    big, one = PerchEngine(m, cfg), PerchEngine(1, cfg)
+    R0 = np.stack([_random_rotation(rng) for _ in range(m)])
+    axis = rng.normal(size=(m, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    turn = rng.uniform(np.pi - 0.8, np.pi, (m, 1)) * axis
+    R = np.einsum("nij,njk->nik", R0, np.stack([quat_to_mat(np.r_[np.cos(a / 2), np.sin(a / 2) * v / a])
+                                                for a, v in zip(np.linalg.norm(turn, axis=1), turn, strict=True)]))
+    big.tracker.R0[:], big.tracker.has_R0[:] = R0, rng.random(m) < 0.8
+    big.qvel[:, 3:6] = rng.normal(size=(m, 3)) * rng.uniform(0.0, 8.0, (m, 1))
+    diverged = rng.random(m) < 0.1
+    big.qvel[np.flatnonzero(diverged)[::2], 4] = np.nan
+    big.phi_prev[:] = rng.normal(size=m)
+    out = {k: rng.random(m) < p for k, p in (("reached", 0.6), ("success", 0.1), ("failed", 0.2))}
+    was = rng.random(m) < 0.3
+    prev = big.phi_prev.copy()
+    for ids in (np.arange(m), rng.permutation(m)[: m // 2]):
+        big.phi_prev[:] = prev
+        batch = big._reward(ids, R[ids], {k: v[ids] for k, v in out.items()}, diverged[ids], was[ids])
+        assert len(set(batch.tolist())) > len(ids) // 2
+        for r, i in enumerate(ids):
+            one.tracker.R0[0], one.tracker.has_R0[0] = R0[i], big.tracker.has_R0[i]
+            one.qvel[0], one.phi_prev[0] = big.qvel[i], prev[i]
+            got = one._reward(np.array([0]), R[i:i + 1], {k: v[i:i + 1] for k, v in out.items()}, diverged[i:i + 1],
+                              was[i:i + 1])
+            assert got.dtype == batch.dtype and got.tobytes() == batch[r:r + 1].tobytes(), (i, r)
+            assert one.phi_prev[0].tobytes() == big.phi_prev[i].tobytes()
+
+
+def test_potential_square_is_numpy_power_bit_for_bit():
+    """reward.potential writes (rate/spin_rate)² as r·r: the bits of numpy's ``** 2`` of an array (its square),
+    and of Python floats through it."""
+    rng = np.random.default_rng(9)
+    w = RewardWeights()
+    u, rate = rng.uniform(0, 1, 100_000), rng.uniform(0, 30, 100_000) * rng.choice([1e-3, 1.0, 1e3], 100_000)
+    want = w.progress * u - w.spin * (u * u) * np.minimum((rate / w.spin_rate) ** 2, 1.0)
+    assert reward.potential(u, rate, w).tobytes() == want.tobytes()
+    assert np.array([reward.potential(a, b, w) for a, b in zip(u[:2000].tolist(), rate[:2000].tolist(),
+                                                                strict=True)]).tobytes() == want[:2000].tobytes()
+
+
 def test_shaping_rewards_sum_to_the_final_potential():
     """Without stillness, reach, hold, success or failure terms (zero policy: the flip is never reached; no
     termination on failure; w.still = 0), the return is Σ (Φ_k − Φ_{k−1}) = Φ at the end, Φ from the

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 import threading
 from collections import OrderedDict
 
@@ -574,6 +575,8 @@ class PerchEngine:
         that did not diverge has a finite qvel (:meth:`step`'s check), so :func:`finite` is applied
         only when one did (it returns finite arrays as they are)."""
         cfg, tr = self.cfg, self.tracker
+        if len(ids) == 1:
+            return self._reward_one(int(ids[0]), R[0], out, bool(diverged[0]), bool(was_reached[0]))
         sel = slice(None) if self._every(ids) else ids  # (all members: the arrays whole, not gathered)
         R0, has = tr.R0[sel], tr.has_R0[sel]
         rel22 = R0[:, 0, 2] * R[:, 0, 2] + R0[:, 1, 2] * R[:, 1, 2] + R0[:, 2, 2] * R[:, 2, 2]
@@ -597,6 +600,31 @@ class PerchEngine:
                                cfg.control_period, cfg.reward, cfg.terminate_on_failure, tr.criterion)
         self.phi_prev[sel] = phi
         return r
+
+    def _reward_one(self, i: int, R: np.ndarray, out: dict, diverged: bool, was_reached: bool) -> np.ndarray:
+        """:meth:`_reward` of the one member i at attitude R (3, 3): its quantities as Python floats with the
+        same operations in the same order (R_rel[2, 2] summed j = 0, 1, 2; the rate's sqrt; the potential
+        and :func:`~aerobat_mj.envs.reward.step_reward_one`), the tilt by numpy (tilt_from_inverted of
+        a one-number array), so the bits of a batch's row (tests/test_envs.py)."""
+        cfg, tr = self.cfg, self.tracker
+        has = bool(tr.has_R0[i])
+        if has:
+            a, b = tr.R0[i, :, 2].tolist(), R[:, 2].tolist()
+            rel22 = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        else:
+            rel22 = 1.0
+        u = reward.inversion(rel22)
+        w = self.qvel[i, 3:6]
+        w0, w1, w2 = (finite(w) if diverged else w).tolist()
+        rate = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        phi = float(reward.potential(u, rate, cfg.reward))
+        keeping = bool(out["reached"][0]) and not diverged and not bool(out["failed"][0])
+        r = reward.step_reward_one(phi, float(self.phi_prev[i]), has and not diverged, keeping and not was_reached,
+                                   keeping, rate, lambda: tilt_from_inverted(np.array([rel22])),
+                                   bool(out["success"][0]), bool(out["failed"][0]), diverged,
+                                   cfg.control_period, cfg.reward, cfg.terminate_on_failure, tr.criterion)
+        self.phi_prev[i] = phi
+        return np.array([r])
 
     # -- observation -----------------------------------------------------------
     def time(self, ids: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ from ..control import FLIP_AND_HOLD, FlipAndHold
 from .config import RewardWeights
 
 __all__ = ["inversion", "potential", "shaping", "stillness", "reach_bonus", "hold_reward", "progress", "hold_penalty",
-           "success_bonus", "fail_penalty", "diverge_penalty", "step_reward"]
+           "success_bonus", "fail_penalty", "diverge_penalty", "step_reward", "step_reward_one"]
 
 
 def _any(a: np.ndarray) -> bool:
@@ -67,8 +67,13 @@ def inversion(rel22: np.ndarray) -> np.ndarray:
 
 
 def potential(u: np.ndarray, rate: np.ndarray, w: RewardWeights) -> np.ndarray:
-    """Φ = w.progress·u − w.spin·u²·min((rate/w.spin_rate)², 1), rate |ω_B| rad/s."""
-    return w.progress * u - w.spin * (u * u) * np.minimum((rate / w.spin_rate) ** 2, 1.0)
+    """Φ = w.progress·u − w.spin·u²·min((rate/w.spin_rate)², 1), rate |ω_B| rad/s; arrays or Python floats.
+
+    The square is written x·x: numpy's ``x ** 2`` of an array is its square, x·x, which Python's ``**``
+    on a float is not (C's pow), so a float gets an array row's bits.
+    """
+    r = rate / w.spin_rate
+    return w.progress * u - w.spin * (u * u) * np.minimum(r * r, 1.0)
 
 
 def shaping(phi: np.ndarray, phi_prev: np.ndarray) -> np.ndarray:
@@ -140,11 +145,13 @@ def step_reward(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly
     stillness term's members); newly_reached: the band entered in this
     step with the hold kept; keeping: reached and the hold not broken (nor diverged); tilt_deg the
     tilt from inverted, deg, or a function returning it (evaluated only when a member is keeping).
-    One member (arrays of one number) takes :func:`_step_reward_one`, the same operations on Python floats.
+    One member (arrays of one number) takes :func:`step_reward_one`, the same operations on Python floats.
     """
     if phi.size == 1 and phi_prev.size == 1:
-        return _step_reward_one(phi, phi_prev, active, newly_reached, keeping, rate, tilt_deg, success, failed,
-                                diverged, period, w, terminate_on_failure, criterion)
+        r = step_reward_one(phi.item(), phi_prev.item(), bool(active.item()), bool(newly_reached.item()),
+                            bool(keeping.item()), rate.item(), tilt_deg, bool(success.item()), bool(failed.item()),
+                            bool(diverged.item()), period, w, terminate_on_failure, criterion)
+        return np.full(phi.shape, r)
     reward = shaping(phi, phi_prev)
     if _any(active) and w.still:
         reward += stillness(active, tilt_deg() if callable(tilt_deg) else tilt_deg, rate, period, w)
@@ -163,37 +170,36 @@ def step_reward(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly
     return np.where(reward == reward, reward, -w.diverge)  # NaN → −w.diverge
 
 
-def _step_reward_one(phi: np.ndarray, phi_prev: np.ndarray, active: np.ndarray, newly_reached: np.ndarray,
-                     keeping: np.ndarray, rate: np.ndarray, tilt_deg, success: np.ndarray, failed: np.ndarray,
-                     diverged: np.ndarray, period: float, w: RewardWeights, terminate_on_failure: bool,
-                     criterion: FlipAndHold) -> np.ndarray:
-    """:func:`step_reward` of one member (each array one number; the result has phi's shape), on Python floats.
+def step_reward_one(phi: float, phi_prev: float, active: bool, newly_reached: bool, keeping: bool, rate: float,
+                    tilt_deg, success: bool, failed: bool, diverged: bool, period: float, w: RewardWeights,
+                    terminate_on_failure: bool, criterion: FlipAndHold = FLIP_AND_HOLD) -> float:
+    """:func:`step_reward` of one member, on Python floats and bools (tilt_deg: deg, a number, a one-number
+    array, or a function returning either; rate rad/s, period s).
 
     The operations of the term functions above in their order, each an IEEE double operation as numpy's
     elementwise one: ``x ** 2`` of an array is numpy's square, x·x, written so (Python's ``**`` is C's
     pow); ``np.minimum(x, 1.0)`` is ``min(x, 1.0)`` (which keeps a NaN x, as np.minimum does);
     ``np.where`` a conditional, and every term that step_reward adds (0 included) is added.  So the same
-    bits as a batch's row (tests/test_envs.py checks it).  rate rad/s, tilt deg, period s.
+    bits as a batch's row (tests/test_envs.py checks it).
     """
     def tilt() -> float:
         return float(np.asarray(tilt_deg() if callable(tilt_deg) else tilt_deg).item())
 
-    r = phi.item() - phi_prev.item()                                    # shaping
-    rt = rate.item()
-    if active.item() and w.still:                                       # stillness
-        a, b = tilt() / w.still_tilt_deg, rt / w.spin_rate
+    r = phi - phi_prev                                                  # shaping
+    if active and w.still:                                              # stillness
+        a, b = tilt() / w.still_tilt_deg, rate / w.spin_rate
         g, s = 1.0 - a * a, 1.0 - b * b
         r = r + ((w.still * period) * g * s if (g > 0.0 and s > 0.0) else 0.0)
-    if newly_reached.item():                                            # reach_bonus
+    if newly_reached:                                                   # reach_bonus
         r = r + w.reach
-    if keeping.item():                                                  # hold_reward
-        x, y = rt / criterion.hold_rate, tilt() / criterion.hold_tilt_deg
+    if keeping:                                                         # hold_reward
+        x, y = rate / criterion.hold_rate, tilt() / criterion.hold_tilt_deg
         r = r + (period / criterion.hold * w.hold
                  - period * (w.rate * min(x * x, 1.0) + w.tilt * min(y * y, 1.0)))
-    if success.item():                                                  # success_bonus
+    if success:                                                         # success_bonus
         r = r + w.success
-    if failed.item():                                                   # fail_penalty
-        r = r - (w.fail if (not diverged.item() and terminate_on_failure) else 0.0)
-    if diverged.item():                                                 # diverge_penalty
+    if failed:                                                          # fail_penalty
+        r = r - (w.fail if (not diverged and terminate_on_failure) else 0.0)
+    if diverged:                                                        # diverge_penalty
         r = r - w.diverge
-    return np.full(phi.shape, r if r == r else float(-w.diverge))       # NaN → −w.diverge
+    return r if r == r else float(-w.diverge)                           # NaN → −w.diverge
