@@ -228,6 +228,29 @@ def perching_outcome(traj: Trajectory, roll_target, *, hold: float | None = None
     return criterion.judge(traj, roll_target)
 
 
+_FILTER_TOL = 1e-6
+"""Tolerance of :func:`_may_reach_bound` on R_rel[2, 2] (dimensionless): far above its round-off (≲ 1e-14)."""
+
+
+def _may_reach_bound(R0: np.ndarray, quat: np.ndarray, bound: float) -> bool:
+    """Whether any of the quaternions quat (k, 4) may have R_rel[2, 2] ≤ ``bound`` relative to R0 (3, 3):
+    False only if none can (a conservative test; True when bound is +inf).
+
+    With c = R0[:, 2] and q = (w, x, y, z), R(q/‖q‖)[:, 2]·c = qᵀ·M·q / qᵀ·q (the last column of
+    :func:`~aerobat_mj.so3.quat_to_mat` is (2(xz + wy), 2(yz − wx), w² − x² − y² + z²)/‖q‖², a quadratic
+    form), M symmetric 4×4 from c.  Evaluated with different round-off than the tracker's R_rel[2, 2]
+    (both within ~1e-14 of the exact value for unit-scale c and q), so a sample counts as a candidate
+    when qᵀMq ≤ (bound + :data:`_FILTER_TOL`)·qᵀq: a row with none has every R_rel[2, 2] > bound (a NaN
+    in either form is never ≤).
+    """
+    if bound == math.inf:
+        return True
+    c0, c1, c2 = R0[:, 2].tolist()
+    M = np.array([[c2, -c1, c0, 0.0], [-c1, -c2, 0.0, c0], [c0, 0.0, -c2, c1], [0.0, c0, c1, c2]])
+    num = ((quat @ M) * quat).sum(axis=-1)
+    return bool((num <= (bound + _FILTER_TOL) * (quat * quat).sum(axis=-1)).any())
+
+
 class FlipAndHoldTracker:
     """:class:`FlipAndHold` sample by sample, for n runs at once (the env's incremental criterion).
 
@@ -344,10 +367,13 @@ class FlipAndHoldTracker:
             self.R0[i] = quat_to_mat(quat[np.argmax(after0)])
             self.has_R0[i] = True
         R0 = self.R0[i]
-        c0, c1, c2 = quat_to_z_axis(quat)
-        rel22 = R0[0, 2] * c0 + R0[1, 2] * c1 + R0[2, 2] * c2
+        rel22 = None
         if not self.reached[i]:
-            if (rel22 <= crit.band_rel22_bound()).any():            # the pre-filter of _reach
+            bound = crit.band_rel22_bound()
+            if _may_reach_bound(R0, quat, bound):                   # a coarser pre-filter, before rel22's numbers
+                c0, c1, c2 = quat_to_z_axis(quat)
+                rel22 = R0[0, 2] * c0 + R0[1, 2] * c1 + R0[2, 2] * c2
+            if rel22 is not None and (rel22 <= bound).any():        # the pre-filter of _reach
                 rel20, rel21, _ = relative_row(R0, quat_to_mat(quat), 2)
                 roll, pitch = roll_pitch(rel20, rel21, rel22)
                 ok = after0 & crit.in_reach_window(t, self.t0) & crit.in_band(roll, pitch)
@@ -357,6 +383,9 @@ class FlipAndHoldTracker:
             if not self.reached[i] and crit.reach_expired(t[-1], self.t0):
                 self.failed[i] = True
         if self.reached[i]:
+            if rel22 is None:
+                c0, c1, c2 = quat_to_z_axis(quat)
+                rel22 = R0[0, 2] * c0 + R0[1, 2] * c1 + R0[2, 2] * c2
             t_r = self.t_reached[i]
             after = crit.in_hold(t, t_r)
             if after.any():
