@@ -432,6 +432,22 @@ def test_band_bound_is_above_every_attitude_in_the_band_and_tight(crit):
     assert criterion.FlipAndHold(roll_band_deg=90.0).band_rel22_bound() == np.inf  # no pre-filter then
 
 
+def test_one_run_coarse_filter_is_r_rel22_as_a_quadratic_form():
+    """The one-run tracker's coarse pre-filter (criterion._may_reach_bound) evaluates R_rel[2, 2] as
+    qᵀMq/qᵀq: on random attitudes and non-unit quaternions it lets a sample through for a bound at its
+    R_rel[2, 2] (as the tracker computes it) and holds it back 1e-5 below; NaN never passes; +inf always."""
+    rng = np.random.default_rng(11)
+    q = rng.normal(size=(3000, 4)) * rng.uniform(0.1, 3.0, (3000, 1))
+    for R0 in (TILTED, so3.quat_to_mat(rng.normal(size=4)), np.eye(3)):
+        c0, c1, c2 = so3.quat_to_z_axis(q)
+        rel22 = R0[0, 2] * c0 + R0[1, 2] * c1 + R0[2, 2] * c2
+        for qi, r in zip(q, rel22, strict=True):
+            assert criterion._may_reach_bound(R0, qi[None], r)
+            assert not criterion._may_reach_bound(R0, qi[None], r - 1e-5)
+    assert not criterion._may_reach_bound(TILTED, np.full((2, 4), np.nan), 0.5)
+    assert criterion._may_reach_bound(TILTED, np.full((2, 4), np.nan), np.inf)
+
+
 def _edge_roll(roll_deg: float, pitch_deg: float, wobble_deg: float):
     """An attitude (relative to t0) that settles at ``roll_deg`` and ``pitch_deg`` with a wobble of
     ±``wobble_deg`` in each (13 and 17 Hz): its samples cross the band's edges (and the bound's) back and forth."""
