@@ -258,7 +258,7 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
     for e in ENTRIES:
         obs[:, OBS_LAYOUT[e.name]] = e.value(s)
     lo, hi = _bounds(cfg)
-    return np.clip(obs, lo, hi, out=obs).astype(np.float32)
+    return obs.clip(lo, hi, out=obs).astype(np.float32)   # (np.clip calls this method)
 
 
 LEARNER_SCALES = {"body_rate": 2.0, "joints": np.pi, "joint_rates": 20.0, "time_since_t0": 0.5}
