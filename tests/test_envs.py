@@ -40,12 +40,14 @@ from aerobat_mj.envs.engine import (
     time_grid,
     warm_up,
 )
+from aerobat_mj.envs.env import check_action
 from aerobat_mj.envs.observation import ENTRIES
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.gait import JOINT_ORDER, FlappingGait, PhaseShiftedGait
 from aerobat_mj.model import BODY_NAMES, AerobatIndex, gait_instance, load_aero_model
 from aerobat_mj.native import available, layout
 from aerobat_mj.perturbation import Distribution
+from aerobat_mj.so3 import quat_to_mat
 
 pytestmark = pytest.mark.skipif(not available(), reason="the native aero plugin is not built")
 
@@ -283,6 +285,52 @@ def test_clipped_action_equals_the_bound_and_scales_per_joint():
     c.reset(seed=2)
     d.reset(seed=2)
     assert np.array_equal(c.step(np.full(8, 0.25))[0], d.step(np.full(8, 0.5))[0])  # 0.125 rad both (exact)
+
+
+def test_check_action_fast_path_is_the_clip():
+    """One action within the bounds takes check_action's Python-float path: the numbers np.clip returns (a
+    new array), not flagged; at or beyond a bound (and for batches) the clip itself."""
+    rng = np.random.default_rng(0)
+    for a in [rng.uniform(-1, 1, 8), np.array([1.0, -1.0, -0.0, 0, 0, 0, 0, 0]), rng.uniform(-3, 3, 8),
+              np.array([1.0 + 1e-16, 0, 0, 0, 0, 0, 0, 2e-300]), np.array([0.5, 1.5, 0, 0, 0, 0, 0, 0]),
+              np.array([0.5, -1.0 - 2e-16, 0, 0, 0, 0, 0, 0])]:
+        got, flag = check_action(a, 1.0, (8,))
+        assert np.array_equal(got, np.clip(a, -1.0, 1.0)) and got is not a
+        assert np.signbit(got).tolist() == np.signbit(np.clip(a, -1.0, 1.0)).tolist()
+        assert flag.tolist() == [bool((np.abs(a) > 1.0).any())]
+    b = rng.uniform(-1.5, 1.5, (3, 8))
+    got, flag = check_action(b, 1.0, (3, 8))
+    assert np.array_equal(got, np.clip(b, -1, 1)) and flag.tolist() == (np.abs(b) > 1).any(axis=1).tolist()
+
+
+def test_observation_fast_paths_give_the_same_bits():
+    """observation's shortcuts: the relative attitude without np.where when every row (or none) has R0,
+    and ``finite_state`` skipping the finite check: bit for bit the general path, with every, no and some
+    rows having R0."""
+    from aerobat_mj.envs import observation as obs_mod
+
+    rng = np.random.default_rng(4)
+    n = 5
+    R0 = np.stack([_random_rotation(rng) for _ in range(n)])
+    R = np.stack([_random_rotation(rng) for _ in range(n)])
+    for has in (np.ones(n, bool), np.zeros(n, bool), np.array([True, False, True, True, False])):
+        want = np.where(has[:, None, None], (R0[:, :, :, None] * R[:, :, None, :]).sum(axis=1), np.eye(3))
+        got = obs_mod._relative_or_identity(R0, has, R)
+        assert np.array_equal(got, want) and got.flags.writeable and not np.shares_memory(got, R0)
+    env = PerchEnv(**SHORT)
+    env.reset(seed=3)
+    eng = env.engine
+    args = (eng.qpos, eng.qvel, R0[:1], np.array([True]), eng.time(np.array([0])), eng.shift, eng.cfg, eng.gait,
+            eng.ix)
+    a = obs_mod.observation(*args, [np.random.default_rng(1)], eng.noise_sigma, finite_state=True)
+    b = obs_mod.observation(*args, [np.random.default_rng(1)], eng.noise_sigma)
+    assert np.array_equal(a, b)
+    env.close()
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_to_mat(q / np.linalg.norm(q))
 
 
 def test_env_randomization_is_the_study_distribution():
@@ -656,6 +704,77 @@ def test_engine_feeds_each_reward_term_its_quantity():
     eng.phi_prev[0] = 0.3
     got = eng._reward(ids, R, out, np.array([True]), np.array([False]))[0]
     assert got == pytest.approx(phi - 0.3 - w.diverge, abs=300 * EPS)
+
+
+def test_step_reward_of_one_member_is_its_row_of_a_batch():
+    """step_reward's one-member shortcuts (the flags read as Python bools, the NaN check before np.where):
+    each member alone gets the bits of its row in a batch, through every term and a NaN (→ −w.diverge)."""
+    rng = np.random.default_rng(5)
+    w = RewardWeights()
+    n = 2000
+    flags = [rng.random(n) < p for p in (0.8, 0.2, 0.6, 0.1, 0.2, 0.1)]
+    phi, phi_prev, rate, tilt = rng.normal(size=n), rng.normal(size=n), rng.uniform(0, 12, n), rng.uniform(0, 40, n)
+    phi[7] = np.nan
+
+    def args(sl: slice, terminate: bool, lazy: bool) -> tuple:
+        tl = (lambda: tilt[sl]) if lazy else tilt[sl]
+        return (phi[sl], phi_prev[sl], flags[0][sl], flags[1][sl], flags[2][sl], rate[sl], tl,
+                flags[3][sl], flags[4][sl], flags[5][sl], 0.005, w, terminate)
+
+    for terminate, lazy in ((True, False), (False, True)):
+        batch = reward.step_reward(*args(slice(None), terminate, lazy))
+        assert batch[7] == -w.diverge and len(set(batch.tolist())) > n // 2
+        for i in range(n):
+            one = reward.step_reward(*args(slice(i, i + 1), terminate, lazy))
+            assert one.dtype == batch.dtype and one.tobytes() == batch[i:i + 1].tobytes(), (i, terminate)
+
+
+def test_engine_reward_of_one_member_is_its_row_of_a_batch():
+    """PerchEngine._reward's one-member path (Python floats) gives each member the bits of its row in a batch
+    (all members, and a gathered subset), on constructed situations: attitudes around inverted relative to
+    R0 or no R0 yet, rates across the stillness, hold and spin limits, every flag, diverged members with a
+    non-finite rate."""
+    cfg = PerchEnv(**SHORT).config
+    m = 300
+    rng = np.random.default_rng(8)
+    big, one = PerchEngine(m, cfg), PerchEngine(1, cfg)
+    R0 = np.stack([_random_rotation(rng) for _ in range(m)])
+    axis = rng.normal(size=(m, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    turn = rng.uniform(np.pi - 0.8, np.pi, (m, 1)) * axis
+    R = np.einsum("nij,njk->nik", R0, np.stack([quat_to_mat(np.r_[np.cos(a / 2), np.sin(a / 2) * v / a])
+                                                for a, v in zip(np.linalg.norm(turn, axis=1), turn, strict=True)]))
+    big.tracker.R0[:], big.tracker.has_R0[:] = R0, rng.random(m) < 0.8
+    big.qvel[:, 3:6] = rng.normal(size=(m, 3)) * rng.uniform(0.0, 8.0, (m, 1))
+    diverged = rng.random(m) < 0.1
+    big.qvel[np.flatnonzero(diverged)[::2], 4] = np.nan
+    big.phi_prev[:] = rng.normal(size=m)
+    out = {k: rng.random(m) < p for k, p in (("reached", 0.6), ("success", 0.1), ("failed", 0.2))}
+    was = rng.random(m) < 0.3
+    prev = big.phi_prev.copy()
+    for ids in (np.arange(m), rng.permutation(m)[: m // 2]):
+        big.phi_prev[:] = prev
+        batch = big._reward(ids, R[ids], {k: v[ids] for k, v in out.items()}, diverged[ids], was[ids])
+        assert len(set(batch.tolist())) > len(ids) // 2
+        for r, i in enumerate(ids):
+            one.tracker.R0[0], one.tracker.has_R0[0] = R0[i], big.tracker.has_R0[i]
+            one.qvel[0], one.phi_prev[0] = big.qvel[i], prev[i]
+            got = one._reward(np.array([0]), R[i:i + 1], {k: v[i:i + 1] for k, v in out.items()}, diverged[i:i + 1],
+                              was[i:i + 1])
+            assert got.dtype == batch.dtype and got.tobytes() == batch[r:r + 1].tobytes(), (i, r)
+            assert one.phi_prev[0].tobytes() == big.phi_prev[i].tobytes()
+
+
+def test_potential_square_is_numpy_power_bit_for_bit():
+    """reward.potential writes (rate/spin_rate)² as r·r: the bits of numpy's ``** 2`` of an array (its square),
+    and of Python floats through it."""
+    rng = np.random.default_rng(9)
+    w = RewardWeights()
+    u, rate = rng.uniform(0, 1, 100_000), rng.uniform(0, 30, 100_000) * rng.choice([1e-3, 1.0, 1e3], 100_000)
+    want = w.progress * u - w.spin * (u * u) * np.minimum((rate / w.spin_rate) ** 2, 1.0)
+    assert reward.potential(u, rate, w).tobytes() == want.tobytes()
+    assert np.array([reward.potential(a, b, w) for a, b in zip(u[:2000].tolist(), rate[:2000].tolist(),
+                                                                strict=True)]).tobytes() == want[:2000].tobytes()
 
 
 def test_shaping_rewards_sum_to_the_final_potential():
