@@ -829,3 +829,45 @@ def test_env_members_fly_the_perturbed_model():
         assert np.array_equal(eng.x[i, g + layout.OFFSET["servo_kp"]:g + layout.OFFSET["servo_kp"] + 8], kp)
     assert len({id(m) for m in eng.models}) == 3
     venv.close()
+
+
+def _tolerance_script():
+    import importlib.util as iu
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "perch_exploration_tolerance.py"
+    spec = iu.spec_from_file_location("perch_exploration_tolerance", path)
+    mod = iu.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_quote():
+    """results/perch_exploration_tolerance.json (docs/LEARNING.md §4): (1) its claims — the controller alone
+    succeeds in most episodes, white action noise of 3·10⁻⁴ over the hold in none, smooth noise of 10⁻²
+    (the clock-sde exploration) keeps most — and (2) three of its conditions rerun on its first 3 cases
+    give the committed outcomes.  Error model: the episodes are deterministic given their seeds (the
+    env's tests) and every member draws its noise from its own seeded generator, so the outcomes
+    reproduce exactly; a CPU whose libm rounds differently may flip an episode that ends at the
+    criterion's threshold, and then this test names the condition."""
+    import json
+    from pathlib import Path
+
+    mod = _tolerance_script()
+    res = json.loads((Path(__file__).resolve().parents[1] / "results" / "perch_exploration_tolerance.json").read_text())
+    rows = {(r["noise"], r["controller"], r["sigma"], r["window"]): r for r in res["conditions"]}
+    alone, white, smooth = rows[("none", "feedback", 0.0, "all")], rows[("white", "feedback", 3e-4, "hold")], \
+        rows[("smooth", "feedback", 1e-2, "all")]
+    assert alone["success_rate"] >= 0.6 and white["success_rate"] == 0.0 and smooth["success_rate"] >= 0.5
+    assert all(len(r["success"]) == res["cases"] for r in res["conditions"])
+    venv = PerchVectorEnv(3)
+    try:
+        for key in (("none", "feedback", 0.0, "all"), ("white", "feedback", 3e-4, "hold"),
+                    ("smooth", "feedback", 1e-2, "all")):
+            k = mod.CONDITIONS.index(key)
+            rngs = [np.random.default_rng([res["noise_seed"], k, i]) for i in range(3)]
+            succ, reach = mod.fly(venv, key[1], key[0], key[2], key[3], res["seed"], rngs)
+            assert succ.tolist() == rows[key]["success"][:3], key
+            assert reach.tolist() == rows[key]["reached_each"][:3], key
+    finally:
+        venv.close()
