@@ -383,7 +383,8 @@ def train(args) -> None:
         venv = _residual_wrapper()(venv)
     venv = LearnerFeatures(venv)
     ppo = {**PPO_SETTINGS, **{k: v for k, v in (("n_steps", args.n_steps), ("batch_size", args.batch_size),
-                                                ("gamma", args.gamma)) if v is not None}}
+                                                ("gamma", args.gamma), ("n_epochs", args.n_epochs),
+                                                ("learning_rate", args.learning_rate)) if v is not None}}
     if args.init_policy is not None:  # its reward statistics continue with it
         venv = VecNormalize.load(str(_vecnormalize_path(Path(args.init_policy))), venv)
     else:
@@ -646,6 +647,8 @@ def main(argv=None) -> int:
     t.add_argument("--n-steps", type=int, default=None, help="PPO n_steps (per member and update)")
     t.add_argument("--batch-size", type=int, default=None)
     t.add_argument("--gamma", type=float, default=None)
+    t.add_argument("--n-epochs", type=int, default=None, help="PPO epochs over each rollout")
+    t.add_argument("--learning-rate", type=float, default=None)
     t.add_argument("--init-policy", default=None,
                    help="continue training this saved policy (its VecNormalize beside it) instead of a fresh one; "
                         "its PPO settings are its own, and its earlier training time counts towards any budget")

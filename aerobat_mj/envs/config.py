@@ -27,7 +27,7 @@ from ..params import PAPER_K2
 from ..perturbation import Distribution
 from ..sim import DEFAULT_PD_TIMESTEP
 
-__all__ = ["Randomization", "RewardWeights", "PerchConfig", "with_config", "DEFAULT_ACTION_SCALE"]
+__all__ = ["Randomization", "RewardWeights", "PerchConfig", "with_config", "DEFAULT_ACTION_SCALE", "count_setting"]
 
 DEFAULT_ACTION_SCALE = (0.5, 2.5, 1.0, 4.0) * 2
 """The joint offset of an action of ±1 per joint, rad, paper order [plunge, mediolateral, elbow,
@@ -143,6 +143,13 @@ class RewardWeights:
         for name in ("spin_rate", "still_tilt_deg"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"RewardWeights.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+def count_setting(name: str, v) -> int:
+    """A non-negative integer setting ``name`` (``warm_starts``, ``nthread``) as an int, or a one-line ValueError."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+    return int(v)
 
 
 def _positive(name: str, v) -> float:

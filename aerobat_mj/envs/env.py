@@ -49,7 +49,7 @@ from ..control import PerchingOutcome, perching_outcome
 from ..gait import RollTarget
 from ..model import AerobatIndex, load_model
 from ..trajectory import Trajectory
-from .config import PerchConfig
+from .config import PerchConfig, count_setting
 from .engine import PerchEngine
 from .observation import observation_space
 from .render_server import FrameServer
@@ -153,7 +153,7 @@ class PerchEnv(gym.Env):
         self.render_mode = render_mode
         self.render_size = (int(render_width), int(render_height))
         self.record = bool(record)
-        self.engine = PerchEngine(1, self.config, nthread=1, warm_starts=_count("warm_starts", warm_starts),
+        self.engine = PerchEngine(1, self.config, nthread=1, warm_starts=count_setting("warm_starts", warm_starts),
                                   warm_start_seed=int(warm_start_seed))
         self.action_space = action_space(self.config)
         self.observation_space = observation_space(self.config)
@@ -272,9 +272,3 @@ class PerchEnv(gym.Env):
         if self._frames is not None:
             self._frames.close()
             self._frames = None
-
-
-def _count(name: str, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
-    return int(v)

@@ -36,9 +36,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .config import PerchConfig
+from .config import PerchConfig, count_setting
 from .engine import PerchEngine
-from .env import _count, action_space, check_action
+from .env import action_space, check_action
 from .observation import observation_space
 
 __all__ = ["PerchVectorEnv", "default_nthread"]
@@ -93,9 +93,9 @@ class PerchVectorEnv(VectorEnv):
             raise ValueError(f"max_episode_steps = {max_episode_steps} is shorter than an episode "
                              f"({self.config.n_steps} steps); use horizon= to shorten episodes")
         self.num_envs = int(num_envs)
-        nth = default_nthread(self.num_envs) if nthread is None else _count("nthread", nthread) or 1
+        nth = default_nthread(self.num_envs) if nthread is None else count_setting("nthread", nthread) or 1
         self.engine = PerchEngine(self.num_envs, self.config, nthread=nth,
-                                  warm_starts=_count("warm_starts", warm_starts), warm_start_seed=int(warm_start_seed))
+                                  warm_starts=count_setting("warm_starts", warm_starts), warm_start_seed=int(warm_start_seed))
         self.single_action_space = action_space(self.config)
         self.single_observation_space = observation_space(self.config)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
