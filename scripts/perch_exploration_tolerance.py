@@ -1,7 +1,7 @@
 """How much exploration noise the perching manoeuvre tolerates: the hand-designed controller through the env
 with noise added to its actions (docs/LEARNING.md §4).
 
-    .venv/bin/python scripts/perch_exploration_tolerance.py [--cases 32] [--seed 1] [--out results/perch_exploration_tolerance.json]
+    .venv/bin/python scripts/perch_exploration_tolerance.py [--cases 32] [--seed 1] [--out results/env_exploration_tolerance.json]
 
 Every condition flies the same ``--cases`` randomised episodes (``PerchVectorEnv.reset(seed=--seed)``, fresh
 warm-ups: the control study's distribution, sensor noise included) with
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="the episodes' reset seed")
     ap.add_argument("--noise-seed", type=int, default=0)
     ap.add_argument("--nthread", type=int, default=None)
-    ap.add_argument("--out", default="results/perch_exploration_tolerance.json")
+    ap.add_argument("--out", default="results/env_exploration_tolerance.json")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.cases < 1:

@@ -843,7 +843,7 @@ def _tolerance_script():
 
 
 def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_quote():
-    """results/perch_exploration_tolerance.json (docs/LEARNING.md §4): (1) its claims — the controller alone
+    """results/env_exploration_tolerance.json (docs/LEARNING.md §4): (1) its claims — the controller alone
     succeeds in most episodes, white action noise of 3·10⁻⁴ over the hold in none, smooth noise of 10⁻²
     (the clock-sde exploration) keeps most — and (2) three of its conditions rerun on its first 3 cases
     give the committed outcomes.  Error model: the episodes are deterministic given their seeds (the
@@ -854,7 +854,7 @@ def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_q
     from pathlib import Path
 
     mod = _tolerance_script()
-    res = json.loads((Path(__file__).resolve().parents[1] / "results" / "perch_exploration_tolerance.json").read_text())
+    res = json.loads((Path(__file__).resolve().parents[1] / "results" / "env_exploration_tolerance.json").read_text())
     rows = {(r["noise"], r["controller"], r["sigma"], r["window"]): r for r in res["conditions"]}
     alone, white, smooth = rows[("none", "feedback", 0.0, "all")], rows[("white", "feedback", 3e-4, "hold")], \
         rows[("smooth", "feedback", 1e-2, "all")]
