@@ -10,9 +10,10 @@ warm-ups: the control study's distribution, sensor noise included) with
 
 * ``white``: independent N(0, σ²) on every action of every step, over a time window after t0
   (``all``: from t0 on; ``hold``: from t0 + 0.15 s on; ``flip``: t0 to t0 + 0.15 s);
-* ``smooth``: a random smooth function of time per episode, Σ_j E_j·exp(−½((τ − c_j)/0.1 s)²) over 16
-  centres c_j from −0.05 to 1.45 s, E_j ~ N(0, σ²) per joint (the ``--exploration clock-sde`` noise of
-  scripts/train_perch_ppo.py);
+* ``smooth``: a random smooth function of time per episode, Σ_j E_j·φ_j(τ) over the 16 bumps
+  φ_j(τ) = exp(−½((τ − c_j)/0.1 s)²), c_j from −0.05 to 1.45 s
+  (:func:`aerobat_mj.envs.observation.clock_features`), E_j ~ N(0, σ²) per joint (the
+  ``--exploration clock-sde`` noise of scripts/train_perch_ppo.py);
 * ``none``: the controller alone.
 
 Written (atomically): per condition the success rate, the reached fraction and every episode's outcome,
@@ -33,10 +34,6 @@ import numpy as np
 
 WINDOWS = {"all": (0.0, np.inf), "hold": (0.15, np.inf), "flip": (0.0, 0.15)}
 """Time windows of the white noise, s after t0: [start, end)."""
-CENTRES = np.linspace(-0.05, 1.45, 16)
-"""Centres of the smooth noise's bumps, s after t0 (as train_perch_ppo.CLOCK_CENTRES)."""
-WIDTH = 0.1
-"""Their σ, s."""
 
 CONDITIONS = (
     ("none", "feedback", 0.0, "all"),
@@ -59,14 +56,14 @@ def fly(venv, controller: str, kind: str, sigma: float, window: str, seed: int,
     """Success and reached (bool per member) of one condition, one episode per member; member i's noise
     from ``rngs[i]``."""
     from aerobat_mj.control import AttitudeParams
-    from aerobat_mj.envs.observation import OBS_LAYOUT
+    from aerobat_mj.envs.observation import CLOCK_CENTRES, OBS_LAYOUT, clock_features
     from aerobat_mj.envs.policies import AttitudeControllerPolicy
 
     n = venv.num_envs
     params = AttitudeParams() if controller == "feedback" else AttitudeParams(t_fb=100.0)
     pols = [AttitudeControllerPolicy(venv.config, params) for _ in range(n)]
     obs, _ = venv.reset(seed=seed)
-    coef = np.stack([g.normal(0.0, sigma, (len(CENTRES), 8)) for g in rngs])
+    coef = np.stack([g.normal(0.0, sigma, (len(CLOCK_CENTRES), 8)) for g in rngs])
     lo, hi = WINDOWS[window]
     done = np.zeros(n, bool)
     succ = np.zeros(n, bool)
@@ -78,8 +75,7 @@ def fly(venv, controller: str, kind: str, sigma: float, window: str, seed: int,
             on = (tau >= lo) & (tau < hi)
             act = act + np.stack([g.normal(0.0, sigma, 8) for g in rngs]) * on[:, None]
         elif kind == "smooth":
-            bumps = np.exp(-0.5 * ((tau[:, None] - CENTRES) / WIDTH) ** 2)
-            act = act + np.einsum("nk,nka->na", bumps, coef)
+            act = act + np.einsum("nk,nka->na", clock_features(tau), coef)
         obs, _, te, tr, info = venv.step(np.clip(act, -1.0, 1.0))
         end = (te | tr) & ~done
         succ |= end & info["success"]
@@ -104,8 +100,13 @@ def main(argv=None) -> int:
         print(f"perch_exploration_tolerance: --out {out}: the folder {out.parent} does not exist", file=sys.stderr)
         return 2
     from aerobat_mj.envs import PerchVectorEnv
+    from aerobat_mj.envs.observation import CLOCK_CENTRES, CLOCK_WIDTH
 
-    venv = PerchVectorEnv(args.cases, nthread=args.nthread)
+    try:
+        venv = PerchVectorEnv(args.cases, nthread=args.nthread)
+    except ValueError as e:  # e.g. a negative --nthread
+        print(f"perch_exploration_tolerance: {e}", file=sys.stderr)
+        return 2
     rows = []
     tic = time.perf_counter()
     for k, (kind, controller, sigma, window) in enumerate(CONDITIONS):
@@ -119,7 +120,7 @@ def main(argv=None) -> int:
     venv.close()
     res = {"cases": args.cases, "seed": args.seed, "noise_seed": args.noise_seed, "control_hz": 200.0,
            "windows_s_after_t0": {k: [lo, None if np.isinf(hi) else hi] for k, (lo, hi) in WINDOWS.items()},
-           "smooth_centres_s": CENTRES.tolist(), "smooth_width_s": WIDTH, "conditions": rows}
+           "smooth_centres_s": CLOCK_CENTRES.tolist(), "smooth_width_s": CLOCK_WIDTH, "conditions": rows}
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(res, indent=1) + "\n")
     tmp.replace(out)

@@ -63,7 +63,8 @@ def open_loop_features(obs: np.ndarray) -> np.ndarray:
     within the episode and of the episode's phase, i.e. an open-loop manoeuvre; whatever the masses and
     wind, it cannot react to them.  Why offered (docs/LEARNING.md): the hold breaks on a 0.005-rad arm
     step, and the attitude's sensor noise (1°, 0.1 rad/s) passed through a learnt feedback gain jitters
-    the arms; the hand-designed controller without its feedback still succeeds in 11 of 20 episodes."""
+    the arms.  The hand-designed controller without its feedback succeeds in about a third of the
+    episodes (results/env_exploration_tolerance.json), so this input alone cannot reach 50 %."""
     from aerobat_mj.envs.observation import OBS_LAYOUT
 
     x = np.asarray(obs, dtype=float)
@@ -205,35 +206,24 @@ def _learner_features_wrapper(features: str = "full"):
     return LearnerFeatures
 
 
-CLOCK_CENTRES = np.linspace(-0.05, 1.45, 16)
-"""Centres of the clock features of ``--exploration clock-sde``, s after t0."""
-CLOCK_WIDTH = 0.1
-"""Their width (the Gaussian's σ), s."""
-
-
-def clock_features(tau):
-    """Gaussian bumps exp(−½((τ − c)/w)²) of the time since t0 τ (s), (…,) → (…, 16): smooth in time and
-    free of sensor noise."""
-    return np.exp(-0.5 * ((np.asarray(tau)[..., None] - CLOCK_CENTRES) / CLOCK_WIDTH) ** 2)
-
-
 @functools.cache
 def clock_sde_policy():
     """The ``--exploration clock-sde`` policy class: SB3's ``ActorCriticPolicy`` with gSDE whose noise is a
     function of the clock alone, drawn once per episode.
 
     The mean is the MLP of the features, as usual.  The exploration is gSDE's, noise = φ(τ)ᵀ·E with φ the
-    :func:`clock_features` of τ (the features' first entry, (t − t0)/0.5 s) instead of the network's last
-    layer, and E (16 × 8, entries N(0, σ²), σ learnt) drawn per member at the start of each of its episodes
-    (:meth:`resample`), not per rollout: so an episode's exploration is a smooth random function of time,
-    never a jump.  Measured on the hand-designed controller (docs/LEARNING.md §4): such noise of 0.01
-    keeps 59 % of its successes (0.003: all), where white noise of 3·10⁻⁴ keeps none.
+    :func:`~aerobat_mj.envs.observation.clock_features` of τ (from the features' first entry,
+    (t − t0)/0.5 s) instead of the network's last layer, and E (16 × 8, entries N(0, σ²), σ learnt) drawn
+    per member at the start of each of its episodes (:meth:`resample`), not per rollout: so an episode's
+    exploration is a smooth random function of time, never a jump.  Measured on the hand-designed
+    controller (results/env_exploration_tolerance.json): such noise of 10⁻² leaves it 69 % success
+    (3·10⁻³: 81 %; none: 78 %), where white noise of 3·10⁻⁴ over the hold leaves none.
     """
     import torch as th
     from stable_baselines3.common.distributions import StateDependentNoiseDistribution
     from stable_baselines3.common.policies import ActorCriticPolicy
 
-    centres = th.as_tensor(CLOCK_CENTRES, dtype=th.float32)
+    from aerobat_mj.envs.observation import CLOCK_CENTRES, clock_features
 
     class ClockSDEPolicy(ActorCriticPolicy):
         def _build(self, lr_schedule) -> None:
@@ -248,8 +238,8 @@ def clock_sde_policy():
             self._rows = 0
 
         def _set_clock(self, obs) -> None:
-            tau = 0.5 * obs[:, 0].float()
-            self._clock = th.exp(-0.5 * ((tau[:, None] - centres) / CLOCK_WIDTH) ** 2)
+            tau = 0.5 * obs[:, 0].detach().cpu().numpy().astype(float)
+            self._clock = th.as_tensor(clock_features(tau), dtype=th.float32)
 
         def extract_features(self, obs, features_extractor=None):  # forward, evaluate_actions
             self._set_clock(obs)
@@ -346,12 +336,16 @@ def _residual_wrapper():
     return ResidualOnController
 
 
+def _training_settings(policy: Path) -> dict:
+    """The ``settings`` of a trained policy's ``<stem>_training.json`` ({} for a policy without one)."""
+    meta = policy.with_name(policy.stem + "_training.json")
+    return json.loads(meta.read_text()).get("settings", {}) if meta.exists() else {}
+
+
 def _custom_objects(policy: Path) -> dict | None:
     """PPO.load's replacement of the policy class for a policy trained with ``--exploration clock-sde``
     (the class is built at run time), read from its ``_training.json``; None for any other."""
-    meta = policy.with_name(policy.stem + "_training.json")
-    st = json.loads(meta.read_text()).get("settings", {}) if meta.exists() else {}
-    return {"policy_class": clock_sde_policy()} if st.get("exploration") == "clock-sde" else None
+    return {"policy_class": clock_sde_policy()} if _training_settings(policy).get("exploration") == "clock-sde" else None
 
 
 def _vecnormalize_path(policy: Path) -> Path:
@@ -512,8 +506,7 @@ def train(args) -> None:
 def policy_settings(policy: Path) -> dict:
     """The features and evaluation env of a trained policy, from its ``<stem>_training.json`` (the
     defaults, full features at 200 Hz, for a policy without one)."""
-    meta = policy.with_name(policy.stem + "_training.json")
-    st = json.loads(meta.read_text()).get("settings", {}) if meta.exists() else {}
+    st = _training_settings(policy)
     return {"features": st.get("features", "full"), "eval_env": st.get("eval_env", ENV_SETTINGS)}
 
 

@@ -10,6 +10,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+from _scripts import load_script
 from _states import roundoff
 from gymnasium.utils.env_checker import check_env
 
@@ -831,17 +832,6 @@ def test_env_members_fly_the_perturbed_model():
     venv.close()
 
 
-def _tolerance_script():
-    import importlib.util as iu
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "perch_exploration_tolerance.py"
-    spec = iu.spec_from_file_location("perch_exploration_tolerance", path)
-    mod = iu.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_quote():
     """results/env_exploration_tolerance.json (docs/LEARNING.md §4): (1) its claims — the controller alone
     succeeds in most episodes, white action noise of 3·10⁻⁴ over the hold in none, smooth noise of 10⁻²
@@ -853,7 +843,7 @@ def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_q
     import json
     from pathlib import Path
 
-    mod = _tolerance_script()
+    mod = load_script("perch_exploration_tolerance")
     res = json.loads((Path(__file__).resolve().parents[1] / "results" / "env_exploration_tolerance.json").read_text())
     rows = {(r["noise"], r["controller"], r["sigma"], r["window"]): r for r in res["conditions"]}
     alone, white, smooth = rows[("none", "feedback", 0.0, "all")], rows[("white", "feedback", 3e-4, "hold")], \

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import warnings
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from _scripts import load_script
 from _states import random_state
 
 from aerobat_mj import params
@@ -299,20 +299,12 @@ def test_servo_damping_must_be_joint_damping_for_euler(model, index):
     assert worst_kv > 1.0 + 1e-9, worst_kv
 
 
-def _load_script(name: str):
-    path = MODEL_DIR.parent / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_model_file_gains_follow_the_documented_rule(model, index):
     """kp = Ī·ω₀², joint damping = 2Ī·ω₀, ω₀ = 1/(r·2 ms) (scripts/update_model_gains.py).
 
     The file stores 5 significant digits: relative error ≤ 5e-5.
     """
-    rule = _load_script("update_model_gains")
+    rule = load_script("update_model_gains")
     kp, damping, f0, r = rule.file_gains(model)
     np.testing.assert_allclose(model.actuator_gainprm[index.actuator_id, 0], kp, rtol=5e-5)
     np.testing.assert_allclose(model.dof_damping[index.dof_adr], damping, rtol=5e-5)

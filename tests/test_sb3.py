@@ -17,6 +17,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from _scripts import load_script
 
 import aerobat_mj.envs  # noqa: F401
 from aerobat_mj.envs import PerchEnv
@@ -156,14 +157,7 @@ def test_render_then_build_a_ppo_model_in_one_process(tmp_path):
 
 
 def _train_script():
-    import importlib.util as iu
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "train_perch_ppo.py"
-    spec = iu.spec_from_file_location("train_perch_ppo", path)
-    mod = iu.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("train_perch_ppo")
 
 
 def test_open_loop_features_are_time_and_the_phase_at_t0():
@@ -272,6 +266,8 @@ def test_clock_sde_noise_is_a_smooth_function_of_time_drawn_per_episode():
     import torch as th
     from stable_baselines3 import PPO
 
+    from aerobat_mj.envs.observation import clock_features
+
     mod = _train_script()
     venv = mod._learner_features_wrapper("smooth")(make_sb3_vec_env(2, seed=0, **SHORT))
     model = PPO(mod.clock_sde_policy(), venv, use_sde=True, n_steps=8, batch_size=8, seed=0, device="cpu",
@@ -288,7 +284,9 @@ def test_clock_sde_noise_is_a_smooth_function_of_time_drawn_per_episode():
             act, _, _ = pol(o)
             mean = pol.get_distribution(o).get_actions(deterministic=True)
         tau = 0.5 * obs[:, 0].astype(float)
-        want = np.einsum("nk,nka->na", mod.clock_features(tau), E.numpy().astype(float))
+        phi = np.exp(-0.5 * ((tau[:, None] - np.linspace(-0.05, 1.45, 16)) / 0.1) ** 2)  # the bumps' closed form
+        assert np.array_equal(clock_features(tau), phi)
+        want = np.einsum("nk,nka->na", phi, E.numpy().astype(float))
         got = (act - mean).numpy()
         assert np.allclose(got, want, rtol=0, atol=1e-6 * (1 + np.abs(want).max()))
         obs, *_ = venv.step(np.clip(act.numpy(), -1, 1))
@@ -296,7 +294,7 @@ def test_clock_sde_noise_is_a_smooth_function_of_time_drawn_per_episode():
     E2 = pol.action_dist.exploration_matrices
     assert th.equal(E2[0], E[0]) and not th.equal(E2[1], E[1])
     d = pol.get_distribution(th.as_tensor(obs))
-    phi = mod.clock_features(0.5 * obs[:, 0].astype(float))
+    phi = clock_features(0.5 * obs[:, 0].astype(float))
     sd = np.sqrt(phi ** 2 @ (pol.action_dist.get_std(pol.log_std).detach().numpy().astype(float) ** 2)
                  + pol.action_dist.epsilon)   # gSDE adds epsilon to the variance
     assert np.allclose(d.distribution.stddev.detach().numpy(), sd, rtol=1e-5, atol=1e-7)

@@ -49,6 +49,7 @@ from ..so3 import SMALL_ANGLE
 
 __all__ = ["Entry", "Sensed", "ENTRIES", "OBS_LAYOUT", "OBS_DIM", "RATE_BOUND", "JOINT_BOUND", "observation",
            "observation_space", "observation_bounds", "attitude_matrices", "learner_features", "LEARNER_SCALES",
+           "clock_features", "CLOCK_CENTRES", "CLOCK_WIDTH",
            "finite", "safe_quat"]
 
 
@@ -259,6 +260,20 @@ def observation(qpos: np.ndarray, qvel: np.ndarray, R0: np.ndarray, has_R0: np.n
         obs[:, OBS_LAYOUT[e.name]] = e.value(s)
     lo, hi = _bounds(cfg)
     return obs.clip(lo, hi, out=obs).astype(np.float32)   # (np.clip calls this method)
+
+
+CLOCK_CENTRES = np.linspace(-0.05, 1.45, 16)
+"""Centres of :func:`clock_features`, s after t0 (spanning the default episode, t0 − 0.05 s to t0 + 1.45 s)."""
+CLOCK_WIDTH = 0.1
+"""Their width (each Gaussian's σ), s."""
+
+
+def clock_features(tau) -> np.ndarray:
+    """Gaussian bumps exp(−½((τ − c)/w)²) of the time since t0 τ (s), (…,) → (…, 16), float64, c the
+    :data:`CLOCK_CENTRES` and w :data:`CLOCK_WIDTH`: a basis of smooth functions of time, free of sensor
+    noise.  The smooth exploration noise of scripts/train_perch_ppo.py (``--exploration clock-sde``) and
+    scripts/perch_exploration_tolerance.py is a random combination of them (docs/LEARNING.md §4)."""
+    return np.exp(-0.5 * ((np.asarray(tau, dtype=float)[..., None] - CLOCK_CENTRES) / CLOCK_WIDTH) ** 2)
 
 
 LEARNER_SCALES = {"body_rate": 2.0, "joints": np.pi, "joint_rates": 20.0, "time_since_t0": 0.5}
