@@ -182,26 +182,37 @@ def _learner_features_wrapper(features: str = "full"):
         for the members whose episode ended), an unbounded Box of its size."""
 
         def __init__(self, venv):
+            from aerobat_mj.envs import OBS_DIM
+
             period = venv.get_attr("config")[0].control_period
             self.feat = featurizer(features, venv.num_envs, period)
-            shape = featurizer(features, 1, period).reset(np.zeros((1,) + venv.observation_space.shape))[0].shape
-            space = None if features == "full" else gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
+            self.n_obs = OBS_DIM                    # columns after it (the previous action) pass through
+            width = venv.observation_space.shape[0]
+            shape = (featurizer(features, 1, period).reset(np.zeros((1, OBS_DIM)))[0].shape[0] + width - OBS_DIM,)
+            space = None if features == "full" and width == OBS_DIM else gym.spaces.Box(-np.inf, np.inf, shape,
+                                                                                          np.float32)
             super().__init__(venv, observation_space=space)
 
+        def _join(self, x, obs):
+            return np.concatenate([x, obs[:, self.n_obs:]], axis=1).astype(np.float32) if obs.shape[1] > self.n_obs \
+                else x
+
         def reset(self):
-            return self.feat.reset(self.venv.reset())
+            obs = self.venv.reset()
+            return self._join(self.feat.reset(obs[:, :self.n_obs]), obs)
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
+            k = self.n_obs
             for i, info in enumerate(infos):
                 if "terminal_observation" in info:
                     term = np.asarray(info["terminal_observation"])[None]
-                    info["terminal_observation"] = self.feat(term, [i], keep=False)[0]
-            out = self.feat(obs)
+                    info["terminal_observation"] = self._join(self.feat(term[:, :k], [i], keep=False), term)[0]
+            out = self.feat(obs[:, :k])
             ended = np.flatnonzero(done)
             if ended.size:
-                out[ended] = self.feat.reset(obs[ended], ended)
-            return out, rew, done, infos
+                out[ended] = self.feat.reset(obs[ended, :k], ended)
+            return self._join(out, obs), rew, done, infos
 
     return LearnerFeatures
 
@@ -300,20 +311,32 @@ RESIDUAL_SCALE = 0.2
 """``--residual``: the policy's action times this is added to the attitude controller's (action units)."""
 
 
+def controller_bases(config, n: int) -> list:
+    """``--residual``: n fresh attitude controllers (:class:`~aerobat_mj.envs.policies.AttitudeControllerPolicy`),
+    one per member, each to be ``reset()`` when its member's episode starts."""
+    from aerobat_mj.envs.policies import AttitudeControllerPolicy
+
+    return [AttitudeControllerPolicy(config) for _ in range(n)]
+
+
+def residual_action(bases: list, obs: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """``--residual``: the env's actions (n, 8): the controllers' for the raw observations obs (n, OBS_DIM)
+    plus RESIDUAL_SCALE times the policy's residual (n, 8), clipped to [−1, 1] (action units).  The one
+    rule of training, the periodic evaluations and ``evaluate``."""
+    base = np.stack([p(o) for p, o in zip(bases, obs, strict=True)])
+    return np.clip(base + RESIDUAL_SCALE * np.asarray(residual, dtype=float).reshape(base.shape), -1.0, 1.0)
+
+
 def _residual_wrapper():
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
-    from aerobat_mj.envs.policies import AttitudeControllerPolicy
-
     class ResidualOnController(VecEnvWrapper):
-        """NOT from scratch: the env's action is the hand-designed attitude controller's
-        (:class:`~aerobat_mj.envs.policies.AttitudeControllerPolicy`, per member) plus RESIDUAL_SCALE times
-        the policy's, clipped to [−1, 1]."""
+        """NOT from scratch: the env's action is the hand-designed attitude controller's plus RESIDUAL_SCALE
+        times the policy's, clipped to [−1, 1] (:func:`residual_action`)."""
 
         def __init__(self, venv):
             super().__init__(venv)
-            cfg = venv.get_attr("config")[0]
-            self.pols = [AttitudeControllerPolicy(cfg) for _ in range(venv.num_envs)]
+            self.pols = controller_bases(venv.get_attr("config")[0], venv.num_envs)
             self.obs = None
 
         def reset(self):
@@ -323,8 +346,7 @@ def _residual_wrapper():
             return self.obs
 
         def step_async(self, actions):
-            base = np.stack([p(o) for p, o in zip(self.pols, self.obs, strict=True)])
-            self.venv.step_async(np.clip(base + RESIDUAL_SCALE * np.asarray(actions), -1.0, 1.0))
+            self.venv.step_async(residual_action(self.pols, self.obs, actions))
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
@@ -334,6 +356,143 @@ def _residual_wrapper():
             return obs, rew, done, infos
 
     return ResidualOnController
+
+
+ACTIONS = ("absolute", "incremental")
+"""``--actions``: the policy's output is the env's action, or an increment on the previous one (:func:`increment_action`)."""
+
+INCREMENT = 0.04
+"""``--actions incremental``: the largest change of an action entry in one control step (action units; 0.04 a
+5-ms step is 8 /s, the hand-designed controller's swing to its flip pose, 0.74 in 0.1 s, with margin)."""
+
+
+def increment_action(prev: np.ndarray, u: np.ndarray, increment: float) -> np.ndarray:
+    """``--actions incremental``: the env's action clip(prev + increment·clip(u, −1, 1), −1, 1) (action units),
+    prev the member's previous action (zero at an episode's start, the guide's last with ``--guide``).
+
+    Why (docs/LEARNING.md §4): an output of 0 keeps the arms where they are, so a learner handed an episode
+    mid-way (``--guide``) starts by holding the guide's pose instead of jumping from it, and exploration
+    noise on u moves the offsets by increment·u a step, never by a jump.  The previous action is part of
+    the policy's input (its state, as the filters of ``--features smooth``), not a controller.
+    """
+    return np.clip(prev + increment * np.clip(u, -1.0, 1.0), -1.0, 1.0)
+
+
+def _incremental_wrapper(increment: float):
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class IncrementalActions(VecEnvWrapper):
+        """The policy's actions as increments (:func:`increment_action`); the observation gains the member's
+        previous action (8 entries after the env's OBS_DIM, in the terminal observation the episode's last)."""
+
+        def __init__(self, venv):
+            width = venv.observation_space.shape[0] + 8
+            super().__init__(venv, observation_space=gym.spaces.Box(-np.inf, np.inf, (width,), np.float32))
+            self.prev = np.zeros((venv.num_envs, 8))
+
+        def _start(self) -> np.ndarray:  # the vector env's last action: 0, or the guide's at the handover
+            return np.array(self.venv.get_attr("last_action")[0], dtype=float)
+
+        def reset(self):
+            obs = self.venv.reset()
+            self.prev = self._start()
+            return np.concatenate([obs, self.prev], axis=1).astype(np.float32)
+
+        def step_async(self, actions):
+            self.prev = increment_action(self.prev, np.asarray(actions, dtype=float).reshape(self.prev.shape),
+                                         increment)
+            self.venv.step_async(self.prev)
+
+        def step_wait(self):
+            obs, rew, done, infos = self.venv.step_wait()
+            ended = np.flatnonzero(done)
+            for i in ended:
+                term = np.asarray(infos[i]["terminal_observation"], dtype=np.float32)
+                infos[i]["terminal_observation"] = np.concatenate([term, self.prev[i].astype(np.float32)])
+            if ended.size:
+                self.prev[ended] = self._start()[ended]
+            return np.concatenate([obs, self.prev], axis=1).astype(np.float32), rew, done, infos
+
+    return IncrementalActions
+
+
+class JumpStart:
+    """``--guide``: how many control steps the hand-designed controller flies at the start of each training
+    episode (:class:`aerobat_mj.envs.guide.GuidedStarts`' ``steps``), a curriculum that hands the learner
+    ever more of the episode (jump-start RL, Uchendu et al. 2023).
+
+    An episode's h is 0 (the whole episode is the learner's) with probability ``full``, otherwise uniform
+    in [frontier, min(frontier + window, h_max)].  The frontier starts at ``h_max`` and moves ``step``
+    steps earlier once at least ``batch`` episodes started in its window since the last move and
+    ``threshold`` of all of them succeeded (all: a gate on a sliding window of 48 passed by chance at a
+    true rate of 0.38, measured); it is never later than the schedule h_max·(1 − t/``minutes``), which
+    reaches 0 at ``minutes`` of training.  Units: control steps, minutes.
+    """
+
+    def __init__(self, h_max: int = 240, window: int = 20, step: int = 10, threshold: float = 0.4,
+                 batch: int = 64, full: float = 0.1, minutes: float = 45.0) -> None:
+        self.h_max, self.window, self.step, self.threshold = int(h_max), int(window), int(step), float(threshold)
+        self.batch, self.full, self.minutes = int(batch), float(full), float(minutes)
+        self.frontier = self.h_max
+        self._succ: list[float] = []
+
+    def __call__(self, rng: np.random.Generator) -> int:
+        if rng.random() < self.full:
+            return 0
+        return int(rng.integers(self.frontier, min(self.frontier + self.window, self.h_max) + 1))
+
+    def record(self, h: int, success: bool) -> None:
+        """A finished training episode: its guided steps and success."""
+        if h >= self.frontier and h > 0:
+            self._succ.append(float(success))
+
+    def update(self, elapsed_s: float) -> None:
+        """Move the frontier (at a rollout's end): by performance, and never behind the schedule."""
+        if len(self._succ) >= self.batch and np.mean(self._succ) >= self.threshold:
+            self.frontier, self._succ = max(0, self.frontier - self.step), []
+        due = int(math.floor(self.h_max * max(0.0, 1.0 - elapsed_s / (60.0 * self.minutes))))
+        if due < self.frontier:
+            self.frontier, self._succ = due, []
+
+    def frontier_success(self) -> float | None:
+        """The success rate of the episodes at the frontier since it last moved (None: none yet)."""
+        return float(np.mean(self._succ)) if self._succ else None
+
+
+class Actor:
+    """A trained policy flying n members of an env from their episodes' first step, as training flew it:
+    its ``--features`` map, its action interface (``--actions``) and, with ``--residual``, the controller
+    it is a residual on.  ``act(obs, start)``: the env's actions (n, 8) for observations (n, OBS_DIM),
+    ``start`` at the episodes' first observation (every member starts together)."""
+
+    def __init__(self, model, settings: dict, config, n: int, deterministic: bool = True, norm=None) -> None:
+        self.model, self.deterministic, self.norm = model, deterministic, norm
+        self.feat = featurizer(settings["features"], n, config.control_period)
+        self.increment = settings["increment"] if settings["actions"] == "incremental" else None
+        self.bases = controller_bases(config, n) if settings["residual"] else None
+        self.prev = np.zeros((n, 8))
+
+    def act(self, obs: np.ndarray, start: bool = False) -> np.ndarray:
+        obs = np.asarray(obs)
+        if start:
+            self.prev[:] = 0.0
+            for b in self.bases or ():
+                b.reset()
+        x = self.feat.reset(obs) if start else self.feat(obs)
+        if self.increment is not None:
+            x = np.concatenate([x, self.prev], axis=1).astype(np.float32)
+        if self.norm is not None and self.norm.norm_obs:
+            x = self.norm.normalize_obs(x)
+        u, _ = self.model.predict(x, deterministic=self.deterministic)
+        if self.bases is not None:
+            a = residual_action(self.bases, obs, u)
+        elif self.increment is not None:
+            a = increment_action(self.prev, np.asarray(u, dtype=float), self.increment)
+        else:
+            a = np.clip(np.asarray(u, dtype=float), -1.0, 1.0)
+        self.prev = np.asarray(a, dtype=float).reshape(self.prev.shape)
+        return self.prev.copy()
 
 
 def _training_settings(policy: Path) -> dict:
@@ -370,11 +529,20 @@ def train(args) -> None:
     LearnerFeatures = _learner_features_wrapper(args.features)
     env_settings = {**ENV_SETTINGS, "control_hz": args.control_hz}
     torch.manual_seed(args.seed)
+    jump = guide = None
+    if args.guide:
+        from aerobat_mj.envs.guide import GuidedStarts
+        from aerobat_mj.envs.policies import AttitudeControllerPolicy
+
+        jump = JumpStart(h_max=args.guide_max, minutes=args.guide_minutes)
+        guide = GuidedStarts(AttitudeControllerPolicy, jump, seed=args.seed)
     venv = make_sb3_vec_env(args.num_envs, seed=args.seed, nthread=args.nthread, warm_starts=args.warm_starts,
                             warm_start_seed=args.bank_seed, torch_threads=1, control_hz=args.control_hz,
-                            **TRAIN_ENV_SETTINGS)
+                            guide=guide, **TRAIN_ENV_SETTINGS)
     if args.residual:
         venv = _residual_wrapper()(venv)
+    if args.actions == "incremental":
+        venv = _incremental_wrapper(args.increment)(venv)
     venv = LearnerFeatures(venv)
     ppo = {**PPO_SETTINGS, **{k: v for k, v in (("n_steps", args.n_steps), ("batch_size", args.batch_size),
                                                 ("gamma", args.gamma), ("n_epochs", args.n_epochs),
@@ -401,20 +569,24 @@ def train(args) -> None:
                         warm_start_seed=args.bank_seed + 1, **env_settings)
 
     def det_success(seed: int) -> float:
-        """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion)."""
+        """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion);
+        with ``--residual``, of the controller plus the residual, as training and ``evaluate`` fly it."""
         obs, _ = ev.reset(seed=seed)
-        feat = featurizer(args.features, EVAL_EPISODES, ev.config.control_period)
-        x = feat.reset(obs)
+        actor = Actor(model, policy_meta(), ev.config, EVAL_EPISODES)
+        act = actor.act(obs, start=True)
         done = np.zeros(EVAL_EPISODES, bool)
         succ = np.zeros(EVAL_EPISODES, bool)
         while not done.all():
-            act, _ = model.predict(x, deterministic=True)
             obs, _, te, tr, info = ev.step(act)
             end = (te | tr) & ~done
             succ |= end & info["success"]
             done |= te | tr
-            x = feat(obs)  # members already done are ignored (their next episodes are not counted)
+            act = actor.act(obs)  # members already done are ignored (their next episodes are not counted)
         return float(succ.mean())
+
+    def policy_meta() -> dict:
+        return {"features": args.features, "actions": args.actions, "increment": args.increment,
+                "residual": bool(args.residual)}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     log = Path(args.log)
@@ -432,12 +604,17 @@ def train(args) -> None:
             self.lens: list[int] = []
             self.reach: list[float] = []
             self.div: list[float] = []
+            self.full: list[float] = []            # --guide: successes of the episodes flown from step 0
 
         def _on_step(self) -> bool:
             if resample is not None:
                 resample(np.flatnonzero(self.locals["dones"]))
             for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
                 if done:
+                    if jump is not None:
+                        jump.record(info["guided_steps"], info["is_success"])
+                        if info["guided_steps"] == 0:
+                            self.full.append(float(info["is_success"]))
                     self.succ.append(float(info["is_success"]))
                     self.rets.append(info["episode"]["r"])
                     self.lens.append(info["episode"]["l"])
@@ -456,6 +633,9 @@ def train(args) -> None:
             frac = (time.perf_counter() - wall0) / max(1e-9, 60.0 * args.curriculum_minutes)
             self.crit = curriculum(frac, args.curriculum) if args.curriculum_minutes > 0 else FLIP_AND_HOLD
             venv.env_method("set_criterion", self.crit)
+            if jump is not None:
+                at = jump.frontier_success()
+                jump.update(time.perf_counter() - wall0)
             if not self.succ:
                 return
             k = 200
@@ -466,6 +646,13 @@ def train(args) -> None:
                    "diverged": round(float(np.mean(self.div[-k:])), 4), "hold_rate": self.crit.hold_rate,
                    "hold_tilt_deg": self.crit.hold_tilt_deg, "reach_window": self.crit.reach_window,
                    "roll_band_deg": self.crit.roll_band_deg, "hold_s": self.crit.hold, "load1": round(os.getloadavg()[0], 2)}
+            log_std = getattr(self.model.policy, "log_std", None)
+            if log_std is not None:  # the exploration's σ (gSDE: the mean of its matrix), action units
+                row["sigma"] = round(float(torch.exp(log_std.detach()).mean()), 5)
+            if jump is not None:
+                row.update(guide_frontier=jump.frontier, frontier_success=None if at is None else round(at, 4),
+                           full_episodes=len(self.full),
+                           full_success=round(float(np.mean(self.full[-k:])), 4) if self.full else None)
             self.rows.append(row)
             print(json.dumps(row), flush=True)
             if len(self.rows) % args.eval_every == 0:
@@ -488,7 +675,9 @@ def train(args) -> None:
                     "curriculum_minutes": args.curriculum_minutes, "curriculum": args.curriculum,
                     "init_policy": args.init_policy, "residual": bool(args.residual), "warm_starts": args.warm_starts,
                     "bank_seed": args.bank_seed, "seed": args.seed, "features": args.features,
-                    "exploration": args.exploration,
+                    "exploration": args.exploration, "actions": args.actions, "increment": args.increment,
+                    "guide": None if jump is None else {"policy": "AttitudeControllerPolicy (training episodes' first "
+                                                        "steps only; never in the policy)", **vars(jump) | {"_succ": None}},
                     "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz}, "eval_env": env_settings}
         meta = {"settings": settings, "complete": complete, "wall_s": round(time.perf_counter() - wall0, 1),
                 "timesteps": model.num_timesteps, "best_deterministic_success": cb.best, "sde": sde,
@@ -507,7 +696,9 @@ def policy_settings(policy: Path) -> dict:
     """The features and evaluation env of a trained policy, from its ``<stem>_training.json`` (the
     defaults, full features at 200 Hz, for a policy without one)."""
     st = _training_settings(policy)
-    return {"features": st.get("features", "full"), "eval_env": st.get("eval_env", ENV_SETTINGS)}
+    return {"features": st.get("features", "full"), "eval_env": st.get("eval_env", ENV_SETTINGS),
+            "residual": bool(st.get("residual", False)), "actions": st.get("actions", "absolute"),
+            "increment": st.get("increment", INCREMENT)}
 
 
 def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: bool = True,
@@ -528,37 +719,27 @@ def evaluate_policy_file(policy: Path, seed: int, episodes: int, deterministic: 
         with norm_path.open("rb") as f:
             norm = pickle.load(f)
     env = PerchEnv(record=False, **settings["eval_env"])
-    base = None
-    if residual:
-        from aerobat_mj.envs.policies import AttitudeControllerPolicy
-
-        base = AttitudeControllerPolicy(env.config)
+    residual = residual or settings["residual"]
+    actor = Actor(model, {**settings, "residual": residual}, env.config, 1, deterministic=deterministic, norm=norm)
     rows = []
-    feat = featurizer(settings["features"], 1, env.config.control_period)
     for k in range(episodes):
         s = seed + k
         obs, _ = env.reset(seed=s)
-        if base is not None:
-            base.reset()
         ret, n = 0.0, 0
-        o = feat.reset(obs[None])[0]
+        start = True
         while True:
-            if norm is not None and norm.norm_obs:
-                o = norm.normalize_obs(o[None])[0]
-            act, _ = model.predict(o, deterministic=deterministic)
-            if base is not None:
-                act = np.clip(base(obs) + RESIDUAL_SCALE * act, -1.0, 1.0)
+            act = actor.act(obs[None], start=start)[0]
+            start = False
             obs, r, te, tr, info = env.step(act)
             ret, n = ret + r, n + 1
             if te or tr:
                 break
-            o = feat(obs[None])[0]
         rows.append({"seed": s, "success": bool(info["is_success"]), "return": round(float(ret), 6), "steps": n,
                      "t_reached": None if not info["reached"] else round(float(info["t_reached"]) - env.config.t0, 4),
                      "diverged": bool(info["diverged"])})
         print(json.dumps(rows[-1]), flush=True)
     env.close()
-    return {"policy": str(policy), "seed": seed, "episodes": rows,
+    return {"policy": str(policy), "seed": seed, "episodes": rows, "residual_on_attitude_controller": residual,
             "success_rate": sum(r["success"] for r in rows) / max(1, len(rows))}
 
 
@@ -578,7 +759,13 @@ def plot_curve(log: Path, out: Path, title: str) -> None:
     ax[0].plot(t, [float(r["success_rate"]) for r in rows], label="success (criterion of the moment)")
     ax[0].plot(t, [float(r["reached"]) for r in rows], label="roll band reached", alpha=0.7)
     ax[0].plot(t, [float(r["diverged"]) for r in rows], label="diverged", alpha=0.7)
-    if "hold_rate" in rows[0]:
+    if rows[0].get("guide_frontier"):               # --guide: the jump-start frontier, and the unguided episodes
+        ax[0].plot(t, [float(r["full_success"] or 0) for r in rows], label="success, episodes flown from step 0")
+        ax0b = ax[0].twinx()
+        ax0b.plot(t, [float(r["guide_frontier"]) for r in rows], "k:", label="guide frontier (steps the controller flies)")
+        ax0b.set_ylabel("guide frontier, control steps")
+        ax0b.legend(loc="center right", fontsize=8)
+    elif "hold_rate" in rows[0] and len({r["hold_rate"] for r in rows}) > 1:   # a curriculum: its hold rate
         ax0b = ax[0].twinx()
         ax0b.plot(t, [float(r["hold_rate"]) for r in rows], "k:", label="curriculum: hold rate limit")
         ax0b.set_ylabel("hold rate limit, rad/s")
@@ -601,9 +788,18 @@ def _train_input_problem(args) -> str | None:
     from aerobat_mj.envs import PerchConfig
 
     try:
-        PerchConfig.make(control_hz=args.control_hz)
+        cfg = PerchConfig.make(control_hz=args.control_hz)
     except ValueError as e:
         return f"--control-hz: {e}"
+    if args.actions == "incremental" and args.residual:
+        return "--actions incremental and --residual do not combine: a residual is added to the controller's action"
+    if not (math.isfinite(args.increment) and 0.0 < args.increment <= 1.0):
+        return f"--increment must be in (0, 1] (action units a step), got {args.increment}"
+    if args.guide:
+        if not 1 <= args.guide_max < cfg.n_steps:
+            return f"--guide-max must be 1 .. {cfg.n_steps - 1} control steps (the episode's), got {args.guide_max}"
+        if not (math.isfinite(args.guide_minutes) and args.guide_minutes > 0):
+            return f"--guide-minutes must be a positive number of minutes, got {args.guide_minutes}"
     if args.init_policy is not None:
         init = Path(args.init_policy)
         for f in (init, _vecnormalize_path(init)):
@@ -649,13 +845,24 @@ def main(argv=None) -> int:
     t.add_argument("--residual", action="store_true",
                    help="NOT from scratch: learn a residual on top of the attitude controller")
     t.add_argument("--log", default="out/perch_ppo_log.csv")
+    t.add_argument("--actions", choices=ACTIONS, default="absolute",
+                   help="the policy's output: the env's action, or an increment on the previous one (increment_action)")
+    t.add_argument("--increment", type=float, default=INCREMENT, help="--actions incremental: the largest step, action units")
+    t.add_argument("--guide", action="store_true",
+                   help="the hand-designed controller flies each training episode's first steps, ever fewer "
+                        "(JumpStart; never inside the policy, evaluation flies it alone)")
+    t.add_argument("--guide-max", type=int, default=240, help="--guide: the curriculum's first frontier, control steps")
+    t.add_argument("--guide-minutes", type=float, default=45.0,
+                   help="--guide: the frontier reaches step 0 by this wall time at the latest")
     e = sub.add_parser("evaluate", help="evaluate a trained policy on randomised episodes")
     e.add_argument("--policy", required=True)
     e.add_argument("--seed", type=int, required=True)
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--out", required=True)
     e.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
-    e.add_argument("--residual", action="store_true", help="the policy is a residual on the attitude controller")
+    e.add_argument("--residual", action="store_true",
+                   help="the policy is a residual on the attitude controller (read from its _training.json when "
+                        "it was trained with --residual)")
     pl = sub.add_parser("plot", help="plot a training log's learning curve")
     pl.add_argument("--log", required=True)
     pl.add_argument("--out", required=True)
@@ -692,7 +899,6 @@ def main(argv=None) -> int:
         return 2
     res = evaluate_policy_file(policy, args.seed, args.episodes, deterministic=not args.stochastic,
                                residual=args.residual)
-    res["residual_on_attitude_controller"] = bool(args.residual)
     _write_json(out, res)
     print(f"success rate {res['success_rate']:.2f} over {args.episodes} episodes -> {out}")
     return 0

@@ -42,6 +42,7 @@ from aerobat_mj.envs.engine import (
     warm_up,
 )
 from aerobat_mj.envs.env import check_action
+from aerobat_mj.envs.guide import GuidedStarts
 from aerobat_mj.envs.observation import ENTRIES
 from aerobat_mj.envs.policies import AttitudeControllerPolicy, EnvLawController, LinearPolicy, zero_policy
 from aerobat_mj.gait import JOINT_ORDER, FlappingGait, PhaseShiftedGait
@@ -861,3 +862,97 @@ def test_the_committed_exploration_tolerance_reproduces_and_says_what_the_docs_q
             assert reach.tolist() == rows[key]["reached_each"][:3], key
     finally:
         venv.close()
+
+
+# ----------------------------------------------------------------------------
+# Guided starts (aerobat_mj/envs/guide.py): another policy flies each episode's first steps
+# ----------------------------------------------------------------------------
+
+def _plain_guided_flight(seed_or_case, h: int):
+    """A single env flown h steps by the attitude controller: the reference of a guided start."""
+    env = PerchEnv()
+    if isinstance(seed_or_case, dict):
+        obs, _ = env.reset(options={"case": seed_or_case})
+    else:
+        obs, _ = env.reset(seed=seed_or_case)
+    pol = AttitudeControllerPolicy(env.config)
+    a = np.zeros(8)
+    for _ in range(h):
+        a = pol(obs)
+        obs, *_ = env.step(a)
+    return env, obs, np.clip(np.asarray(a, dtype=float), -1.0, 1.0)
+
+
+def test_a_guided_start_is_the_guides_own_flight_bit_for_bit():
+    # Without a bank each guided start flies the guide live, through the engine's own step and the
+    # member's own sensor-noise stream: the learner's first observation, the physics state, the
+    # criterion's tracker and the reward's potential are those of a plain env flown h steps by the
+    # same policy from the same seed, to the bit (the same operations on the same numbers).
+    hs = [0, 7, 60]
+    draws = iter(hs)
+    guide = GuidedStarts(AttitudeControllerPolicy, lambda rng: next(draws))
+    venv = PerchVectorEnv(3, nthread=1, guide=guide)
+    obs, info = venv.reset(seed=40)
+    assert info["guided_steps"].tolist() == hs
+    for i, h in enumerate(hs):
+        env, o, a = _plain_guided_flight(40 + i, h)
+        eng = env.unwrapped.engine
+        assert np.array_equal(obs[i], o)
+        assert np.array_equal(venv.engine.x[i], eng.x[0])
+        assert venv.engine.phi_prev[i] == eng.phi_prev[0]
+        assert venv.engine.tracker.reached[i] == eng.tracker.reached[0]
+        assert np.array_equal(venv.last_action[i], a if h else np.zeros(8))
+    assert venv.engine.tracker.reached[2], "60 steps (to t0 + 0.25 s) are past the controller's roll (≈ t0 + 0.23 s)"
+    # the learner's first step continues the same episode
+    step = np.full((3, 8), 0.1)
+    obs2, r2, *_ = venv.step(step)
+    env, o, _ = _plain_guided_flight(42, 60)
+    o2, rr, *_ = env.step(step[2])
+    assert np.array_equal(obs2[2], o2) and r2[2] == rr
+
+
+def test_a_recorded_guide_on_a_bank_is_the_guides_flight_of_the_entry():
+    # With a bank, the guide is flown once per entry j (its noise seeded guide.seed + j) and a guided
+    # start copies the recorded state after h steps: it must be the state a plain env reaches when the
+    # controller flies entry j's case with that noise seed for h steps (bit for bit), and the learner's
+    # own noise stream then starts from the episode's draw.
+    hs = [0, 5, 60, 200]
+    draws = iter(hs)
+    guide = GuidedStarts(AttitudeControllerPolicy, lambda rng: next(draws), seed=3)
+    venv = PerchVectorEnv(4, nthread=1, warm_starts=6, guide=guide)
+    venv.reset(seed=7)
+    rec = guide.record_for(venv)
+    assert rec.end.shape == (6,) and ((rec.end > 100) & (rec.end <= venv.config.n_steps)).all()
+    for i, h in enumerate(hs):
+        j = int(venv.engine.case[i]["warm_start"])
+        h = min(h, int(rec.end[j]) - 1)             # (an entry's episode that ended earlier: before its end)
+        assert venv.guided_steps[i] == h
+        case = {k: v for k, v in venv.engine.bank.cases[j].items() if k != "warm_start"} | {"noise_seed": 3 + j}
+        env, _, a = _plain_guided_flight(case, h)
+        eng = env.unwrapped.engine
+        assert np.array_equal(venv.engine.x[i], eng.x[0])
+        assert np.array_equal(venv.engine.tracker.max_rate[i], eng.tracker.max_rate[0])
+        assert venv.engine.phi_prev[i] == eng.phi_prev[0]
+        assert np.array_equal(venv.last_action[i], rec.last_action[h, j])
+        assert np.array_equal(venv.last_action[i], a if h else np.zeros(8))
+
+
+def test_an_episode_that_ends_while_guided_restarts_and_bad_guides_are_refused():
+    # h = the whole episode: the controller's episodes end (success at ≈ t0 + 1.25 s, or a failure)
+    # before the handover, so each is restarted with a new case, at most MAX_RESTARTS times, and then
+    # handed over from step 0: the learner never receives a finished episode.
+    guide = GuidedStarts(AttitudeControllerPolicy, lambda rng: 10_000)
+    venv = PerchVectorEnv(2, nthread=1, guide=guide, randomize=False)
+    venv.reset(seed=0)
+    tr = venv.engine.tracker
+    assert not (tr.success | tr.failed).any()
+    assert (venv.guided_steps == 0).all() or (venv.guided_steps == venv.config.n_steps - 1).all()
+    assert not venv.engine.done_by_time(np.arange(2)).any()
+    with pytest.raises(ValueError, match="int >= 0"):
+        GuidedStarts(AttitudeControllerPolicy, lambda rng: -1).draw(300)
+    with pytest.raises(ValueError, match="int >= 0"):
+        GuidedStarts(AttitudeControllerPolicy, lambda rng: 1.5).draw(300)
+    with pytest.raises(ValueError, match="GuidedStarts"):
+        PerchVectorEnv(1, guide=object())
+    with pytest.raises(ValueError, match="callables"):
+        GuidedStarts(None, lambda rng: 0)

@@ -207,6 +207,28 @@ def test_the_committed_policy_reproduces_its_evaluation():
         assert abs(got["return"] - want["return"]) <= 5e-7 + 1e-12
 
 
+@needs_sb3
+def test_the_committed_residual_policy_reproduces_its_evaluation_on_the_controller():
+    """results/perch_ppo_residual.zip (NOT from scratch: a residual on the attitude controller) evaluated again
+    on the first two held-out episodes of its committed evaluation, with ``evaluate``'s defaults: the policy's
+    ``_training.json`` says it is a residual, so the controller is added without being asked (a bare policy
+    would not fly the manoeuvre).  Error model: as the from-scratch policy's reproduction above (deterministic
+    env, deterministic float32 forward pass; the file's 6 decimals)."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    mod = _train_script()
+    committed = json.loads((root / "results" / "perch_ppo_residual_eval.json").read_text())
+    assert committed["residual_on_attitude_controller"] is True
+    res = mod.evaluate_policy_file(root / "results" / "perch_ppo_residual.zip", committed["seed"], 2)
+    assert res["residual_on_attitude_controller"] is True
+    for got, want in zip(res["episodes"], committed["episodes"][:2], strict=True):
+        assert (got["seed"], got["success"], got["steps"], got["t_reached"], got["diverged"]) == \
+            (want["seed"], want["success"], want["steps"], want["t_reached"], want["diverged"])
+        assert abs(got["return"] - want["return"]) <= 5e-7 + 1e-12
+
+
 def test_smooth_features_filter_the_sensors_and_restart_per_episode():
     """scripts/train_perch_ppo.py's ``--features smooth``: exact entries passed through, the noisy sensors
     through y ← y + α(x − y), α = T/(τ_f + T), started at the episode's first observation.
@@ -299,3 +321,90 @@ def test_clock_sde_noise_is_a_smooth_function_of_time_drawn_per_episode():
                  + pol.action_dist.epsilon)   # gSDE adds epsilon to the variance
     assert np.allclose(d.distribution.stddev.detach().numpy(), sd, rtol=1e-5, atol=1e-7)
     venv.close()
+
+
+def test_incremental_actions_step_from_the_previous_action_and_stay_bounded():
+    """scripts/train_perch_ppo.py's ``--actions incremental``: a = clip(prev + c·clip(u, −1, 1), −1, 1), so an
+    output of 0 keeps the previous action exactly (a learner handed an episode by a guide holds its pose), one
+    step moves an entry by at most c, and the action never leaves [−1, 1].  Oracle: the rule on chosen numbers
+    (exact in binary: c = 0.25)."""
+    mod = _train_script()
+    prev = np.array([[0.5, -0.5, 0.9, -1.0, 0.0, 0.3, 1.0, -0.9]])
+    assert np.array_equal(mod.increment_action(prev, np.zeros((1, 8)), 0.25), prev)
+    u = np.array([[1.0, -1.0, 1.0, -1.0, 3.0, -7.0, 0.5, -0.5]])
+    want = np.array([[0.75, -0.75, 1.0, -1.0, 0.25, 0.05, 1.0, -1.0]])
+    assert np.allclose(mod.increment_action(prev, u, 0.25), want, rtol=0, atol=1e-15)
+    rng = np.random.default_rng(0)
+    a = np.zeros((4, 8))
+    for _ in range(200):
+        b = mod.increment_action(a, rng.normal(0, 3, (4, 8)), mod.INCREMENT)
+        assert (np.abs(b - a) <= mod.INCREMENT + 1e-15).all() and (np.abs(b) <= 1).all()
+        a = b
+
+
+def test_jump_start_curriculum_draws_its_window_and_moves_by_performance_and_schedule():
+    """The ``--guide`` curriculum (JumpStart): h is 0 with probability ``full`` and otherwise uniform over the
+    frontier's window; the frontier moves one step earlier only when the episodes at it since its last move
+    (at least ``batch``) succeeded at ``threshold`` overall, and never lags the schedule h_max·(1 − t/T).
+    Oracles: counts (the draws' frequencies against binomial bounds of 5σ) and the rules' arithmetic."""
+    mod = _train_script()
+    js = mod.JumpStart(h_max=240, window=20, step=10, threshold=0.4, batch=64, full=0.1, minutes=45.0)
+    rng = np.random.default_rng(1)
+    h = np.array([js(rng) for _ in range(20_000)])
+    p0 = (h == 0).mean()
+    assert abs(p0 - 0.1) < 5 * np.sqrt(0.1 * 0.9 / 20_000)
+    assert set(np.unique(h[h > 0]).tolist()) == {240}     # the window [frontier, frontier + 20] clipped at h_max
+    js.update(0.0)
+    assert js.frontier == 240
+    for k in range(63):
+        js.record(240, k % 2 == 0)
+    js.update(0.0)
+    assert js.frontier == 240, "63 episodes are fewer than batch = 64"
+    js.record(240, False)
+    js.record(0, True)                                  # a full episode does not count towards the frontier
+    js.update(0.0)
+    assert js.frontier == 230 and js.frontier_success() is None   # 32/64 = 0.5 >= 0.4: moved, counts restart
+    for _ in range(100):
+        js.record(230, False)
+    js.update(0.0)
+    assert js.frontier == 230
+    js.update(0.5 * 45 * 60)                            # half the schedule: at most 120
+    assert js.frontier == 120
+    h = np.array([js(rng) for _ in range(5000)])
+    assert set(np.unique(h[h > 0]).tolist()) == set(range(120, 141))
+    js.update(45 * 60 + 1.0)
+    assert js.frontier == 0 and js(np.random.default_rng(0)) in range(0, 21)
+
+
+def test_actor_flies_a_policy_as_training_did():
+    """``Actor`` (evaluate and the periodic evaluations) applies the trained policy's interface: the features
+    of ``--features``, the previous action appended for ``--actions incremental`` (zero at the episode's start)
+    and the increment rule, or the clipped output itself.  Oracle: a stand-in model whose output is a fixed
+    vector, so the actions are known in closed form (k·c·u after k steps, clipped; c = 2⁻³ and k ≤ 4 keep
+    every sum exact in float64 for a float32 u)."""
+    mod = _train_script()
+
+    class Fixed:
+        def __init__(self, u):
+            self.u, self.seen = np.asarray(u, dtype=np.float32), []
+
+        def predict(self, x, deterministic=True):
+            self.seen.append(np.array(x))
+            return np.tile(self.u, (len(x), 1)), None
+
+    env = PerchEnv(record=False)
+    obs, _ = env.reset(seed=2)
+    u = np.linspace(-1, 1, 8).astype(np.float32).astype(float)  # the stand-in's float32 output, exactly
+    model = Fixed(u)
+    settings = {"features": "smooth", "actions": "incremental", "increment": 0.125, "residual": False}
+    actor = mod.Actor(model, settings, env.config, 1)
+    for k in range(1, 5):
+        a = actor.act(obs[None], start=k == 1)
+        assert np.array_equal(a[0], np.clip(k * 0.125 * u, -1, 1))
+        assert np.array_equal(model.seen[-1][0, -8:], np.clip((k - 1) * 0.125 * u, -1, 1).astype(np.float32))
+        obs, *_ = env.step(a[0])
+    a = actor.act(obs[None], start=True)                # a new episode: the previous action restarts at 0
+    assert np.array_equal(a[0], 0.125 * u)
+    absolute = mod.Actor(Fixed(3 * u), {**settings, "actions": "absolute"}, env.config, 1)
+    assert np.array_equal(absolute.act(obs[None], start=True)[0], np.clip(3 * u.astype(np.float32), -1, 1))
+    assert model.seen[-1].shape == (1, 31 + 8)

@@ -10,7 +10,8 @@
 The env in parts, one concept a module: :mod:`.config` (settings, reward weights, the
 randomisation adapter), :mod:`.observation` (:data:`OBS_LAYOUT` and the observation),
 :mod:`.reward` (each reward term), :mod:`.engine` (:class:`PerchEngine`: physics and control law
-on one batch), :mod:`.env` (the single env), :mod:`.vector` (its vector form).
+on one batch), :mod:`.env` (the single env), :mod:`.vector` (its vector form), :mod:`.guide`
+(:class:`GuidedStarts`: another policy flies each training episode's first steps, a curriculum).
 
 :mod:`aerobat_mj.envs.policies` holds policies acting through the env's own
 observations and actions: the package's attitude controller, the zero-offset
@@ -29,11 +30,12 @@ from ..perturbation import Distribution
 from .config import DEFAULT_ACTION_SCALE, PerchConfig, Randomization, RewardWeights
 from .engine import PerchEngine, base_target
 from .env import PerchEnv
+from .guide import GuidedStarts
 from .observation import OBS_DIM, OBS_LAYOUT
 from .sb3 import make_sb3_vec_env
 from .vector import PerchVectorEnv
 
-__all__ = ["OBS_DIM", "OBS_LAYOUT", "Distribution", "PerchConfig", "PerchEngine", "PerchEnv", "PerchVectorEnv",
+__all__ = ["OBS_DIM", "OBS_LAYOUT", "Distribution", "GuidedStarts", "PerchConfig", "PerchEngine", "PerchEnv", "PerchVectorEnv",
            "Randomization", "RewardWeights", "base_target", "ENV_ID", "MAX_EPISODE_STEPS", "DEFAULT_ACTION_SCALE",
            "make_sb3_vec_env"]
 

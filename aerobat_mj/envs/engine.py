@@ -500,6 +500,37 @@ class PerchEngine:
         self.noise_sigma[i] = (case.get("noise_attitude_deg", rnd.noise_attitude_deg),
                                case.get("noise_rate", rnd.noise_rate))
 
+    # -- snapshots -------------------------------------------------------------
+    _ARRAYS = ("x", "k", "shift", "noise_sigma", "qpos", "qvel", "phi_prev", "offset", "R", "_suspect")
+    _TRACKED = ("R0", "has_R0", "reached", "t_reached", "max_rate", "max_tilt", "success", "failed")
+
+    def snapshot(self, ids: np.ndarray, episode: bool = True) -> dict:
+        """Members ``ids``' episode state (physics, the criterion's tracker, the reward's potential, the
+        applied offset and, with ``episode``, their models and cases, which do not change within an
+        episode), copied: :meth:`restore` puts it back in any member.  The sensor noise generators are not
+        part of it (:meth:`restore` takes new ones)."""
+        ids = np.asarray(ids, dtype=int)
+        snap = {name: getattr(self, name)[ids].copy() for name in self._ARRAYS}
+        snap.update({"tracker." + name: getattr(self.tracker, name)[ids].copy() for name in self._TRACKED})
+        if episode:
+            snap["models"] = [self.models[i] for i in ids]
+            snap["case"] = [dict(self.case[i]) for i in ids]
+        return snap
+
+    def restore(self, ids: np.ndarray, snap: dict, rows: np.ndarray, noise: list) -> None:
+        """Members ``ids`` continue the episodes of rows ``rows`` of ``snap`` (:meth:`snapshot`), their sensor
+        noise drawn from the generators ``noise`` from now on."""
+        ids, rows = np.asarray(ids, dtype=int), np.asarray(rows, dtype=int)
+        for name in self._ARRAYS:
+            getattr(self, name)[ids] = snap[name][rows]
+        for name in self._TRACKED:
+            getattr(self.tracker, name)[ids] = snap["tracker." + name][rows]
+        for i, r, g in zip(ids, rows, noise, strict=True):
+            self.models[i] = snap["models"][r]
+            self.case[i] = dict(snap["case"][r])
+            self.noise[i] = g
+            self.warnings[i] = ""
+
     # -- step ------------------------------------------------------------------
     def _rollout(self, ids: np.ndarray, offsets: np.ndarray, every: bool) -> tuple[np.ndarray, list[str]]:
         """One control period of members ``ids`` (``every``: all members in order, :meth:`_every`) with

@@ -113,7 +113,7 @@ class PerchSB3Adapter:
         infos: list[dict] = []
         for i in range(self.num_envs):
             d = {"success": bool(fin["success"][i]), "reached": bool(fin["reached"][i]),
-                 "time_since_t0": float(fin["time_since_t0"][i])}
+                 "time_since_t0": float(fin["time_since_t0"][i]), "guided_steps": int(fin["guided_steps"][i])}
             if fin["diverged"][i]:
                 d["diverged"] = True
                 d["mujoco_warning"] = fin["mujoco_warning"][i]

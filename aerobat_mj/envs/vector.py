@@ -18,7 +18,8 @@ Resetting members fly their warm-ups together in one batch of native rollout cal
 bank's warm start (``warm_starts``).
 
 ``info`` holds, per member, ``success``, ``reached``, ``t_reached`` (s), ``time_since_t0`` (s),
-``diverged``, ``action_clipped``, ``is_success`` (meaningful where an episode ended: its success)
+``diverged``, ``action_clipped``, ``is_success`` (meaningful where an episode ended: its success),
+``guided_steps`` (the steps a guide flew in the episode, :mod:`~aerobat_mj.envs.guide`; 0 without one)
 and ``mujoco_warning`` ("" unless the member diverged in this step), each with the gymnasium
 ``_key`` mask.  Rendering is not offered here (use a single env).
 
@@ -39,6 +40,7 @@ from gymnasium.vector.utils import batch_space
 from .config import PerchConfig, count_setting
 from .engine import PerchEngine
 from .env import action_space, check_action
+from .guide import MAX_RESTARTS, GuidedStarts
 from .observation import observation_space
 
 __all__ = ["PerchVectorEnv", "default_nthread"]
@@ -59,6 +61,8 @@ class PerchVectorEnv(VectorEnv):
             their names ``"NextStep"``, ``"SameStep"``).
         max_episode_steps: accepted for ``make_vec`` and ignored unless given:
             then it must not be less than the episode's own length.
+        guide: a :class:`~aerobat_mj.envs.guide.GuidedStarts`: another policy flies the first steps of
+            each episode (a training curriculum; default None, the learner flies every step).
         **kwargs: those of :class:`~aerobat_mj.envs.PerchEnv` but
             ``render_mode`` (None only) and ``record``.
     """
@@ -70,7 +74,7 @@ class PerchVectorEnv(VectorEnv):
                  t0: float | None = None, pre_t0: float = 0.05, horizon: float = 1.45, after_t0: str = "stop",
                  t_stop: float | None = None, action_scale=None, randomize=True, reward=None,
                  terminate_on_failure: bool = True, warm_starts: int = 0, warm_start_seed: int = 0,
-                 **ignored) -> None:
+                 guide: GuidedStarts | None = None, **ignored) -> None:
         if isinstance(num_envs, bool) or not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if render_mode is not None:
@@ -105,6 +109,15 @@ class PerchVectorEnv(VectorEnv):
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._needs_reset = np.ones(self.num_envs, dtype=bool)
         self._all = np.arange(self.num_envs)
+        self.last_action = np.zeros((self.num_envs, 8))
+        """Each member's action of its last step, env units (zeros at an episode's start; with a guide,
+        the guide's last action there)."""
+        if guide is not None and not isinstance(guide, GuidedStarts):
+            raise ValueError(f"guide must be an aerobat_mj.envs.guide.GuidedStarts or None, got {type(guide).__name__}")
+        self.guide = guide
+        self._guides = [None] * self.num_envs if guide is not None else None
+        self.guided_steps = np.zeros(self.num_envs, dtype=int)
+        """Each member's guided steps in its current episode (0 without a guide)."""
 
     @property
     def autoreset_mode(self) -> AutoresetMode:
@@ -129,6 +142,71 @@ class PerchVectorEnv(VectorEnv):
         cases = [self.engine.draw_case(self._rngs[i]) for i in ids]
         self.engine.reset(ids, cases)
         self._needs_reset[ids] = False
+        self.last_action[ids] = 0.0
+        self.guided_steps[ids] = 0
+        if self.guide is not None:
+            self._fly_guides(ids)
+
+    def _fly_guides(self, ids: np.ndarray) -> None:
+        """The guided steps of members ``ids``, which have just restarted (:mod:`~aerobat_mj.envs.guide`): one
+        engine step a control step for the members still guided, each observing and acting as through
+        :meth:`step`; an episode that ends in them restarts (new case, new h), at most MAX_RESTARTS times."""
+        if self.engine.bank is not None:
+            self._recorded_guides(ids)
+            return
+        g, cfg = self.guide, self.config
+        left, tries = {}, {}
+        for i in ids:
+            i = int(i)
+            if self._guides[i] is None:
+                self._guides[i] = g.policy(cfg)
+            self._guides[i].reset()
+            left[i], tries[i] = g.draw(cfg.n_steps), 0
+        live = [i for i in left if left[i] > 0]
+        while live:
+            L = np.array(live)
+            obs = self.engine.observe(L)
+            act = np.stack([np.clip(np.asarray(self._guides[i](o), dtype=float), -1.0, 1.0)
+                            for i, o in zip(live, obs, strict=True)])
+            out = self.engine.step(L, act * self._scale)
+            self.last_action[L] = act
+            ended = (out["success"] | out["diverged"] | (out["failed"] & cfg.terminate_on_failure)
+                     | self.engine.done_by_time(L))
+            nxt = []
+            for r, i in enumerate(live):
+                if ended[r]:
+                    tries[i] += 1
+                    self.engine.reset(np.array([i]), [self.engine.draw_case(self._rngs[i])])
+                    self.last_action[i] = 0.0
+                    self._guides[i].reset()
+                    left[i] = g.draw(cfg.n_steps) if tries[i] <= MAX_RESTARTS else 0
+                    self.guided_steps[i] = 0
+                else:
+                    left[i] -= 1
+                    self.guided_steps[i] += 1
+                if left[i] > 0:
+                    nxt.append(i)
+            live = nxt
+
+    def _recorded_guides(self, ids: np.ndarray) -> None:
+        """Guided starts on a bank of warm starts: each member's episode (its bank entry j, drawn by
+        :meth:`~aerobat_mj.envs.engine.PerchEngine.draw_case`) continues the guide's recorded episode of
+        entry j at step h (:class:`~aerobat_mj.envs.guide.GuideRecord`, recorded on first use), with the
+        member's own sensor-noise stream from there; h < the step at which that episode ended."""
+        rec = self.guide.record_for(self)
+        cfg = self.config
+        for i in ids:
+            i = int(i)
+            case = self.engine.case[i]
+            j = int(case["warm_start"])
+            h = min(self.guide.draw(cfg.n_steps), int(rec.end[j]) - 1)
+            if h <= 0:
+                continue
+            self.engine.restore(np.array([i]), rec.state(h), np.array([j]),
+                                [np.random.default_rng(case["noise_seed"])])
+            self.engine.case[i] = case
+            self.last_action[i] = rec.last_action[h, j]
+            self.guided_steps[i] = h
 
     def set_criterion(self, criterion) -> None:
         """Judge success by ``criterion`` (an :class:`aerobat_mj.control.FlipAndHold`) from now on
@@ -157,6 +235,7 @@ class PerchVectorEnv(VectorEnv):
         info = {"success": tr.success.copy(), "reached": tr.reached.copy(), "t_reached": tr.t_reached.copy(),
                 "time_since_t0": self.engine.time(self._all) - self.config.t0,
                 "diverged": diverged, "action_clipped": clipped, "is_success": tr.success & ended,
+                "guided_steps": self.guided_steps.copy(),
                 "mujoco_warning": np.array([self.engine.warnings[i] if diverged[i] else "" for i in self._all],
                                            dtype=object)}
         for k in list(info):
@@ -173,6 +252,7 @@ class PerchVectorEnv(VectorEnv):
         live = np.flatnonzero(~self._needs_reset)
         if live.size:
             out = self.engine.step(live, a[live] * self._scale)
+            self.last_action[live] = a[live]
             rew[live] = out["reward"]
             diverged[live] = out["diverged"]
             term[live] = out["success"] | out["diverged"] | (out["failed"] & self.config.terminate_on_failure)
