@@ -6,7 +6,11 @@
         --episodes N --out FILE.json
 
 Needs the optional extra: ``pip install -e '.[rl]'`` (docs/LEARNING.md).  The policy is a plain
-``MlpPolicy`` (no hand-designed controller inside); observations are normalised by ``VecNormalize``,
+``MlpPolicy`` (no hand-designed controller inside) unless ``--residual`` (NOT from scratch: a residual on
+the attitude controller); ``--guide`` lets the controller fly the first steps of training episodes only
+(a curriculum, never inside the policy), ``--actions incremental`` makes the output a step on the previous
+action; a policy's settings are kept in its ``_training.json``, which ``evaluate`` reads.  Rewards are
+normalised by ``VecNormalize``,
 whose statistics are saved beside the policy (``<out stem>_vecnormalize.pkl``).  Training episodes
 start from a bank of warm starts (``--warm-starts`` cases drawn from the env's distribution with seed
 ``--bank-seed``, docs/LEARNING.md); evaluation episodes fly their own warm-ups from t = 0 on cases
