@@ -572,11 +572,15 @@ def train(args) -> None:
     ev = PerchVectorEnv(EVAL_EPISODES, nthread=args.nthread, warm_starts=args.warm_starts,
                         warm_start_seed=args.bank_seed + 1, **env_settings)
 
+    interface = {"features": args.features, "actions": args.actions, "increment": args.increment,
+                 "residual": bool(args.residual)}
+    """How the policy is flown (:class:`Actor`): stored in its ``_training.json``, read by :func:`policy_settings`."""
+
     def det_success(seed: int) -> float:
         """Deterministic success rate of the current policy on EVAL_EPISODES episodes (the real criterion);
         with ``--residual``, of the controller plus the residual, as training and ``evaluate`` fly it."""
         obs, _ = ev.reset(seed=seed)
-        actor = Actor(model, policy_meta(), ev.config, EVAL_EPISODES)
+        actor = Actor(model, interface, ev.config, EVAL_EPISODES)
         act = actor.act(obs, start=True)
         done = np.zeros(EVAL_EPISODES, bool)
         succ = np.zeros(EVAL_EPISODES, bool)
@@ -587,10 +591,6 @@ def train(args) -> None:
             done |= te | tr
             act = actor.act(obs)  # members already done are ignored (their next episodes are not counted)
         return float(succ.mean())
-
-    def policy_meta() -> dict:
-        return {"features": args.features, "actions": args.actions, "increment": args.increment,
-                "residual": bool(args.residual)}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     log = Path(args.log)
@@ -677,9 +677,8 @@ def train(args) -> None:
         has them: evaluate reads its features, control rate and policy class from them)."""
         settings = {"ppo": ppo, "policy_kwargs": pk, "num_envs": args.num_envs,
                     "curriculum_minutes": args.curriculum_minutes, "curriculum": args.curriculum,
-                    "init_policy": args.init_policy, "residual": bool(args.residual), "warm_starts": args.warm_starts,
-                    "bank_seed": args.bank_seed, "seed": args.seed, "features": args.features,
-                    "exploration": args.exploration, "actions": args.actions, "increment": args.increment,
+                    "init_policy": args.init_policy, "warm_starts": args.warm_starts,
+                    "bank_seed": args.bank_seed, "seed": args.seed, **interface, "exploration": args.exploration,
                     "guide": None if jump is None else {"policy": "AttitudeControllerPolicy (training episodes' first "
                                                         "steps only; never in the policy)", **vars(jump) | {"_succ": None}},
                     "train_env": {**TRAIN_ENV_SETTINGS, "control_hz": args.control_hz}, "eval_env": env_settings}

@@ -679,6 +679,13 @@ class PerchEngine:
         """Members whose episode reached the time limit (``truncated``)."""
         return self.k[ids] >= self._k_end
 
+    def episode_end(self, ids: np.ndarray, out: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(terminated, truncated) of members ``ids`` after :meth:`step` returned ``out``: terminated on
+        success, divergence or, with ``cfg.terminate_on_failure``, failure; truncated at the time limit
+        when not terminated.  The one rule of both envs and of guided starts."""
+        term = out["success"] | out["diverged"] | (out["failed"] & self.cfg.terminate_on_failure)
+        return term, self.done_by_time(ids) & ~term
+
 
 def reference_commands(cfg: PerchConfig, k: np.ndarray, shift: np.ndarray, prev: np.ndarray, new: np.ndarray,
                        tgrid: np.ndarray) -> np.ndarray:

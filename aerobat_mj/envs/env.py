@@ -220,8 +220,8 @@ class PerchEnv(gym.Env):
         diverged = bool(out["diverged"][0])
         if diverged and self._diverged_at is None:
             self._diverged_at = float(out["time"][0][-1])
-        terminated = bool(out["success"][0] or diverged or (out["failed"][0] and self.config.terminate_on_failure))
-        truncated = bool(self.engine.done_by_time(self._ids)[0]) and not terminated
+        term, trunc = self.engine.episode_end(self._ids, out)
+        terminated, truncated = bool(term[0]), bool(trunc[0])
         info = self._info({"action_clipped": bool(clipped[0]), "diverged": diverged})
         if diverged:
             info["mujoco_warning"] = self.engine.warnings[0]

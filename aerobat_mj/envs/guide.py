@@ -36,10 +36,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["GuidedStarts", "GuideRecord", "MAX_RESTARTS"]
+__all__ = ["GuidedStarts", "GuideRecord", "MAX_RESTARTS", "guide_step"]
 
 MAX_RESTARTS = 3
 """Restarts of an episode that ended during its guided steps before the learner gets it from step 0."""
+
+
+def guide_step(engine, guides: list, ids: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One control step of members ``ids`` of ``engine`` (a :class:`~aerobat_mj.envs.engine.PerchEngine`), each
+    flown by its guide ``guides[i]``: it observes as through the env, acts (clipped to [−1, 1], env units)
+    and the engine steps with the offsets action × ``scale`` (rad).  Returns the actions (len(ids), 8) and
+    whether each member's episode ended in the step (:meth:`~aerobat_mj.envs.engine.PerchEngine.episode_end`).
+    The one guided step of live guided starts and of :class:`GuideRecord`."""
+    obs = engine.observe(ids)
+    act = np.stack([np.clip(np.asarray(guides[i](o), dtype=float), -1.0, 1.0) for i, o in zip(ids, obs, strict=True)])
+    out = engine.step(ids, act * scale)
+    term, trunc = engine.episode_end(ids, out)
+    return act, term | trunc
 
 
 @dataclass
@@ -127,11 +140,8 @@ class GuideRecord:
             L = np.flatnonzero(live)
             if not L.size:
                 break
-            obs = eng.observe(L)
-            act = np.stack([np.clip(np.asarray(pols[i](o), dtype=float), -1.0, 1.0) for i, o in zip(L, obs, strict=True)])
-            out = eng.step(L, act * scale)
+            act, ended = guide_step(eng, pols, L, scale)
             self.last_action[k, L] = act
-            ended = out["success"] | out["diverged"] | (out["failed"] & cfg.terminate_on_failure) | eng.done_by_time(L)
             self.end[L[ended]] = k
             live[L[ended]] = False
             self._states.append(eng.snapshot(ids, episode=False))

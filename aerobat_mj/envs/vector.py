@@ -40,7 +40,7 @@ from gymnasium.vector.utils import batch_space
 from .config import PerchConfig, count_setting
 from .engine import PerchEngine
 from .env import action_space, check_action
-from .guide import MAX_RESTARTS, GuidedStarts
+from .guide import MAX_RESTARTS, GuidedStarts, guide_step
 from .observation import observation_space
 
 __all__ = ["PerchVectorEnv", "default_nthread"]
@@ -165,13 +165,8 @@ class PerchVectorEnv(VectorEnv):
         live = [i for i in left if left[i] > 0]
         while live:
             L = np.array(live)
-            obs = self.engine.observe(L)
-            act = np.stack([np.clip(np.asarray(self._guides[i](o), dtype=float), -1.0, 1.0)
-                            for i, o in zip(live, obs, strict=True)])
-            out = self.engine.step(L, act * self._scale)
+            act, ended = guide_step(self.engine, self._guides, L, self._scale)
             self.last_action[L] = act
-            ended = (out["success"] | out["diverged"] | (out["failed"] & cfg.terminate_on_failure)
-                     | self.engine.done_by_time(L))
             nxt = []
             for r, i in enumerate(live):
                 if ended[r]:
@@ -255,8 +250,7 @@ class PerchVectorEnv(VectorEnv):
             self.last_action[live] = a[live]
             rew[live] = out["reward"]
             diverged[live] = out["diverged"]
-            term[live] = out["success"] | out["diverged"] | (out["failed"] & self.config.terminate_on_failure)
-            trunc[live] = self.engine.done_by_time(live) & ~term[live]
+            term[live], trunc[live] = self.engine.episode_end(live, out)
         ended = term | trunc
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
             info = self._infos(clipped, diverged, ended)
